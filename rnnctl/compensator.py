@@ -1,0 +1,304 @@
+"""The recurrent compensator and its conic-sector training law (paper Eq. 6-8, 20-23).
+
+Shape legend: B batch (rollouts, each with its own weights), U = n_u external inputs,
+Y = n_y outputs, H = n_hidden hidden units, X = 2U + 2Y network inputs.
+
+Network (Eq. 6-7), an external-feedback RNN::
+
+    x(k)    = [u(k), u(k-1), yhat(k-1), yhat(k-2)]                       (B, X)     (7)
+    h(k)    = H(W x(k)),   H(z) = 1 / (1 + exp(-lambda z))               (B, H)
+    yhat(k) = V h(k)                                                     (B, Y)     (6)
+
+Sensitivity, by real-time recurrent learning (RTRL; the weights are treated as constant over
+the recursion, exact when they are frozen). With ``A(k) = V diag(H'(W x)) W`` (B, Y, X),
+``J_i(k) = dx(k)/dV_i`` (X, H) has non-zero rows only for the two fed-back outputs, so with
+``A1, A2`` the columns of A that multiply ``yhat(k-1)`` and ``yhat(k-2)``::
+
+    P(k)[n, i, j] = d yhat_n(k) / d V_ij = delta_ni h_j(k) + Q(k)[n, i, j]        (20)
+    Q(k)          = A1(k) P(k-1) + A2(k) P(k-2)       (contracting the first index of P)
+
+``Q[:, i, :] = A J_i``. Gradient of ``f = ||r||^2 / 2`` for ``r = d - yhat`` (Eq. 17, 21)::
+
+    df/dV_i = -r_i h^T - r^T A J_i = -sum_n r_n P[n, i, :]                         (21)
+
+Conic-sector rate (Eq. 23) with ``den = ||h||^2 + sum_i ||A J_i||_F^2``,
+``s = sum_n A_n J_n h`` and ``S = A sum_n J_n``::
+
+    alpha = 2 (1 + ||S||_F^2 / s) / den                                            (23)
+    V    <- V - beta alpha df/dV,     beta in (0, 1]                               (22)
+
+With J = 0 the bracket's correction ``||S||^2 / s`` (which scales linearly with J) vanishes and
+the law is normalized LMS: the a-posteriori output error is ``(1 - 2 beta) r`` (deadbeat at
+beta = 0.5, sign-alternating towards beta = 1).
+
+**Guard** (Eq. 23 divides by s, which can vanish or turn negative): the correction is used only
+where ``|s| > guard_tol * ||Q||_F * ||h||`` (a scale-free test: both sides scale alike with J);
+if it is not, or the resulting rate is non-finite or not positive, the rate falls back to the
+normalized rate ``2 / den`` and the rollout's ``guard_count`` goes up by one. ``Q = 0`` exactly
+(the first steps, or ``truncate=True``) is Eq. 23's own limit, not a guard event.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+LAWS = ("conic", "nlms", "fixed")
+INITS = ("paper", "zero_output")
+
+
+class RNNCompensator(nn.Module):
+    """A batch of B independent external-feedback RNNs trained online by Eq. 21-23.
+
+    Args:
+        n_u, n_y, n_hidden: sizes U, Y, H (the paper: 6, 6, 50).
+        batch: B, the number of independent networks (one per rollout).
+        lam: sigmoid slope lambda (> 0).
+        beta: scaling factor of Eq. 22 in (0, 1]; a float or a (B,) tensor (per rollout).
+        law: "conic" (Eq. 23), "nlms" (Eq. 23 without its bracketed correction: 2 / den) or
+            "fixed" (the constant rate ``lr`` of Eq. 18).
+        init: "paper" (V, W ~ U(-1, 1)) or "zero_output" (W ~ U(-1, 1), V = 0: silent start).
+        generator: a torch.Generator for the initial weights, or a sequence of B generators
+            (one per network, so a network's weights do not depend on what shares its batch).
+        lr: the constant rate of law="fixed".
+        truncate: drop the recurrent terms of J (Q = 0; a truncated, feed-forward gradient).
+        train_w: also train W by a plain gradient with rate ``lr_w``: ``W <- W - lr_w df/dW``
+            with ``df/dW = -(V^T r * H'(W x)) x^T``, treating x(k) as a constant input (no
+            recurrent sensitivity for W). The theory (Theorem 2) covers V only.
+        guard_tol: relative threshold of the Eq. 23 guard (see the module docstring).
+        check_autograd: debug switch; at each forward, recompute the one-step sensitivity by
+            torch.autograd (through x(k)'s dependence on V via the stored P(k-1), P(k-2)) and
+            raise RuntimeError if it differs from the recursion.
+
+    State (all in ``state_dict()``): weights ``V`` (B, Y, H) and ``W`` (B, H, X); histories
+    ``u_last`` (B, U), ``y_last`` = yhat(k) and ``y_last2`` = yhat(k-1) (B, Y); sensitivities
+    ``dy_dV`` = P(k) and ``dy_dV_prev`` = P(k-1) (B, Y, Y, H); the last hidden output
+    ``h_last`` (B, H) and input ``x_last`` (B, X); ``guard_count`` (B,); ``beta`` (B,).
+    """
+
+    def __init__(
+        self,
+        n_u: int,
+        n_y: int,
+        n_hidden: int = 50,
+        batch: int = 1,
+        lam: float = 1.0,
+        beta: float | Tensor = 0.8,
+        law: str = "conic",
+        init: str = "zero_output",
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        lr: float = 0.1,
+        truncate: bool = False,
+        train_w: bool = False,
+        lr_w: float = 0.0,
+        guard_tol: float = 1e-3,
+        check_autograd: bool = False,
+    ):
+        super().__init__()
+        for name, v in (("n_u", n_u), ("n_y", n_y), ("n_hidden", n_hidden), ("batch", batch)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if law not in LAWS:
+            raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
+        if not (lam > 0):
+            raise ValueError(f"lam (the sigmoid slope) must be > 0, got {lam!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if not (guard_tol >= 0):
+            raise ValueError(f"guard_tol must be >= 0, got {guard_tol!r}")
+        if law == "fixed" and not (lr > 0):
+            raise ValueError(f"lr (the fixed rate of law='fixed') must be > 0, got {lr!r}")
+        if train_w and not (lr_w > 0):
+            raise ValueError("train_w=True needs a positive lr_w (the rate of the plain gradient on W)")
+        self.n_u, self.n_y, self.n_hidden, self.batch = n_u, n_y, n_hidden, batch
+        self.n_x = 2 * n_u + 2 * n_y
+        self.lam, self.law, self.init_kind = float(lam), law, init
+        self.lr, self.truncate, self.train_w, self.lr_w = float(lr), bool(truncate), bool(train_w), float(lr_w)
+        self.guard_tol, self.check_autograd = float(guard_tol), bool(check_autograd)
+
+        fk = {"dtype": dtype, "device": device}
+        beta_t = torch.as_tensor(beta, **fk).expand(batch).clone() if torch.as_tensor(beta).ndim == 0 \
+            else torch.as_tensor(beta, **fk).clone()
+        if beta_t.shape != (batch,):
+            raise ValueError(f"beta must be a float or a tensor of shape (batch,) = ({batch},), got {tuple(beta_t.shape)}")
+        if not ((beta_t > 0) & (beta_t <= 1)).all():
+            raise ValueError(f"beta must lie in (0, 1] (Theorem 2), got {beta_t.tolist() if batch <= 8 else 'values outside'}")
+        self.register_buffer("beta", beta_t)
+
+        V, W = self._initial_weights(generator, dtype, device)
+        self.V = nn.Parameter(V, requires_grad=False)  # (B, Y, H) output layer, trained by Eq. 22
+        self.W = nn.Parameter(W, requires_grad=False)  # (B, H, X) hidden layer, fixed unless train_w
+        Y, H, X = n_y, n_hidden, self.n_x
+        self.register_buffer("u_last", torch.zeros(batch, n_u, **fk))
+        self.register_buffer("y_last", torch.zeros(batch, Y, **fk))
+        self.register_buffer("y_last2", torch.zeros(batch, Y, **fk))
+        self.register_buffer("dy_dV", torch.zeros(batch, Y, Y, H, **fk))
+        self.register_buffer("dy_dV_prev", torch.zeros(batch, Y, Y, H, **fk))
+        self.register_buffer("h_last", torch.zeros(batch, H, **fk))
+        self.register_buffer("x_last", torch.zeros(batch, X, **fk))
+        self.register_buffer("guard_count", torch.zeros(batch, dtype=torch.int64, device=device))
+        self.register_buffer("steps", torch.zeros((), dtype=torch.int64, device=device))
+
+    def _initial_weights(self, generator, dtype, device) -> tuple[Tensor, Tensor]:
+        B, Y, H, X = self.batch, self.n_y, self.n_hidden, self.n_x
+        if generator is None or isinstance(generator, torch.Generator):
+            gens = [generator] * B
+        else:
+            gens = list(generator)
+            if len(gens) != B:
+                raise ValueError(f"generator: pass one torch.Generator or a sequence of batch={B}, got {len(gens)}")
+        Ws, Vs = [], []
+        for g in gens:  # per network, in a fixed order, so that each draws the same alone or batched
+            Ws.append(2 * torch.rand(H, X, generator=g, dtype=dtype) - 1)
+            v = 2 * torch.rand(Y, H, generator=g, dtype=dtype) - 1
+            Vs.append(v if self.init_kind == "paper" else torch.zeros_like(v))
+        return torch.stack(Vs).to(device), torch.stack(Ws).to(device)
+
+    # ------------------------------------------------------------------ running
+    def reset(self, u_prev: Tensor | None = None) -> None:
+        """Clear the histories and sensitivities (weights and guard counts are kept).
+
+        u_prev: optional (B, U) value of u(-1); zeros otherwise.
+        """
+        # Fresh tensors rather than in-place zeroing: the old ones may be held by an autograd graph.
+        for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "steps"):
+            setattr(self, name, torch.zeros_like(getattr(self, name)))
+        if u_prev is None:
+            self.u_last = torch.zeros_like(self.u_last)
+        else:
+            self.u_last = self._check_input("u_prev", u_prev, self.n_u).detach().clone()
+
+    def _check_input(self, name: str, t: Tensor, n: int) -> Tensor:
+        if not isinstance(t, Tensor) or t.shape != (self.batch, n):
+            shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"{name} must have shape (batch, {n}) = ({self.batch}, {n}), got {shape}")
+        return t.to(self.V.dtype)
+
+    def forward(self, u: Tensor) -> Tensor:
+        """yhat(k) (B, Y) from u(k) (B, U); advances the histories and the sensitivity P(k)."""
+        u = self._check_input("u", u, self.n_u)
+        U, Y = self.n_u, self.n_y
+        x = torch.cat((u, self.u_last, self.y_last, self.y_last2), dim=-1)  # (B, X)     Eq. 7
+        h = torch.sigmoid(self.lam * (self.W @ x.unsqueeze(-1)).squeeze(-1))  # (B, H)
+        y = (self.V @ h.unsqueeze(-1)).squeeze(-1)  # (B, Y)                              Eq. 6
+        with torch.no_grad():
+            P = self._sensitivity(h.detach())
+            if self.check_autograd:
+                self._autograd_check(u.detach(), P)
+            self.dy_dV_prev, self.dy_dV = self.dy_dV, P
+            self.h_last, self.x_last = h.detach(), x.detach()
+            self.steps = self.steps + 1
+        self.u_last, self.y_last2, self.y_last = u.clone(), self.y_last, y
+        return y
+
+    def _sensitivity(self, h: Tensor) -> Tensor:
+        """P(k) = delta h + A1 P(k-1) + A2 P(k-2), (B, Y, Y, H), Eq. 20 by RTRL."""
+        B, Y, H, U = self.batch, self.n_y, self.n_hidden, self.n_u
+        P = torch.zeros(B, Y, Y, H, dtype=h.dtype, device=h.device) if self.truncate else None
+        if not self.truncate:
+            hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
+            A_r = (self.V * hp.unsqueeze(-2)) @ self.W[:, :, 2 * U:]  # recurrent columns of A, (B, Y, 2Y)
+            P = (A_r[:, :, :Y] @ self.dy_dV.reshape(B, Y, Y * H)
+                 + A_r[:, :, Y:] @ self.dy_dV_prev.reshape(B, Y, Y * H)).view(B, Y, Y, H)  # Q(k)
+        diag = torch.diagonal(P, dim1=1, dim2=2)  # (B, H, Y) view of P[:, n, n, :]
+        diag += h.unsqueeze(-1)
+        return P
+
+    def _autograd_check(self, u: Tensor, P: Tensor) -> None:
+        from torch.func import jacrev, vmap
+
+        U, lam = self.n_u, self.lam
+        P1 = torch.zeros_like(self.dy_dV) if self.truncate else self.dy_dV
+        P2 = torch.zeros_like(self.dy_dV) if self.truncate else self.dy_dV_prev
+
+        def one(Vb, Wb, ub, ulb, y1, y2, P1b, P2b, V0b):
+            dV = Vb - V0b  # yhat(k-1), yhat(k-2) as functions of V, linearized by their sensitivities
+            x = torch.cat((ub, ulb, y1 + (P1b * dV).sum((-1, -2)), y2 + (P2b * dV).sum((-1, -2))))
+            return Vb @ torch.sigmoid(lam * (Wb @ x))
+
+        V0 = self.V.detach()
+        with torch.enable_grad():
+            P_ad = vmap(jacrev(one))(V0.clone(), self.W.detach(), u, self.u_last.detach(),
+                                     self.y_last.detach(), self.y_last2.detach(), P1, P2, V0)
+        err = (P_ad - P).abs().max().item()
+        tol = 1e-9 if P.dtype == torch.float64 else 1e-4
+        if not err <= tol * max(1.0, P.abs().max().item()):
+            raise RuntimeError(f"RNNCompensator: recursive sensitivity differs from autograd by {err:.3e} (tol {tol:g})")
+
+    # ------------------------------------------------------------- training law
+    def _q(self) -> Tensor:
+        """Q = P - delta h, the recurrent part ``A J_i`` of the last sensitivity (B, Y, Y, H)."""
+        Q = self.dy_dV.clone()
+        torch.diagonal(Q, dim1=1, dim2=2).sub_(self.h_last.unsqueeze(-1))
+        return Q
+
+    def grad_V(self, r: Tensor) -> Tensor:
+        """df/dV (B, Y, H) of Eq. 21 for the last forward, r = d - yhat(k) (B, Y)."""
+        r = self._check_input("r", r, self.n_y)
+        return -torch.einsum("bn,bnij->bij", r, self.dy_dV)
+
+    def _conic(self) -> tuple[Tensor, Tensor]:
+        """Eq. 23 with its guard: (alpha (B,), fell_back (B,) bool)."""
+        h = self.h_last
+        Q = self._q()
+        hh = (h * h).sum(-1)
+        qq = (Q * Q).sum((1, 2, 3))
+        den = hh + qq  # ||h||^2 + sum_i ||A J_i||_F^2
+        s = torch.einsum("bjn,bj->b", torch.diagonal(Q, dim1=1, dim2=2), h)  # sum_n A_n J_n h
+        SS = Q.sum(2).square().sum((1, 2))  # ||A sum_n J_n||_F^2
+        exact_nlms = qq == 0
+        small = (s.abs() <= self.guard_tol * qq.sqrt() * hh.sqrt()) & ~exact_nlms
+        use = ~(exact_nlms | small)
+        corr = torch.where(use, SS / torch.where(use, s, torch.ones_like(s)), torch.zeros_like(s))
+        rate = 2 * (1 + corr) / den
+        bad = small | ~torch.isfinite(rate) | (rate <= 0)
+        return torch.where(bad, 2 / den, rate), bad
+
+    def conic_rate(self) -> Tensor:
+        """alpha(k) of Eq. 23 (guarded) for the last forward, (B,)."""
+        return self._conic()[0]
+
+    def learning_rate(self) -> tuple[Tensor, Tensor]:
+        """The configured law's alpha (B,) and where the Eq. 23 guard fell back (B,) bool."""
+        if self.law == "conic":
+            return self._conic()
+        no = torch.zeros(self.batch, dtype=torch.bool, device=self.V.device)
+        if self.law == "nlms":
+            Q = self._q()
+            den = self.h_last.square().sum(-1) + Q.square().sum((1, 2, 3))
+            return 2 / den, no
+        return torch.full((self.batch,), self.lr, dtype=self.V.dtype, device=self.V.device), no
+
+    @torch.no_grad()
+    def adapt(self, r: Tensor, active: Tensor | None = None) -> Tensor:
+        """Apply Eq. 22 for the last forward: ``V <- V - beta alpha df/dV``; returns alpha (B,).
+
+        r: (B, Y) the estimation error d - yhat(k) (in the closed loop, from Eq. 15).
+        active: optional (B,) bool; networks where it is False, or whose r is not finite, are
+            left untouched (their alpha is still returned) and count no guard event.
+        """
+        r = self._check_input("r", r, self.n_y)
+        alpha, fell_back = self.learning_rate()
+        ok = torch.isfinite(r).all(-1) & torch.isfinite(alpha)
+        if active is not None:
+            ok = ok & active.to(device=ok.device, dtype=torch.bool)
+        r0 = torch.where(ok.unsqueeze(-1), r, torch.zeros_like(r))
+        step = torch.where(ok, self.beta * alpha, torch.zeros_like(alpha))  # (B,)
+        if self.train_w:
+            # df/dW = -(V^T r * H') x^T at the V of the last forward, x held constant (no
+            # recurrent sensitivity for W).
+            hp = self.lam * self.h_last * (1 - self.h_last)
+            g = (self.V.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) * hp  # (B, H)
+            self.W.add_(self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2))
+        self.V.add_(step[:, None, None] * torch.einsum("bn,bnij->bij", r0, self.dy_dV))  # -step * df/dV
+        self.guard_count += (fell_back & ok).to(torch.int64)
+        return alpha
+
+    def extra_repr(self) -> str:
+        return (f"n_u={self.n_u}, n_y={self.n_y}, n_hidden={self.n_hidden}, batch={self.batch}, "
+                f"lam={self.lam}, law={self.law!r}, truncate={self.truncate}, train_w={self.train_w}")
