@@ -62,6 +62,14 @@ def plant_step(
     rhs = tau - Cthd - G
     if tau_ext is not None:
         rhs = rhs - tau_ext
+    return advance(theta, theta_prev, M, rhs, dt)
+
+
+def advance(theta: Tensor, theta_prev: Tensor, M: Tensor, rhs: Tensor, dt: float) -> Tensor:
+    """theta(k+1) = 2 theta(k) - theta(k-1) + Ts^2 M^-1 rhs, the update of Eq. 11.
+
+    rhs: (B, 6) the net generalized torque tau - C thd - G - D - F, N m.
+    """
     return 2.0 * theta - theta_prev + (dt * dt) * solve_spd(M, rhs)
 
 

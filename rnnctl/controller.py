@@ -1,0 +1,122 @@
+"""Discrete computed-torque PD control and the RNN's error filter (paper Eq. 12-16).
+
+Shape legend: B batch (rollouts), n = 6 joints.
+
+With ``e = theta_d - theta`` (rad) and dimensionless discrete gains KP, KD::
+
+    tau0(k) = Mn Ts^-2 [theta_d(k+1) - 2 theta_d(k) + theta_d(k-1)
+                        + KP e(k) + KD (e(k) - e(k-1))] + Cn thd(k) + Gn         (13)
+    tauc(k) = Mn Ts^-2 yhat(k)                                                   (14)
+    r(k)    = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1)                      (15)
+
+(Eq. 13's second ``K_P`` is read as ``K_D``, MODEL.md §3.) Mn, Cn, Gn come from the *nominal*
+model; thd(k) is the backward difference of Eq. 10. With the nominal model exact,
+``r(k) = d(k) - yhat(k)`` with ``d(k) = Ts^2 M^-1 (D + F)``.
+
+The error dynamics ``z^2 + (KP + KD - 2) z + (1 - KD)`` (Eq. 16) are stable iff (Jury)
+``KP > 0``, ``0 < KD < 2`` and ``KP + 2 KD < 4``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .biped import BipedModel, dynamics_terms
+
+JURY_REGION = "KP > 0, 0 < KD < 2 and KP + 2 KD < 4"
+
+
+def check_jury(kp, kd) -> None:
+    """Raise ValueError unless every (KP, KD) pair lies in the Jury stability region."""
+    kp_t, kd_t = torch.as_tensor(kp, dtype=torch.float64), torch.as_tensor(kd, dtype=torch.float64)
+    ok = (kp_t > 0) & (kd_t > 0) & (kd_t < 2) & (kp_t + 2 * kd_t < 4)
+    if not bool(ok.all()):
+        raise ValueError(
+            f"PD gains KP={kp_t.tolist()}, KD={kd_t.tolist()} make the discrete error dynamics "
+            f"z^2 + (KP + KD - 2) z + (1 - KD) unstable; choose gains with {JURY_REGION}"
+        )
+
+
+def gains_from_frequency(omega_n: float, zeta: float, dt: float) -> tuple[float, float]:
+    """Discrete (KP, KD) whose error dynamics have the continuous poles of (omega_n, zeta).
+
+    The poles ``s = -zeta omega_n +- omega_n sqrt(zeta^2 - 1)`` (rad/s) map to ``z = exp(s Ts)``;
+    matching ``z^2 + (KP + KD - 2) z + (1 - KD)`` to ``(z - z1)(z - z2)`` gives::
+
+        KD = 1 - z1 z2 = 1 - exp(-2 zeta omega_n Ts)
+        KP = 2 - KD - (z1 + z2),   z1 + z2 = 2 exp(-zeta omega_n Ts) cos(omega_d Ts)  (zeta < 1)
+                                             2 exp(-zeta omega_n Ts) cosh(...)       (zeta >= 1)
+    """
+    if not (omega_n > 0 and zeta > 0 and dt > 0):
+        raise ValueError(f"omega_n (rad/s), zeta and dt (s) must be positive, got {omega_n}, {zeta}, {dt}")
+    a = math.exp(-zeta * omega_n * dt)
+    w = omega_n * math.sqrt(abs(1 - zeta * zeta)) * dt
+    pole_sum = 2 * a * (math.cos(w) if zeta < 1 else math.cosh(w))
+    kd = 1 - a * a
+    kp = 2 - kd - pole_sum
+    check_jury(kp, kd)
+    return kp, kd
+
+
+class ComputedTorquePD:
+    """Eq. 13-14 on the nominal model, with gains shared by the batch or per rollout.
+
+    Args:
+        model: the nominal robot the controller believes in (faults do not change it).
+        dt: sampling period Ts, s.
+        kp, kd: dimensionless discrete gains (floats, or (B,) tensors for per-rollout gains);
+            rejected outside the Jury region.
+    """
+
+    def __init__(self, model: BipedModel, dt: float, kp: float | Tensor, kd: float | Tensor):
+        if not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt (the sampling period Ts) must be a positive number of seconds, got {dt!r}")
+        check_jury(kp, kd)
+        self.model, self.dt = model, float(dt)
+        fk = {"dtype": model.dtype, "device": model.device}
+        self.kp = torch.as_tensor(kp, **fk)
+        self.kd = torch.as_tensor(kd, **fk)
+
+    @classmethod
+    def from_frequency(cls, model: BipedModel, dt: float, omega_n: float, zeta: float = 1.0) -> "ComputedTorquePD":
+        """Gains from a closed-loop natural frequency (rad/s) and damping (see gains_from_frequency)."""
+        return cls(model, dt, *gains_from_frequency(omega_n, zeta, dt))
+
+    def _gain(self, g: Tensor) -> Tensor:
+        return g.unsqueeze(-1) if g.ndim == 1 else g  # (B,) -> (B, 1) to broadcast over joints
+
+    def torques(
+        self,
+        theta: Tensor,
+        theta_prev: Tensor,
+        theta_d_next: Tensor,
+        theta_d: Tensor,
+        theta_d_prev: Tensor,
+        e: Tensor,
+        e_prev: Tensor,
+        y_hat: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """tau0(k) and tauc(k) (B, 6), N m, Eq. 13-14.
+
+        theta, theta_prev: measured theta(k), theta(k-1) (B, 6), rad.
+        theta_d_next, theta_d, theta_d_prev: theta_d(k+1), theta_d(k), theta_d(k-1) (6,) or (B, 6).
+        e, e_prev: e(k), e(k-1) (B, 6), rad.
+        y_hat: (B, 6) the RNN output in joint-increment units (rad per step); None: tauc = 0.
+        """
+        kp, kd = self._gain(self.kp), self._gain(self.kd)
+        thd = (theta - theta_prev) / self.dt
+        Mn, Cn, Gn = dynamics_terms(self.model.c, self.model.h, theta, thd)
+        incr = theta_d_next - 2 * theta_d + theta_d_prev + kp * e + kd * (e - e_prev)  # rad per step
+        if y_hat is not None:
+            incr = torch.stack((incr, y_hat.expand_as(incr)), dim=-1)  # one product with Mn for both
+            both = (Mn @ incr) / (self.dt * self.dt)
+            return both[..., 0] + Cn + Gn, both[..., 1]
+        tau0 = (Mn @ incr.unsqueeze(-1)).squeeze(-1) / (self.dt * self.dt) + Cn + Gn
+        return tau0, torch.zeros_like(tau0)
+
+    def filtered_error(self, e_next: Tensor, e: Tensor, e_prev: Tensor) -> Tensor:
+        """r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1), Eq. 15 (rad per step)."""
+        kp, kd = self._gain(self.kp), self._gain(self.kd)
+        return e_next + (kp + kd - 2) * e + (1 - kd) * e_prev

@@ -1,0 +1,377 @@
+"""Disturbances and faults as data (paper Eq. 35-36 and common fault-tolerant-control tests).
+
+Shape legend: B batch (rollouts), n = 6 joints. Links and joints are numbered 1..6 as in the
+paper (joint i drives the absolute angle theta_i of link i).
+
+Every fault has an ``onset`` (s) and an optional ``end`` (s; None = to the end of the run) and
+acts while ``onset <= t < end``. Numeric parameters (and the onset) may be Python floats,
+shared by the batch, or (B,) tensors, one value per rollout (a sweep). A :class:`FaultSet`
+composes any number of them:
+
+* torques add up:                 ``tau_ext = D + F + bias``                         (N m)
+* mass scales multiply:           the true robot's m_i, I_i times the product
+* actuator effectiveness multiplies: applied torque = gain * commanded torque
+* measurement faults chain:       the controller sees theta + bias + noise
+
+Measurement noise is counter-based (a hash of rollout seed, step and joint), so a rollout's
+noise does not depend on what else shares its batch.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar, Sequence
+
+import torch
+from torch import Tensor
+
+N_JOINTS = 6
+Num = float | Tensor
+
+
+def _joints_mask(joints: Sequence[int], fk) -> Tensor:
+    idx = list(joints)
+    bad = [j for j in idx if not (isinstance(j, int) and 1 <= j <= N_JOINTS)]
+    if bad or not idx:
+        raise ValueError(f"link/joint indices must be integers in 1..6 (the paper's numbering), got {list(joints)}")
+    m = torch.zeros(N_JOINTS, **fk)
+    m[[j - 1 for j in idx]] = 1.0
+    return m
+
+
+@dataclass
+class Fault:
+    """Base class: a fault active for ``onset <= t < end`` (s)."""
+
+    onset: Num = 0.0
+    end: float | None = None
+    kind: ClassVar[str] = "fault"
+
+    def bind(self, batch: int, fk: dict) -> None:
+        """Turn parameters into tensors for a batch of B rollouts (called by FaultSet)."""
+        self._B, self._fk = batch, fk
+        self._onset = self._per_rollout("onset", self.onset)
+        if not bool(torch.isfinite(self._onset).all()) or bool((self._onset < 0).any()):
+            raise ValueError(f"{self.kind}: onset must be finite and >= 0 s, got {self.onset}")
+        if self.end is not None and not (self.end > float(self._onset.max())):
+            raise ValueError(f"{self.kind}: end ({self.end} s) must come after the onset")
+
+    def _per_rollout(self, name: str, v: Num) -> Tensor:
+        """A scalar or (B,) parameter as a (B,) tensor."""
+        t = torch.as_tensor(v, **self._fk)
+        if t.ndim == 0:
+            t = t.expand(self._B)
+        if t.shape != (self._B,):
+            raise ValueError(f"{self.kind}.{name} must be a float or have shape (batch,) = ({self._B},), got {tuple(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{self.kind}.{name} must be finite")
+        return t
+
+    def active(self, t: float) -> Tensor:
+        """(B,) bool: is the fault acting at time t (s)?"""
+        # t = k Ts carries rounding (340 * 0.005 = 1.7000000000000002); 1e-9 s absorbs it.
+        on = self._onset <= t + 1e-9
+        return on if self.end is None else on & (t + 1e-9 < self.end)
+
+    # Hooks; a fault overrides those it uses.
+    def torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
+        return None
+
+    def mass_scale(self, t: float) -> Tensor | None:
+        return None
+
+    def actuator_gain(self, t: float) -> Tensor | None:
+        return None
+
+    def measure(self, t: float, step: int, theta: Tensor, seeds: Tensor) -> Tensor:
+        return theta
+
+    def describe(self) -> dict:
+        """A JSON-friendly description (for metrics.json)."""
+        out = {"type": self.kind}
+        for k, v in self.__dict__.items():
+            if k.startswith("_"):
+                continue
+            out[k] = v.tolist() if isinstance(v, Tensor) else (list(v) if isinstance(v, tuple) else v)
+        return out
+
+
+@dataclass
+class Friction(Fault):
+    """Static and dynamic friction on every joint, Eq. 35: ``D = coulomb sign(thd) + viscous thd``.
+
+    coulomb in N m, viscous in N m s/rad. The paper's case 1 and 2: 0.5 and 2, from t = 0.
+    """
+
+    coulomb: Num = 0.5
+    viscous: Num = 2.0
+    kind: ClassVar[str] = "friction"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self._c = self._per_rollout("coulomb", self.coulomb)[:, None]
+        self._v = self._per_rollout("viscous", self.viscous)[:, None]
+
+    def torque(self, t, theta, thd, M):
+        on = self.active(t)[:, None].to(thd.dtype)
+        return on * (self._c * torch.sign(thd) + self._v * thd)
+
+
+@dataclass
+class MassFault(Fault):
+    """Links get ``factor`` times heavier (m_i and I_i, a uniformly denser link; MODEL.md §2).
+
+    The paper's case 2: links 2 and 4, factor 1.5, from t = 1.7 s. The controller keeps the
+    nominal model.
+    """
+
+    links: tuple[int, ...] = (2, 4)
+    factor: Num = 1.5
+    onset: Num = 1.7
+    kind: ClassVar[str] = "mass"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self.links = tuple(self.links)
+        self._mask = _joints_mask(self.links, fk)
+        self._factor = self._per_rollout("factor", self.factor)
+        if bool((self._factor <= 0).any()):
+            raise ValueError(f"mass.factor must be > 0, got {self.factor}")
+
+    def mass_scale(self, t):
+        f = torch.where(self.active(t), self._factor, torch.ones_like(self._factor))
+        return 1 + (f[:, None] - 1) * self._mask  # (B, 6)
+
+
+@dataclass
+class NonlinearFault(Fault):
+    """The paper's additive fault of Eq. 36, scaled by ``magnitude``::
+
+        F = magnitude * M(theta) [0, 0, 0, a4 theta4^2 thd5^2, a5 thd4 theta5, 0]^T
+
+    with a4 = 0.6 and a5 = 0.5 (N m per unit of M, the true inertia matrix), from t = 3.6 s.
+    """
+
+    magnitude: Num = 1.0
+    a4: float = 0.6
+    a5: float = 0.5
+    onset: Num = 3.6
+    kind: ClassVar[str] = "nonlinear"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self._mag = self._per_rollout("magnitude", self.magnitude)
+
+    def torque(self, t, theta, thd, M):
+        on = torch.where(self.active(t), self._mag, torch.zeros_like(self._mag))
+        f = torch.zeros_like(theta)
+        f[:, 3] = self.a4 * theta[:, 3] ** 2 * thd[:, 4] ** 2
+        f[:, 4] = self.a5 * thd[:, 3] * theta[:, 4]
+        return on[:, None] * (M @ f.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class ActuatorLoss(Fault):
+    """Joints deliver only ``effectiveness`` times the commanded torque (0 = dead motor)."""
+
+    joints: tuple[int, ...] = (4,)
+    effectiveness: Num = 0.5
+    kind: ClassVar[str] = "actuator"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self.joints = tuple(self.joints)
+        self._mask = _joints_mask(self.joints, fk)
+        self._eff = self._per_rollout("effectiveness", self.effectiveness)
+        if bool(((self._eff < 0) | (self._eff > 1)).any()):
+            raise ValueError(f"actuator.effectiveness must lie in [0, 1], got {self.effectiveness}")
+
+    def actuator_gain(self, t):
+        e = torch.where(self.active(t), self._eff, torch.ones_like(self._eff))
+        return 1 + (e[:, None] - 1) * self._mask
+
+
+@dataclass
+class TorqueBias(Fault):
+    """A constant torque ``bias`` (N m) opposing the actuators on the given joints."""
+
+    joints: tuple[int, ...] = (4,)
+    bias: Num = 5.0
+    kind: ClassVar[str] = "bias"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self.joints = tuple(self.joints)
+        self._mask = _joints_mask(self.joints, fk)
+        self._bias = self._per_rollout("bias", self.bias)
+
+    def torque(self, t, theta, thd, M):
+        b = torch.where(self.active(t), self._bias, torch.zeros_like(self._bias))
+        return b[:, None] * self._mask.expand_as(theta)
+
+
+@dataclass
+class SensorFault(Fault):
+    """The measured angles on the given joints read ``theta + bias + noise_std * N(0, 1)`` (rad)."""
+
+    joints: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    bias: Num = 0.0
+    noise_std: Num = 0.0
+    kind: ClassVar[str] = "sensor"
+
+    def bind(self, batch, fk):
+        super().bind(batch, fk)
+        self.joints = tuple(self.joints)
+        self._mask = _joints_mask(self.joints, fk)
+        self._bias = self._per_rollout("bias", self.bias)
+        self._std = self._per_rollout("noise_std", self.noise_std)
+        if bool((self._std < 0).any()):
+            raise ValueError(f"sensor.noise_std must be >= 0 rad, got {self.noise_std}")
+
+    def measure(self, t, step, theta, seeds):
+        on = self.active(t).to(theta.dtype)[:, None]
+        out = theta + on * self._mask * self._bias[:, None]
+        if bool((self._std > 0).any()):
+            noise = counter_normal(seeds, step, N_JOINTS, salt=id_salt(self)).to(theta)
+            out = out + on * self._mask * self._std[:, None] * noise
+        return out
+
+
+FAULT_TYPES: dict[str, type[Fault]] = {
+    cls.kind: cls for cls in (Friction, MassFault, NonlinearFault, ActuatorLoss, TorqueBias, SensorFault)
+}
+
+
+def make_fault(type: str, **params) -> Fault:
+    """Build a fault from its type name (``FAULT_TYPES``) and parameters."""
+    if type not in FAULT_TYPES:
+        raise ValueError(f"unknown fault type {type!r}; choose one of {sorted(FAULT_TYPES)}")
+    cls = FAULT_TYPES[type]
+    allowed = {f for f in cls.__dataclass_fields__ if f != "kind"}
+    unknown = set(params) - allowed
+    if unknown:
+        raise ValueError(f"fault {type!r} has no parameter(s) {sorted(unknown)}; its parameters are {sorted(allowed)}")
+    if "links" in params:
+        params["links"] = tuple(params["links"])
+    if "joints" in params:
+        params["joints"] = tuple(params["joints"])
+    return cls(**params)
+
+
+@dataclass
+class FaultSet:
+    """Compose faults for a batch of B rollouts (see the module docstring)."""
+
+    faults: list[Fault] = field(default_factory=list)
+    batch: int = 1
+    dtype: torch.dtype = torch.float64
+    device: torch.device | str | None = None
+
+    def __post_init__(self) -> None:
+        fk = {"dtype": self.dtype, "device": self.device}
+        for f in self.faults:
+            if not isinstance(f, Fault):
+                raise ValueError(f"FaultSet takes Fault objects, got {type(f).__name__}")
+            f.bind(self.batch, fk)
+        self._has_mass = any(type(f).mass_scale is not Fault.mass_scale for f in self.faults)
+        self._has_gain = any(type(f).actuator_gain is not Fault.actuator_gain for f in self.faults)
+
+    @classmethod
+    def paper_case(cls, case: int, batch: int = 1, **kw) -> "FaultSet":
+        """Case 1: friction only (Eq. 35). Case 2: friction, mass fault at 1.7 s, F at 3.6 s (Eq. 36)."""
+        if case == 1:
+            return cls([Friction()], batch, **kw)
+        if case == 2:
+            return cls([Friction(), MassFault(), NonlinearFault()], batch, **kw)
+        raise ValueError(f"the paper has cases 1 and 2, got {case!r}")
+
+    def external_torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
+        """D + F + biases at time t (B, 6), N m; None if no fault adds torque."""
+        total = None
+        for f in self.faults:
+            tq = f.torque(t, theta, thd, M)
+            if tq is not None:
+                total = tq if total is None else total + tq
+        return total
+
+    def mass_scale(self, t: float) -> Tensor | None:
+        """The true robot's per-link mass and inertia factors (B, 6); None if no mass fault."""
+        if not self._has_mass:
+            return None
+        s = None
+        for f in self.faults:
+            m = f.mass_scale(t)
+            if m is not None:
+                s = m if s is None else s * m
+        return s
+
+    def actuator_gain(self, t: float) -> Tensor | None:
+        """Per-joint actuator effectiveness (B, 6); None if no actuator fault."""
+        if not self._has_gain:
+            return None
+        g = None
+        for f in self.faults:
+            a = f.actuator_gain(t)
+            if a is not None:
+                g = a if g is None else g * a
+        return g
+
+    def measure(self, t: float, step: int, theta: Tensor, seeds: Tensor) -> Tensor:
+        """The angles the controller sees (B, 6), rad."""
+        for f in self.faults:
+            theta = f.measure(t, step, theta, seeds)
+        return theta
+
+    def onsets(self, horizon: float) -> Tensor:
+        """(B, F) onset times (s) of the faults that start inside (0, horizon), sorted per rollout.
+
+        These split a run into segments for the metrics; a fault acting from t = 0 (friction)
+        is part of the baseline, not an onset.
+        """
+        cols = [f._onset for f in self.faults if bool(((f._onset > 0) & (f._onset < horizon)).any())]
+        if not cols:
+            return torch.zeros(self.batch, 0, dtype=self.dtype, device=self.device)
+        o = torch.stack(cols, dim=-1)
+        o = torch.where((o > 0) & (o < horizon), o, torch.full_like(o, math.inf))
+        return torch.sort(o, dim=-1).values
+
+    def describe(self) -> list[dict]:
+        return [f.describe() for f in self.faults]
+
+
+# ------------------------------------------------------------- counter-based noise
+_M32 = 0xFFFFFFFF
+
+
+def _mul32(x: Tensor, c: int) -> Tensor:
+    """(x * c) mod 2^32 for 0 <= x < 2^32 without int64 overflow (split c into 16-bit halves)."""
+    lo, hi = c & 0xFFFF, c >> 16
+    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & _M32
+
+
+def _hash32(x: Tensor) -> Tensor:
+    """A 32-bit integer finalizer (xor-shift-multiply), vectorized on int64 tensors."""
+    x = x & _M32
+    x = x ^ (x >> 16)
+    x = _mul32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = _mul32(x, 0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def id_salt(obj) -> int:
+    """A per-fault-type salt so two noise sources in one set draw different streams."""
+    return sum(ord(c) * (i + 1) for i, c in enumerate(type(obj).__name__)) & 0xFFFF
+
+
+def counter_normal(seeds: Tensor, step: int, n: int, salt: int = 0) -> Tensor:
+    """Standard normal draws (B, n) that are a pure function of (seed, step, index, salt).
+
+    Box-Muller on two hashed 32-bit uniforms; float64.
+    """
+    s = seeds.to(torch.int64)[:, None] & _M32
+    j = torch.arange(n, dtype=torch.int64, device=seeds.device)[None, :]
+    base = _hash32(s ^ _hash32(torch.full_like(j, (step * 0x9E37 + salt) & _M32) + j * 0x3C6EF))
+    u1 = (_hash32(base ^ 0x68E31DA4).double() + 0.5) / 2.0**32
+    u2 = (_hash32(base ^ 0x1B56C4E9).double() + 0.5) / 2.0**32
+    return torch.sqrt(-2 * torch.log(u1)) * torch.cos(2 * math.pi * u2)

@@ -1,0 +1,287 @@
+"""Batched closed-loop rollouts: plant, computed-torque PD and RNN compensator (paper Steps 1-6).
+
+Shape legend: B batch (rollouts), T recorded samples, n = 6 joints.
+
+One iteration k of :func:`simulate`, in the paper's order (its Steps 1-3 for k are done at the
+end of iteration k, as soon as e(k+1) is measured, which is the same sequence of operations):
+
+    Step 4  yhat(k) = RNN(u(k)); tau(k) = tau0(k) + tauc(k)               (Eq. 6, 13, 14)
+    Step 5  theta(k+1) from the true plant with the faults active at t = k Ts   (Eq. 11)
+            and the measured angles theta_m(k+1), e(k+1) = theta_d(k+1) - theta_m(k+1)
+    Step 1  r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1)          (Eq. 15)
+    Step 2-3  V <- V - beta alpha(k) df/dV                                (Eq. 21-23)
+    Step 6  next k.
+
+The RNN's input u(k) is the measured joint angle vector theta_m(k) (MODEL.md §5: the RNN
+estimates D(theta(k), theta(k-1)) and F(theta(k), theta(k-1))); ``rnn_input="error"`` feeds
+e(k) instead.
+
+Each rollout is independent: PD-only rollouts share the batch with PD+RNN ones (their tauc is
+zero and their network never trains); a rollout that goes non-finite or leaves the bounds is
+frozen at its last sane state and flagged with its step, and the others go on.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import torch
+from torch import Tensor
+
+from .biped import BipedModel, dynamics_terms
+from .compensator import RNNCompensator
+from .controller import ComputedTorquePD
+from .faults import FaultSet
+from .metrics import TrackingMetrics
+from .plant import advance
+from .trajectory import Trajectory
+
+SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
+DEFAULT_RECORD = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count")
+
+
+@dataclass
+class RolloutResult:
+    """What :func:`simulate` returns.
+
+    times: (T,) s, the time of each recorded sample (k Ts for the recorded k).
+    signals: name -> (T, B, 6) tensors (alpha, guard_count: (T, B)); see SIGNALS.
+        theta, theta_d, e: true angle, reference and true error at step k (rad);
+        theta_meas: what the controller saw (rad); tau0, tauc: the PD and RNN torques (N m);
+        y_hat: RNN output (rad per step); r: its training error of Eq. 15 (rad per step);
+        d: the output that would have made the true r(k) zero, yhat(k) + r_true(k) (equals
+        Ts^2 M^-1 (D + F) when the nominal model is exact); alpha: the rate of Eq. 23.
+    diverged: (B,) bool; diverged_step: (B,) int64, the step k whose theta(k+1) broke (-1: none).
+    metrics: one dict per rollout (see rnnctl.metrics), diverged and diverged_step included.
+    guard_count: (B,) Eq. 23 guard fallbacks per rollout.
+    wall_time: s spent in the loop.
+    """
+
+    times: Tensor
+    signals: dict[str, Tensor]
+    diverged: Tensor
+    diverged_step: Tensor
+    metrics: list[dict]
+    guard_count: Tensor
+    wall_time: float = 0.0
+    extras: dict = field(default_factory=dict)
+
+
+class _Progress:
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+
+    def __init__(self, total: int, enabled: bool | None):
+        self.total = total
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.last = -1
+        self.t0 = time.perf_counter()
+
+    def __call__(self, k: int) -> None:
+        if not self.enabled:
+            return
+        pct = (100 * (k + 1)) // self.total
+        if pct != self.last:
+            self.last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r  simulating [{bar:<25}] {pct:3d}% step {k + 1}/{self.total} "
+                             f"{time.perf_counter() - self.t0:5.1f}s")
+            if k + 1 == self.total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def simulate(
+    model: BipedModel,
+    controller: ComputedTorquePD,
+    trajectory: Trajectory | Tensor,
+    steps: int,
+    batch: int = 1,
+    faults: FaultSet | None = None,
+    compensator: RNNCompensator | None = None,
+    use_rnn: Tensor | bool = True,
+    theta0: Tensor | None = None,
+    plant_model: BipedModel | None = None,
+    seeds: Tensor | Iterable[int] | None = None,
+    rnn_input: str = "theta",
+    record: Iterable[str] = DEFAULT_RECORD,
+    record_every: int = 1,
+    angle_bound: float = 100.0,
+    velocity_bound: float = 1e3,
+    recovery_tol: float = 0.01,
+    progress: bool | None = False,
+) -> RolloutResult:
+    """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
+
+    Args:
+        model: the nominal robot (the controller's model).
+        controller: computed-torque PD (its gains may be per rollout).
+        trajectory: a Trajectory, or a (steps + 2, 6) table of theta_d at k = -1..steps (rad).
+        batch: B.
+        faults: disturbances and faults (a FaultSet built for this batch); None: none.
+        compensator: an RNNCompensator with ``batch == B`` (None: PD alone everywhere).
+        use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
+        theta0: (6,) or (B, 6) initial angles (rad), at rest; default: the trajectory's start.
+        plant_model: the true robot before faults (default: the nominal one).
+        seeds: (B,) integer seeds of the rollouts' measurement noise.
+        rnn_input: "theta" (u = measured angles) or "error" (u = e).
+        record: names from SIGNALS to keep; record_every: keep every k-th step.
+        angle_bound, velocity_bound: |theta| (rad) and |thd| (rad/s) past which a rollout is
+            declared diverged.
+        recovery_tol: rad, for the recovery time metric.
+        progress: draw a progress bar (None: when stderr is a terminal).
+    """
+    dt = controller.dt
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if not isinstance(record_every, int) or record_every < 1:
+        raise ValueError(f"record_every must be a positive integer, got {record_every!r}")
+    record = tuple(record)
+    unknown = set(record) - set(SIGNALS)
+    if unknown:
+        raise ValueError(f"unknown signal(s) {sorted(unknown)} in record; choose from {SIGNALS}")
+    if rnn_input not in ("theta", "error"):
+        raise ValueError(f"rnn_input must be 'theta' or 'error', got {rnn_input!r}")
+    B = batch
+    fk = {"dtype": model.dtype, "device": model.device}
+    faults = faults if faults is not None else FaultSet([], B, **fk)
+    if faults.batch != B:
+        raise ValueError(f"faults were built for batch {faults.batch}, the rollout has batch {B}")
+    if compensator is not None:
+        if compensator.batch != B or compensator.n_u != 6 or compensator.n_y != 6:
+            raise ValueError(f"compensator must have n_u = n_y = 6 and batch = {B}; got n_u={compensator.n_u}, "
+                             f"n_y={compensator.n_y}, batch={compensator.batch}")
+        if compensator.V.dtype != model.dtype:
+            raise ValueError(f"compensator dtype {compensator.V.dtype} differs from the model's {model.dtype}")
+    rnn_on = torch.as_tensor(use_rnn, device=model.device, dtype=torch.bool).expand(B).clone()
+    if compensator is None:
+        rnn_on.zero_()
+    seeds_t = torch.arange(B, dtype=torch.int64) if seeds is None else torch.as_tensor(list(seeds) if not isinstance(seeds, Tensor) else seeds, dtype=torch.int64)
+    if seeds_t.shape != (B,):
+        raise ValueError(f"seeds must have one integer per rollout ({B}), got shape {tuple(seeds_t.shape)}")
+    seeds_t = seeds_t.to(model.device)
+
+    # Reference table theta_d(k), k = -1..steps: row k + 1.
+    if isinstance(trajectory, Trajectory):
+        ref = trajectory.table(steps, dt, **fk)
+    else:
+        ref = torch.as_tensor(trajectory, **fk)
+    if ref.shape != (steps + 2, 6):
+        raise ValueError(f"the reference table must have shape (steps + 2, 6) = ({steps + 2}, 6), got {tuple(ref.shape)}")
+    if not bool(torch.isfinite(ref).all()):
+        raise ValueError("the reference trajectory contains non-finite values")
+
+    theta = (ref[1] if theta0 is None else torch.as_tensor(theta0, **fk)).expand(B, 6).clone()
+    if not bool(torch.isfinite(theta).all()):
+        raise ValueError("theta0 contains non-finite values")
+    theta_prev = theta.clone()  # theta(-1) = theta(0): at rest
+    base = plant_model if plant_model is not None else model
+    C_k, h_k = base.link_terms()
+    c_true, h_true = base.c.expand(B, 6, 6), base.h.expand(B, 6)
+    scale_now = None
+
+    # Recording buffers.
+    n_rec = (steps + record_every - 1) // record_every
+    sig = {}
+    for name in record:
+        shape = (n_rec, B) if name in ("alpha", "guard_count") else (n_rec, B, 6)
+        sig[name] = torch.zeros(shape, dtype=torch.int64 if name == "guard_count" else model.dtype,
+                                device=model.device)
+    metrics = TrackingMetrics(faults.onsets(steps * dt), dt, steps * dt, recovery_tol)
+    alive = torch.ones(B, dtype=torch.bool, device=model.device)
+    div_step = torch.full((B,), -1, dtype=torch.int64, device=model.device)
+
+    theta_m = faults.measure(0.0, 0, theta, seeds_t)
+    e = ref[1] - theta_m  # measured e(0)
+    e_prev = e.clone()  # e(-1) = e(0)
+    theta_m_prev = theta_m.clone()
+    e_true, e_true_prev = ref[1] - theta, ref[1] - theta
+    zeros6 = torch.zeros(B, 6, **fk)
+    bar = _Progress(steps, progress)
+    t_start = time.perf_counter()
+
+    for k in range(steps):
+        t = k * dt
+        rec = k % record_every == 0
+        i = k // record_every
+        # ---- Step 4: the RNN's output and the computed torque (Eq. 6, 13, 14)
+        if compensator is not None:
+            y_hat = compensator(theta_m if rnn_input == "theta" else e)
+            y_used = torch.where((rnn_on & alive)[:, None], y_hat, zeros6)
+        else:
+            y_hat = y_used = zeros6
+        tau0, tauc = controller.torques(theta_m, theta_m_prev, ref[k + 2], ref[k + 1], ref[k], e, e_prev,
+                                        y_used if compensator is not None else None)
+        tau = tau0 + tauc
+        gain = faults.actuator_gain(t)
+        if gain is not None:
+            tau = gain * tau
+        # ---- Step 5: the true plant (Eq. 11) with the faults active now
+        scale = faults.mass_scale(t)
+        if scale is not None and (scale_now is None or not torch.equal(scale, scale_now)):
+            scale_now = scale
+            c_true = torch.einsum("bk,...kij->bij", scale, C_k)
+            h_true = torch.einsum("bk,...ki->bi", scale, h_k)
+        thd = (theta - theta_prev) / dt
+        M, Cthd, G = dynamics_terms(c_true, h_true, theta, thd)
+        rhs = tau - Cthd - G
+        ext = faults.external_torque(t, theta, thd, M)
+        if ext is not None:
+            rhs = rhs - ext
+        theta_next = advance(theta, theta_prev, M, rhs, dt)
+        # Divergence: non-finite, or past the bounds; such rollouts freeze at theta(k).
+        ok = torch.isfinite(theta_next).all(-1) & torch.isfinite(y_hat).all(-1)
+        ok &= (theta_next.abs() <= angle_bound).all(-1)
+        ok &= ((theta_next - theta).abs() <= velocity_bound * dt).all(-1)
+        newly = alive & ~ok
+        if bool(newly.any()):
+            div_step = torch.where(newly, torch.full_like(div_step, k), div_step)
+            alive = alive & ok
+        if not bool(alive.all()):
+            theta_next = torch.where(alive[:, None], theta_next, theta)
+        theta_m_next = faults.measure(t + dt, k + 1, theta_next, seeds_t)
+        e_next = ref[k + 2] - theta_m_next
+        e_true_next = ref[k + 2] - theta_next
+        # ---- Steps 1-3: r(k) from Eq. 15, then Eq. 22 on the rollouts that use the RNN
+        r = controller.filtered_error(e_next, e, e_prev)
+        if compensator is not None:
+            alpha = compensator.adapt(r, active=rnn_on & alive)
+        if rec:
+            _store(sig, i, theta=theta, theta_d=ref[k + 1], e=e_true, tau0=tau0, tauc=tauc, y_hat=y_hat,
+                   theta_meas=theta_m)
+            if "r" in sig:
+                sig["r"][i] = r
+            if "d" in sig:
+                sig["d"][i] = y_hat + controller.filtered_error(e_true_next, e_true, e_true_prev)
+            if compensator is not None:
+                if "alpha" in sig:
+                    sig["alpha"][i] = alpha
+                if "guard_count" in sig:
+                    sig["guard_count"][i] = compensator.guard_count
+        metrics.update(t + dt, torch.where(alive[:, None], e_true_next, zeros6))
+        # ---- Step 6: shift the histories
+        theta_prev, theta = theta, theta_next
+        theta_m_prev, theta_m = theta_m, theta_m_next
+        e_prev, e = e, e_next
+        e_true_prev, e_true = e_true, e_true_next
+        bar(k)
+
+    wall = time.perf_counter() - t_start
+    diverged = ~alive
+    guard = compensator.guard_count.clone() if compensator is not None else torch.zeros(B, dtype=torch.int64)
+    per = metrics.results(diverged.cpu())
+    for b, m in enumerate(per):
+        m["diverged"] = bool(diverged[b])
+        m["diverged_step"] = int(div_step[b]) if bool(diverged[b]) else None
+        m["guard_count"] = int(guard[b])
+    times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
+    return RolloutResult(times, sig, diverged, div_step, per, guard, wall,
+                         extras={"theta_final": theta, "theta_prev_final": theta_prev})
+
+
+def _store(sig: dict, i: int, **values: Tensor) -> None:
+    for name, v in values.items():
+        if name in sig:
+            sig[name][i] = v

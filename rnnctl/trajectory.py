@@ -1,0 +1,141 @@
+"""Reference joint trajectories theta_d(t) (rad), sampled at the controller's period.
+
+Shape legend: T samples, n = 6 joints.
+
+The paper gives no reference trajectory, only that it "uses gravity to increase angular
+momentum in the single support phase", and the start theta(0) = [0.37, -1, 0.75, -0.15, 0.56,
+3.85] rad at rest. rnnctl's default (:class:`GaitTrajectory`) is a smooth, gait-like swing
+that starts at theta(0) with zero velocity: every joint moves by a raised cosine
+
+    theta_d(t) = theta(0) + A (1 - cos(2 pi t / T)) / 2
+
+so the stance leg pitches forward while the swing thigh and calf swing through and back, with
+amplitudes A (rad) and period T (s) as parameters. This is rnnctl's choice, not the paper's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+THETA0_PAPER = (0.37, -1.0, 0.75, -0.15, 0.56, 3.85)  # rad, paper Sec. 5
+# rnnctl's default amplitudes (rad): stance calf and thigh pitch forward, trunk stays nearly
+# upright, swing thigh and calf swing through, swing foot follows.
+GAIT_AMPLITUDE = (0.25, 0.3, -0.1, 0.5, 0.4, 0.3)
+
+
+class Trajectory:
+    """Base class: ``table(steps, dt)`` returns theta_d at k = -1, 0, ..., steps (steps + 2, 6)."""
+
+    def positions(self, t: np.ndarray) -> np.ndarray:
+        """theta_d at times t (T,) in s -> (T, 6) rad."""
+        raise NotImplementedError
+
+    def table(self, steps: int, dt: float, dtype=torch.float64, device=None) -> Tensor:
+        """Rows k = -1..steps; theta_d(-1) = theta_d(0) (the reference rests before t = 0)."""
+        t = np.arange(-1, steps + 1, dtype=np.float64) * dt
+        t[0] = 0.0
+        return torch.as_tensor(self.positions(t), dtype=dtype, device=device)
+
+    @property
+    def start(self) -> np.ndarray:
+        return self.positions(np.zeros(1))[0]
+
+
+@dataclass
+class GaitTrajectory(Trajectory):
+    """The default gait-like swing (module docstring). theta0, amplitude: 6 values in rad; period in s."""
+
+    theta0: tuple[float, ...] = THETA0_PAPER
+    amplitude: tuple[float, ...] = GAIT_AMPLITUDE
+    period: float = 2.5
+
+    def __post_init__(self):
+        for name in ("theta0", "amplitude"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (6,) or not np.isfinite(v).all():
+                raise ValueError(f"trajectory.{name} must be 6 finite angles in rad, got {getattr(self, name)}")
+        if not (self.period > 0 and math.isfinite(self.period)):
+            raise ValueError(f"trajectory.period must be > 0 s, got {self.period}")
+
+    def positions(self, t):
+        th0, A = np.asarray(self.theta0), np.asarray(self.amplitude)
+        return th0 + A * (1 - np.cos(2 * np.pi * t[:, None] / self.period)) / 2
+
+
+@dataclass
+class HoldTrajectory(Trajectory):
+    """Hold a posture (6 angles, rad)."""
+
+    theta0: tuple[float, ...] = THETA0_PAPER
+
+    def __post_init__(self):
+        v = np.asarray(self.theta0, dtype=np.float64)
+        if v.shape != (6,) or not np.isfinite(v).all():
+            raise ValueError(f"trajectory.theta0 must be 6 finite angles in rad, got {self.theta0}")
+
+    def positions(self, t):
+        return np.broadcast_to(np.asarray(self.theta0, dtype=np.float64), (len(t), 6)).copy()
+
+
+@dataclass
+class FileTrajectory(Trajectory):
+    """theta_d from a file: CSV (header optional) or NPZ, a time column (s) then 6 angle columns (rad).
+
+    NPZ files hold arrays ``t`` (T,) and ``theta`` (T, 6), or one array ``data`` (T, 7). The
+    samples are linearly interpolated to the controller's period. Time must start at 0 or
+    before and increase strictly; the file must cover the horizon.
+    """
+
+    path: str = ""
+    _t: np.ndarray = field(init=False, repr=False)
+    _q: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        p = Path(self.path)
+        if not p.is_file():
+            raise ValueError(f"trajectory file {str(p)!r} does not exist; give trajectory.path a CSV or NPZ file")
+        if p.suffix.lower() == ".npz":
+            with np.load(p) as z:
+                if "t" in z and "theta" in z:
+                    t, q = np.asarray(z["t"], float), np.asarray(z["theta"], float)
+                elif "data" in z:
+                    d = np.asarray(z["data"], float)
+                    if d.ndim != 2 or d.shape[1] != 7:
+                        raise ValueError(f"{p}: array 'data' must have shape (T, 7) = time + 6 angles, got {d.shape}")
+                    t, q = d[:, 0], d[:, 1:]
+                else:
+                    raise ValueError(f"{p}: an NPZ trajectory needs arrays 't' and 'theta', or 'data'; found {list(z)}")
+        else:
+            try:
+                d = np.genfromtxt(p, delimiter=",", dtype=float, comments="#")
+            except ValueError as err:
+                raise ValueError(f"{p}: could not read as CSV ({err})") from None
+            if d.ndim == 2 and np.isnan(d[0]).all():  # a header row
+                d = d[1:]
+            if d.ndim == 1:
+                d = d[None, :]
+            if d.ndim != 2 or d.shape[1] != 7:
+                raise ValueError(f"{p}: a CSV trajectory needs 7 columns (time in s, then 6 angles in rad), got {d.shape[-1]}")
+            t, q = d[:, 0], d[:, 1:]
+        if q.ndim != 2 or q.shape[1] != 6 or t.shape != (q.shape[0],):
+            raise ValueError(f"{p}: need a time column (T,) and 6 angle columns (T, 6), got {t.shape} and {q.shape}")
+        if len(t) < 2:
+            raise ValueError(f"{p}: need at least 2 samples, got {len(t)}")
+        if not (np.isfinite(t).all() and np.isfinite(q).all()):
+            raise ValueError(f"{p}: contains non-finite values (NaN or inf)")
+        if not (np.diff(t) > 0).all():
+            raise ValueError(f"{p}: time must increase strictly")
+        if t[0] > 0:
+            raise ValueError(f"{p}: time must start at 0 s or before, starts at {t[0]} s")
+        self._t, self._q = t, q
+
+    def positions(self, t):
+        if t.max() > self._t[-1] + 1e-12:
+            raise ValueError(f"{self.path}: covers up to t = {self._t[-1]} s but the run needs t = {t.max():g} s; "
+                             "shorten sim.steps or extend the file")
+        return np.stack([np.interp(t, self._t, self._q[:, j]) for j in range(6)], axis=-1)
