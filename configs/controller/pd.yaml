@@ -1,0 +1,6 @@
+# Computed-torque PD (Eq. 13). kp/kd null: derived from omega_n (rad/s) and zeta with Ts.
+# The paper gives no gains; omega_n = 20 rad/s, zeta = 1 gives KP = 0.00906, KD = 0.181.
+kp: null
+kd: null
+omega_n: 20.0
+zeta: 1.0

@@ -1,0 +1,9 @@
+# @package _global_
+# The paper's case 1: friction only, PD alone (PD+RNN alongside for comparison).
+defaults:
+  - override /faults: paper_case1
+
+experiment:
+  name: paper_case1
+  controllers: [pd, pd_rnn]
+  plots: true

@@ -1,0 +1,5 @@
+# Eq. 23 without its bracketed correction: normalized LMS, rate 2 / den.
+defaults:
+  - conic
+  - _self_
+law: nlms

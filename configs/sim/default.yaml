@@ -1,0 +1,12 @@
+# The paper's run: 1000 steps of Ts = 5 ms.
+steps: 1000
+dt: 0.005
+device: cpu
+dtype: float64
+threads: 0
+record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha]
+record_every: 1
+angle_bound: 100.0
+velocity_bound: 1000.0
+recovery_tol: 0.01
+progress: null

@@ -1,0 +1,256 @@
+"""Structured configs: the schema of ``train_sim.py``, registered in Hydra's ConfigStore.
+
+Types are checked by OmegaConf when a config is composed (``sim.steps=abc`` fails there); ranges
+and cross-field rules in ``__post_init__``, which runs when :func:`to_app_config` builds the
+dataclasses, so a bad value fails before any work with a ConfigError naming the field.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from .compensator import INITS, LAWS
+from .controller import JURY_REGION, gains_from_frequency
+from .faults import FAULT_TYPES, make_fault
+from .rollout import SIGNALS
+from .trajectory import GAIT_AMPLITUDE, THETA0_PAPER
+
+CONTROLLERS = ("pd", "pd_rnn")
+TRAJECTORIES = ("gait", "hold", "file")
+# The parameter that `sweep.magnitude` sets, per fault type.
+MAGNITUDE_PARAM = {"friction": "coulomb", "mass": "factor", "nonlinear": "magnitude",
+                   "actuator": "effectiveness", "bias": "bias", "sensor": "noise_std"}
+
+
+class ConfigError(ValueError):
+    """A config value out of range or inconsistent; the message names the field and the fix."""
+
+
+def _need(ok: bool, msg: str) -> None:
+    if not ok:
+        raise ConfigError(msg)
+
+
+def _finite_pos(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@dataclass
+class RobotConfig:
+    """The true robot. The controller always uses Table 1 (the nominal model)."""
+
+    name: str = "paper"  # Table 1 of the paper
+    # Per-link factors (links 1..6) on m_i and I_i of the *true* plant from t = 0: a model error
+    # the controller does not know about. 1 = exact nominal model.
+    mass_scale: list[float] = field(default_factory=lambda: [1.0] * 6)
+
+    def __post_init__(self):
+        _need(self.name == "paper", f"robot.name: only 'paper' (Table 1) is defined, got {self.name!r}")
+        _need(len(self.mass_scale) == 6 and all(_finite_pos(s) for s in self.mass_scale),
+              f"robot.mass_scale must be 6 positive factors, got {list(self.mass_scale)}")
+
+
+@dataclass
+class ControllerConfig:
+    """Computed-torque PD (Eq. 13). Give kp and kd (dimensionless discrete gains), or leave them
+    null to derive both from the closed-loop natural frequency omega_n (rad/s) and damping zeta."""
+
+    kp: Optional[float] = None
+    kd: Optional[float] = None
+    omega_n: float = 20.0  # rad/s; with zeta = 1 and Ts = 5 ms: KP = 0.00906, KD = 0.181
+    zeta: float = 1.0
+
+    def gains(self, dt: float) -> tuple[float, float]:
+        if self.kp is not None and self.kd is not None:
+            return float(self.kp), float(self.kd)
+        return gains_from_frequency(self.omega_n, self.zeta, dt)
+
+    def __post_init__(self):
+        _need((self.kp is None) == (self.kd is None), "controller.kp and controller.kd: give both, or neither "
+              "(then omega_n and zeta set them)")
+        if self.kp is None:
+            _need(_finite_pos(self.omega_n) and _finite_pos(self.zeta),
+                  f"controller.omega_n (rad/s) and controller.zeta must be > 0, got {self.omega_n}, {self.zeta}")
+        else:
+            kp, kd = self.kp, self.kd
+            _need(kp > 0 and 0 < kd < 2 and kp + 2 * kd < 4,
+                  f"controller.kp={kp}, controller.kd={kd} lie outside the Jury stability region {JURY_REGION}")
+
+
+@dataclass
+class RNNConfig:
+    """The compensator (Eq. 6-8) and its training law (Eq. 21-23)."""
+
+    hidden: int = 50  # hidden units (paper: 50)
+    lam: float = 1.0  # sigmoid slope lambda
+    beta: float = 0.8  # scaling factor of Eq. 22, in (0, 1] (paper: 0.8)
+    law: str = "conic"  # conic (Eq. 23) | nlms (no bracketed correction) | fixed (constant lr)
+    lr: float = 0.1  # the rate of law=fixed
+    init: str = "zero_output"  # zero_output (V = 0, silent start) | paper (V, W ~ U(-1, 1))
+    input: str = "theta"  # u(k): theta (measured angles) | error (e(k))
+    truncate: bool = False  # drop the recurrent terms of J (ablation)
+    train_w: bool = False  # also train W by a plain gradient with rate lr_w
+    lr_w: float = 0.0
+    guard_tol: float = 1e-3  # relative threshold of the Eq. 23 guard
+
+    def __post_init__(self):
+        _need(isinstance(self.hidden, int) and self.hidden >= 1, f"rnn.hidden must be an integer >= 1, got {self.hidden}")
+        _need(_finite_pos(self.lam), f"rnn.lam (sigmoid slope) must be > 0, got {self.lam}")
+        _need(0 < self.beta <= 1, f"rnn.beta must lie in (0, 1] (Theorem 2), got {self.beta}")
+        _need(self.law in LAWS, f"rnn.law must be one of {list(LAWS)}, got {self.law!r}")
+        _need(self.init in INITS, f"rnn.init must be one of {list(INITS)}, got {self.init!r}")
+        _need(self.input in ("theta", "error"), f"rnn.input must be 'theta' or 'error', got {self.input!r}")
+        _need(_finite_pos(self.lr), f"rnn.lr must be > 0, got {self.lr}")
+        _need(not self.train_w or _finite_pos(self.lr_w), "rnn.train_w=true needs rnn.lr_w > 0")
+        _need(self.guard_tol >= 0, f"rnn.guard_tol must be >= 0, got {self.guard_tol}")
+
+
+@dataclass
+class TrajectoryConfig:
+    """Reference theta_d(t). kind: gait (rnnctl's default, see rnnctl.trajectory) | hold | file."""
+
+    kind: str = "gait"
+    theta0: list[float] = field(default_factory=lambda: list(THETA0_PAPER))  # rad, the start posture
+    amplitude: list[float] = field(default_factory=lambda: list(GAIT_AMPLITUDE))  # rad, gait only
+    period: float = 2.5  # s, gait only
+    path: str = ""  # kind=file: CSV or NPZ, time (s) + 6 angles (rad)
+
+    def __post_init__(self):
+        _need(self.kind in TRAJECTORIES, f"trajectory.kind must be one of {list(TRAJECTORIES)}, got {self.kind!r}")
+        _need(len(self.theta0) == 6 and all(math.isfinite(x) for x in self.theta0),
+              f"trajectory.theta0 must be 6 finite angles (rad), got {list(self.theta0)}")
+        _need(len(self.amplitude) == 6, f"trajectory.amplitude must be 6 angles (rad), got {list(self.amplitude)}")
+        _need(_finite_pos(self.period), f"trajectory.period must be > 0 s, got {self.period}")
+        _need(self.kind != "file" or bool(self.path), "trajectory=file needs trajectory.path=<CSV or NPZ file>")
+
+
+@dataclass
+class FaultsConfig:
+    """Disturbances and faults: a list of {type: ..., parameters}; types are those of
+    rnnctl.faults (friction, mass, nonlinear, actuator, bias, sensor)."""
+
+    name: str = "paper_case2"
+    items: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self):
+        for i, spec in enumerate(self.items):
+            spec = dict(spec)
+            kind = spec.pop("type", None)
+            _need(kind in FAULT_TYPES, f"faults.items[{i}].type must be one of {sorted(FAULT_TYPES)}, got {kind!r}")
+            try:
+                make_fault(kind, **spec).bind(1, {"dtype": torch.float64, "device": "cpu"})
+            except (ValueError, TypeError) as err:
+                raise ConfigError(f"faults.items[{i}] ({kind}): {err}") from None
+
+
+@dataclass
+class SweepConfig:
+    """Vectorized sweep axes: their product becomes the batch of one job (one rollout each)."""
+
+    beta: list[float] = field(default_factory=list)  # empty: [rnn.beta]
+    seeds: int = 1  # rollouts per combination, seeds seed, seed + 1, ...
+    fault: int = -1  # which entry of faults.items the onset and magnitude lists act on
+    onset: list[float] = field(default_factory=list)  # s; empty: as configured
+    magnitude: list[float] = field(default_factory=list)  # the fault's MAGNITUDE_PARAM; empty: as configured
+
+    def __post_init__(self):
+        _need(all(0 < b <= 1 for b in self.beta), f"sweep.beta values must lie in (0, 1], got {list(self.beta)}")
+        _need(isinstance(self.seeds, int) and self.seeds >= 1, f"sweep.seeds must be an integer >= 1, got {self.seeds}")
+        _need(all(math.isfinite(o) and o >= 0 for o in self.onset), f"sweep.onset values must be >= 0 s, got {list(self.onset)}")
+
+
+@dataclass
+class SimConfig:
+    """The run: horizon, numerics, recording, divergence bounds."""
+
+    steps: int = 1000  # paper: 1000 steps = 5 s
+    dt: float = 0.005  # s, the sampling period Ts (paper: 5 ms)
+    device: str = "cpu"
+    dtype: str = "float64"  # float64 | float32
+    threads: int = 0  # torch intra-op threads for this job; 0: all cores
+    record: list[str] = field(default_factory=lambda: ["theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r",
+                                                       "d", "alpha"])
+    record_every: int = 1  # keep every k-th step of the recorded signals
+    angle_bound: float = 100.0  # rad; |theta| past it = diverged
+    velocity_bound: float = 1000.0  # rad/s; |thd| past it = diverged
+    recovery_tol: float = 0.01  # rad, max_j |e_j| threshold of the recovery time
+    progress: Optional[bool] = None  # progress bar; null: when attached to a terminal
+
+    def __post_init__(self):
+        _need(isinstance(self.steps, int) and self.steps >= 1, f"sim.steps must be an integer >= 1, got {self.steps}")
+        _need(_finite_pos(self.dt), f"sim.dt (the sampling period Ts) must be > 0 s, got {self.dt}")
+        _need(self.dtype in ("float64", "float32"), f"sim.dtype must be float64 or float32, got {self.dtype!r}")
+        try:
+            dev = torch.device(self.device)
+        except RuntimeError:
+            raise ConfigError(f"sim.device: {self.device!r} is not a torch device; use cpu, cuda or cuda:N") from None
+        if dev.type == "cuda":
+            _need(torch.cuda.is_available(), f"sim.device={self.device}: CUDA is not available here; use sim.device=cpu")
+        elif dev.type == "mps":
+            _need(torch.backends.mps.is_available(), f"sim.device={self.device}: MPS is not available; use sim.device=cpu")
+        else:
+            _need(dev.type == "cpu", f"sim.device must be cpu, cuda or mps, got {self.device!r}")
+        _need(isinstance(self.threads, int) and self.threads >= 0, f"sim.threads must be >= 0, got {self.threads}")
+        unknown = sorted(set(self.record) - set(SIGNALS))
+        _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
+        _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")
+        _need(_finite_pos(self.angle_bound) and _finite_pos(self.velocity_bound), "sim.angle_bound and sim.velocity_bound must be > 0")
+        _need(_finite_pos(self.recovery_tol), f"sim.recovery_tol must be > 0 rad, got {self.recovery_tol}")
+
+
+@dataclass
+class ExperimentConfig:
+    """What the run compares and what it writes."""
+
+    name: str = "paper_case2"
+    controllers: list[str] = field(default_factory=lambda: ["pd", "pd_rnn"])
+    plots: bool = True  # figures (Figs. 6-11 and the posture filmstrip)
+
+    def __post_init__(self):
+        bad = sorted(set(self.controllers) - set(CONTROLLERS))
+        _need(self.controllers and not bad, f"experiment.controllers must be a non-empty list from {list(CONTROLLERS)}, "
+              f"got {list(self.controllers)}")
+
+
+@dataclass
+class AppConfig:
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    rnn: RNNConfig = field(default_factory=RNNConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+    seed: int = 0  # base seed: RNN weights and measurement noise of rollout i use seed + (i's seed index)
+
+    def __post_init__(self):
+        kp, kd = self.controller.gains(self.sim.dt) if self.controller.kp is None else (self.controller.kp, self.controller.kd)
+        _need(kp > 0 and 0 < kd < 2 and kp + 2 * kd < 4, f"controller gains KP={kp}, KD={kd} leave {JURY_REGION}")
+        n = len(self.faults.items)
+        if self.sweep.onset or self.sweep.magnitude:
+            _need(n > 0 and -n <= self.sweep.fault < n,
+                  f"sweep.fault={self.sweep.fault} must index faults.items (it has {n} entries)")
+
+
+def register_configs() -> None:
+    """Store the schema as 'base_config' (configs/config.yaml lists it first in its defaults)."""
+    ConfigStore.instance().store(name="base_config", node=AppConfig)
+
+
+def to_app_config(cfg: DictConfig) -> AppConfig:
+    """Build (and so validate) the dataclasses; raises ConfigError with a field-naming message."""
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except ConfigError:
+        raise
+    except Exception as err:  # OmegaConf validation errors: wrong types, missing values
+        raise ConfigError(str(err).split("\n")[0]) from None
+    if not isinstance(obj, AppConfig):
+        raise ConfigError("the config does not follow the rnnctl schema (base_config missing from the defaults list)")
+    return obj

@@ -1,0 +1,26 @@
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def compose_cfg():
+    """compose(overrides) -> the validated AppConfig, through Hydra's compose API."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from rnnctl.config import register_configs, to_app_config
+
+    register_configs()
+
+    def _compose(*overrides):
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+            return to_app_config(compose("config", overrides=list(overrides)))
+
+    yield _compose
+    GlobalHydra.instance().clear()

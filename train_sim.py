@@ -1,0 +1,35 @@
+"""Simulate the biped under PD and PD+RNN control (Hydra app).
+
+    python train_sim.py                                # the paper's case 2, PD against PD+RNN
+    python train_sim.py experiment=beta_sweep           # Fig. 11: all betas in one batch
+    python train_sim.py -m rnn.beta=0.2,0.5,0.8         # one job per beta (Hydra multirun)
+
+Settings and their units: rnnctl/config.py; groups: configs/.
+"""
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from rnnctl.config import ConfigError, register_configs, to_app_config
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path="configs", config_name="config")
+def main(cfg: DictConfig) -> float:
+    from hydra.core.hydra_config import HydraConfig
+
+    from rnnctl.app import run
+
+    try:
+        app_cfg = to_app_config(cfg)
+        summary = run(app_cfg, HydraConfig.get().runtime.output_dir)
+    except ConfigError as err:
+        print(f"rnnctl: configuration error: {err}", file=sys.stderr)
+        sys.exit(2)
+    return summary["objective"]  # mean MSE of the PD+RNN rollouts, for sweepers
+
+
+if __name__ == "__main__":
+    main()
