@@ -230,6 +230,7 @@ def print_table(rows: list[dict]) -> None:
     for r in rows:
         segs = [_fmt(s["mse"]) for s in r["segments"]] + ["-"] * (nseg - len(r["segments"]))
         rec = ",".join("never" if t is None else f"{t:.2f}" for t in r["recovery_time"]) or "-"
+        rec = "-" if r["diverged"] else rec
         div = f"step {r['diverged_step']}" if r["diverged"] else "no"
         lines.append([r["label"], div, _fmt(r["mse"]), *segs, _fmt(r["mse_first20"]), rec, str(r["guard_count"])])
     widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(head)]

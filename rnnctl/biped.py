@@ -249,17 +249,9 @@ class BipedModel:
 # sines and cosines: 12 transcendentals instead of 72, and M comes out exactly symmetric.
 
 
-def _angle_products(theta: Tensor) -> tuple[Tensor, Tensor]:
-    """cos(theta_i - theta_j) and sin(theta_i - theta_j), each (B, 6, 6)."""
-    s, co = torch.sin(theta), torch.cos(theta)
-    cos_d = co[..., :, None] * co[..., None, :] + s[..., :, None] * s[..., None, :]
-    sin_d = s[..., :, None] * co[..., None, :] - co[..., :, None] * s[..., None, :]
-    return cos_d, sin_d
-
-
 def mass_matrix(c: Tensor, theta: Tensor) -> Tensor:
     """M_ij = c_ij cos(theta_i - theta_j). c: (..., 6, 6), theta: (B, 6) -> (B, 6, 6)."""
-    return c * _angle_products(theta)[0]
+    return c * angle_terms(theta)[0]
 
 
 def coriolis(c: Tensor, theta: Tensor, theta_dot: Tensor) -> Tensor:
@@ -272,9 +264,25 @@ def gravity(h: Tensor, theta: Tensor) -> Tensor:
     return -h * torch.sin(theta)
 
 
-def dynamics_terms(c: Tensor, h: Tensor, theta: Tensor, theta_dot: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """M (B, 6, 6), C thd (B, 6) and G (B, 6) from one evaluation of the sines and cosines."""
-    cos_d, sin_d = _angle_products(theta)
+def angle_terms(theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """cos(theta_i - theta_j), sin(theta_i - theta_j) (B, 6, 6) and sin(theta_i) (B, 6).
+
+    Computed once per state and shared by every model evaluated at it (nominal and true).
+    """
+    s, co = torch.sin(theta), torch.cos(theta)
+    cos_d = co[..., :, None] * co[..., None, :] + s[..., :, None] * s[..., None, :]
+    sin_d = s[..., :, None] * co[..., None, :] - co[..., :, None] * s[..., None, :]
+    return cos_d, sin_d, s
+
+
+def dynamics_terms(c: Tensor, h: Tensor, theta: Tensor, theta_dot: Tensor,
+                   trig: tuple[Tensor, Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """M (B, 6, 6), C thd (B, 6) and G (B, 6) from one evaluation of the sines and cosines.
+
+    trig: optional ``angle_terms(theta)``, to share them between models at the same state.
+    """
+    cos_d, sin_d, s = angle_terms(theta) if trig is None else trig
     M = c * cos_d
-    Cthd = ((c * sin_d) @ (theta_dot * theta_dot)[..., None]).squeeze(-1)
-    return M, Cthd, -h * torch.sin(theta)
+    Cthd = torch.bmm(c * sin_d, (theta_dot * theta_dot).unsqueeze(-1)).squeeze(-1) if theta.ndim == 2 \
+        else ((c * sin_d) @ (theta_dot * theta_dot)[..., None]).squeeze(-1)
+    return M, Cthd, -h * s

@@ -74,7 +74,16 @@ class RNNCompensator(nn.Module):
     State (all in ``state_dict()``): weights ``V`` (B, Y, H) and ``W`` (B, H, X); histories
     ``u_last`` (B, U), ``y_last`` = yhat(k) and ``y_last2`` = yhat(k-1) (B, Y); sensitivities
     ``dy_dV`` = P(k) and ``dy_dV_prev`` = P(k-1) (B, Y, Y, H); the last hidden output
-    ``h_last`` (B, H) and input ``x_last`` (B, X); ``guard_count`` (B,); ``beta`` (B,).
+    ``h_last`` (B, H) and input ``x_last`` (B, X); ``S_hist`` (B, 2Y, H), the sums over i of
+    P(k)[:, i, :] and P(k-1)[:, i, :]; ``q_terms`` (B, 3), the Q-terms of Eq. 23 for the last
+    forward; ``guard_count`` (B,); ``beta`` (B,).
+
+    Implementation: ``Q(k) = A1 P(k-1) + A2 P(k-2)`` is two batched matrix products into a
+    preallocated buffer (a ring of three, so nothing is allocated per step). The Eq. 23 terms
+    ``||Q||^2`` and ``s`` are taken from Q *before* ``delta h`` is added on its diagonal, so they
+    never suffer the cancellation of ``P - delta h`` when ``||Q|| << ||h||`` (as in the biped
+    loop); ``S = sum_i Q[:, i, :]`` runs its own small recursion,
+    ``S(k) = A1 sum_i P(k-1)[:, i, :] + A2 sum_i P(k-2)[:, i, :]``.
     """
 
     def __init__(
@@ -121,6 +130,7 @@ class RNNCompensator(nn.Module):
         self.lr, self.truncate, self.train_w, self.lr_w = float(lr), bool(truncate), bool(train_w), float(lr_w)
         self.guard_tol, self.check_autograd = float(guard_tol), bool(check_autograd)
 
+
         fk = {"dtype": dtype, "device": device}
         beta_t = torch.as_tensor(beta, **fk).expand(batch).clone() if torch.as_tensor(beta).ndim == 0 \
             else torch.as_tensor(beta, **fk).clone()
@@ -139,7 +149,11 @@ class RNNCompensator(nn.Module):
         self.register_buffer("y_last2", torch.zeros(batch, Y, **fk))
         self.register_buffer("dy_dV", torch.zeros(batch, Y, Y, H, **fk))
         self.register_buffer("dy_dV_prev", torch.zeros(batch, Y, Y, H, **fk))
+        self.register_buffer("_P_spare", torch.zeros(batch, Y, Y, H, **fk), persistent=False)
         self.register_buffer("h_last", torch.zeros(batch, H, **fk))
+        self.register_buffer("S_hist", torch.zeros(batch, 2 * Y, H, **fk))
+        # ||Q||^2, s and ||S||^2 of the last forward (Eq. 23), computed with Q.
+        self.register_buffer("q_terms", torch.zeros(batch, 3, **fk))
         self.register_buffer("x_last", torch.zeros(batch, X, **fk))
         self.register_buffer("guard_count", torch.zeros(batch, dtype=torch.int64, device=device))
         self.register_buffer("steps", torch.zeros((), dtype=torch.int64, device=device))
@@ -166,7 +180,7 @@ class RNNCompensator(nn.Module):
         u_prev: optional (B, U) value of u(-1); zeros otherwise.
         """
         # Fresh tensors rather than in-place zeroing: the old ones may be held by an autograd graph.
-        for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "steps"):
+        for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "steps"):
             setattr(self, name, torch.zeros_like(getattr(self, name)))
         if u_prev is None:
             self.u_last = torch.zeros_like(self.u_last)
@@ -182,39 +196,61 @@ class RNNCompensator(nn.Module):
     def forward(self, u: Tensor) -> Tensor:
         """yhat(k) (B, Y) from u(k) (B, U); advances the histories and the sensitivity P(k)."""
         u = self._check_input("u", u, self.n_u)
-        U, Y = self.n_u, self.n_y
         x = torch.cat((u, self.u_last, self.y_last, self.y_last2), dim=-1)  # (B, X)     Eq. 7
-        h = torch.sigmoid(self.lam * (self.W @ x.unsqueeze(-1)).squeeze(-1))  # (B, H)
-        y = (self.V @ h.unsqueeze(-1)).squeeze(-1)  # (B, Y)                              Eq. 6
+        h = torch.sigmoid(self.lam * torch.bmm(self.W, x.unsqueeze(-1)).squeeze(-1))  # (B, H)
+        y = torch.bmm(self.V, h.unsqueeze(-1)).squeeze(-1)  # (B, Y)                     Eq. 6
         with torch.no_grad():
-            P = self._sensitivity(h.detach())
-            if self.check_autograd:
+            hd = h.detach()
+            P = self._sensitivity(hd)
+            if self.check_autograd and not self.truncate:
                 self._autograd_check(u.detach(), P)
-            self.dy_dV_prev, self.dy_dV = self.dy_dV, P
-            self.h_last, self.x_last = h.detach(), x.detach()
+            self._P_spare, self.dy_dV_prev, self.dy_dV = self.dy_dV_prev, self.dy_dV, P
+            self.h_last, self.x_last = hd, x.detach()
             self.steps = self.steps + 1
         self.u_last, self.y_last2, self.y_last = u.clone(), self.y_last, y
         return y
 
     def _sensitivity(self, h: Tensor) -> Tensor:
-        """P(k) = delta h + A1 P(k-1) + A2 P(k-2), (B, Y, Y, H), Eq. 20 by RTRL."""
+        """P(k) = delta h(k) + Q(k), Q(k) = A1 P(k-1) + A2 P(k-2), (B, Y, Y, H), Eq. 20.
+
+        Fills ``q_terms`` with ||Q||^2, s = sum_n Q[n, n, :] . h and ||S||^2 on the way.
+        """
         B, Y, H, U = self.batch, self.n_y, self.n_hidden, self.n_u
-        P = torch.zeros(B, Y, Y, H, dtype=h.dtype, device=h.device) if self.truncate else None
-        if not self.truncate:
+        out = self._P_spare.view(B, Y, Y * H)  # holds P(k-2), which is no longer needed after this
+        terms = self.q_terms
+        if self.truncate:
+            out.zero_()
+            terms.zero_()
+        else:
             hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
-            A_r = (self.V * hp.unsqueeze(-2)) @ self.W[:, :, 2 * U:]  # recurrent columns of A, (B, Y, 2Y)
-            P = (A_r[:, :, :Y] @ self.dy_dV.reshape(B, Y, Y * H)
-                 + A_r[:, :, Y:] @ self.dy_dV_prev.reshape(B, Y, Y * H)).view(B, Y, Y, H)  # Q(k)
-        diag = torch.diagonal(P, dim1=1, dim2=2)  # (B, H, Y) view of P[:, n, n, :]
-        diag += h.unsqueeze(-1)
-        return P
+            A_r = torch.bmm(self.V * hp.unsqueeze(-2), self.W[:, :, 2 * U:])  # recurrent columns of A, (B, Y, 2Y)
+            A1, A2 = A_r[:, :, :Y], A_r[:, :, Y:]
+            # (Processing the batch in cache-sized chunks was measured and is not faster here:
+            # these small batched products are bound by per-matrix dispatch, not memory.)
+            torch.bmm(A1, self.dy_dV.view(B, Y, Y * H), out=out)
+            out.baddbmm_(A2, self.dy_dV_prev.view(B, Y, Y * H))  # = Q(k)
+            q = out.view(B, 1, Y * Y * H)
+            terms[:, 0] = torch.bmm(q, q.transpose(1, 2)).view(-1)  # ||Q||^2 = sum_i ||A J_i||_F^2
+            terms[:, 1] = (torch.diagonal(out.view(B, Y, Y, H), dim1=1, dim2=2).sum(-1) * h).sum(-1)  # s
+            S = torch.bmm(A_r, self.S_hist)  # sum_i Q[:, i, :] = A sum_n J_n, (B, Y, H)
+            terms[:, 2] = torch.bmm(S.view(B, 1, Y * H), S.view(B, Y * H, 1)).view(-1)  # ||S||_F^2
+            self.S_hist = torch.cat((S + h.unsqueeze(1), self.S_hist[:, :Y]), dim=1)  # sum_i P(k), P(k-1)
+        torch.diagonal(out.view(B, Y, Y, H), dim1=1, dim2=2).add_(h.unsqueeze(-1))  # + delta_ni h_j
+        return self._P_spare
+
+    def refresh_rate_terms(self) -> None:
+        """Recompute ``q_terms`` from dy_dV and h_last (only needed after writing them by hand)."""
+        Q = self.dy_dV.clone()
+        torch.diagonal(Q, dim1=1, dim2=2).sub_(self.h_last.unsqueeze(-1))
+        self.q_terms[:, 0] = Q.square().sum((1, 2, 3))
+        self.q_terms[:, 1] = (torch.diagonal(Q, dim1=1, dim2=2).sum(-1) * self.h_last).sum(-1)
+        self.q_terms[:, 2] = Q.sum(2).square().sum((1, 2))
 
     def _autograd_check(self, u: Tensor, P: Tensor) -> None:
         from torch.func import jacrev, vmap
 
-        U, lam = self.n_u, self.lam
-        P1 = torch.zeros_like(self.dy_dV) if self.truncate else self.dy_dV
-        P2 = torch.zeros_like(self.dy_dV) if self.truncate else self.dy_dV_prev
+        lam = self.lam
+        P1, P2 = self.dy_dV, self.dy_dV_prev
 
         def one(Vb, Wb, ub, ulb, y1, y2, P1b, P2b, V0b):
             dV = Vb - V0b  # yhat(k-1), yhat(k-2) as functions of V, linearized by their sensitivities
@@ -231,26 +267,31 @@ class RNNCompensator(nn.Module):
             raise RuntimeError(f"RNNCompensator: recursive sensitivity differs from autograd by {err:.3e} (tol {tol:g})")
 
     # ------------------------------------------------------------- training law
-    def _q(self) -> Tensor:
-        """Q = P - delta h, the recurrent part ``A J_i`` of the last sensitivity (B, Y, Y, H)."""
-        Q = self.dy_dV.clone()
-        torch.diagonal(Q, dim1=1, dim2=2).sub_(self.h_last.unsqueeze(-1))
-        return Q
-
     def grad_V(self, r: Tensor) -> Tensor:
         """df/dV (B, Y, H) of Eq. 21 for the last forward, r = d - yhat(k) (B, Y)."""
         r = self._check_input("r", r, self.n_y)
-        return -torch.einsum("bn,bnij->bij", r, self.dy_dV)
+        return -self._r_dot_p(r)
+
+    def _r_dot_p(self, r: Tensor) -> Tensor:
+        """sum_n r_n P[n, i, j], (B, Y, H)."""
+        B, Y, H = self.batch, self.n_y, self.n_hidden
+        if self.truncate:  # P = delta h
+            return r.unsqueeze(-1) * self.h_last.unsqueeze(-2)
+        return torch.bmm(r.unsqueeze(1), self.dy_dV.view(B, Y, Y * H)).view(B, Y, H)
+
+    def _rate_terms(self) -> tuple[Tensor, Tensor]:
+        """||h||^2 and sum_i ||A J_i||_F^2 = ||Q||^2, each (B,)."""
+        h = self.h_last
+        hh = torch.bmm(h.unsqueeze(1), h.unsqueeze(-1)).view(-1)
+        return hh, (torch.zeros_like(hh) if self.truncate else self.q_terms[:, 0])
 
     def _conic(self) -> tuple[Tensor, Tensor]:
         """Eq. 23 with its guard: (alpha (B,), fell_back (B,) bool)."""
-        h = self.h_last
-        Q = self._q()
-        hh = (h * h).sum(-1)
-        qq = (Q * Q).sum((1, 2, 3))
+        hh, qq = self._rate_terms()
         den = hh + qq  # ||h||^2 + sum_i ||A J_i||_F^2
-        s = torch.einsum("bjn,bj->b", torch.diagonal(Q, dim1=1, dim2=2), h)  # sum_n A_n J_n h
-        SS = Q.sum(2).square().sum((1, 2))  # ||A sum_n J_n||_F^2
+        if self.truncate:
+            return 2 / den, torch.zeros_like(den, dtype=torch.bool)
+        s, SS = self.q_terms[:, 1], self.q_terms[:, 2]  # sum_n A_n J_n h; ||A sum_n J_n||_F^2
         exact_nlms = qq == 0
         small = (s.abs() <= self.guard_tol * qq.sqrt() * hh.sqrt()) & ~exact_nlms
         use = ~(exact_nlms | small)
@@ -269,9 +310,8 @@ class RNNCompensator(nn.Module):
             return self._conic()
         no = torch.zeros(self.batch, dtype=torch.bool, device=self.V.device)
         if self.law == "nlms":
-            Q = self._q()
-            den = self.h_last.square().sum(-1) + Q.square().sum((1, 2, 3))
-            return 2 / den, no
+            hh, qq = self._rate_terms()
+            return 2 / (hh + qq), no
         return torch.full((self.batch,), self.lr, dtype=self.V.dtype, device=self.V.device), no
 
     @torch.no_grad()
@@ -295,7 +335,7 @@ class RNNCompensator(nn.Module):
             hp = self.lam * self.h_last * (1 - self.h_last)
             g = (self.V.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) * hp  # (B, H)
             self.W.add_(self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2))
-        self.V.add_(step[:, None, None] * torch.einsum("bn,bnij->bij", r0, self.dy_dV))  # -step * df/dV
+        self.V.add_(step[:, None, None] * self._r_dot_p(r0))  # V - step * df/dV
         self.guard_count += (fell_back & ok).to(torch.int64)
         return alpha
 

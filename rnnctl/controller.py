@@ -97,6 +97,7 @@ class ComputedTorquePD:
         e: Tensor,
         e_prev: Tensor,
         y_hat: Tensor | None = None,
+        terms: tuple[Tensor, Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """tau0(k) and tauc(k) (B, 6), N m, Eq. 13-14.
 
@@ -104,10 +105,12 @@ class ComputedTorquePD:
         theta_d_next, theta_d, theta_d_prev: theta_d(k+1), theta_d(k), theta_d(k-1) (6,) or (B, 6).
         e, e_prev: e(k), e(k-1) (B, 6), rad.
         y_hat: (B, 6) the RNN output in joint-increment units (rad per step); None: tauc = 0.
+        terms: optional nominal (Mn, Cn thd, Gn) at (theta, thd), if the caller has them.
         """
         kp, kd = self._gain(self.kp), self._gain(self.kd)
-        thd = (theta - theta_prev) / self.dt
-        Mn, Cn, Gn = dynamics_terms(self.model.c, self.model.h, theta, thd)
+        if terms is None:
+            terms = self.nominal_terms(theta, theta_prev)
+        Mn, Cn, Gn = terms
         incr = theta_d_next - 2 * theta_d + theta_d_prev + kp * e + kd * (e - e_prev)  # rad per step
         if y_hat is not None:
             incr = torch.stack((incr, y_hat.expand_as(incr)), dim=-1)  # one product with Mn for both
@@ -115,6 +118,11 @@ class ComputedTorquePD:
             return both[..., 0] + Cn + Gn, both[..., 1]
         tau0 = (Mn @ incr.unsqueeze(-1)).squeeze(-1) / (self.dt * self.dt) + Cn + Gn
         return tau0, torch.zeros_like(tau0)
+
+    def nominal_terms(self, theta: Tensor, theta_prev: Tensor, trig=None) -> tuple[Tensor, Tensor, Tensor]:
+        """Mn, Cn thd, Gn of the nominal model at the measured state (thd by Eq. 10)."""
+        thd = (theta - theta_prev) / self.dt
+        return dynamics_terms(self.model.c, self.model.h, theta, thd, trig)
 
     def filtered_error(self, e_next: Tensor, e: Tensor, e_prev: Tensor) -> Tensor:
         """r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1), Eq. 15 (rad per step)."""

@@ -55,6 +55,7 @@ class Fault:
             raise ValueError(f"{self.kind}: onset must be finite and >= 0 s, got {self.onset}")
         if self.end is not None and not (self.end > float(self._onset.max())):
             raise ValueError(f"{self.kind}: end ({self.end} s) must come after the onset")
+        self._on_min, self._on_max = float(self._onset.min()), float(self._onset.max())
 
     def _per_rollout(self, name: str, v: Num) -> Tensor:
         """A scalar or (B,) parameter as a (B,) tensor."""
@@ -72,6 +73,27 @@ class Fault:
         # t = k Ts carries rounding (340 * 0.005 = 1.7000000000000002); 1e-9 s absorbs it.
         on = self._onset <= t + 1e-9
         return on if self.end is None else on & (t + 1e-9 < self.end)
+
+    def phase(self, t: float) -> str:
+        """"off" (for every rollout), "on" (for every rollout) or "mixed" at time t.
+
+        Lets the hooks skip the per-rollout masks in the common cases.
+        """
+        if (self.end is not None and t + 1e-9 >= self.end) or t + 1e-9 < self._on_min:
+            return "off"
+        return "on" if t + 1e-9 >= self._on_max else "mixed"
+
+    def _gate(self, t: float, value: Tensor, idle: float) -> Tensor | None:
+        """value (B,) where the fault acts, idle elsewhere; None if it acts nowhere."""
+        ph = self.phase(t)
+        if ph == "off":
+            return None
+        return value if ph == "on" else torch.where(self.active(t), value, torch.full_like(value, idle))
+
+    def change_times(self) -> list[float]:
+        """The times (s) at which this fault switches on or off for some rollout."""
+        times = sorted(set(self._onset.tolist()))
+        return times + ([float(self.end)] if self.end is not None else [])
 
     # Hooks; a fault overrides those it uses.
     def torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
@@ -113,8 +135,11 @@ class Friction(Fault):
         self._v = self._per_rollout("viscous", self.viscous)[:, None]
 
     def torque(self, t, theta, thd, M):
-        on = self.active(t)[:, None].to(thd.dtype)
-        return on * (self._c * torch.sign(thd) + self._v * thd)
+        ph = self.phase(t)
+        if ph == "off":
+            return None
+        d = torch.addcmul(self._v * thd, self._c, torch.sign(thd))
+        return d if ph == "on" else self.active(t)[:, None].to(thd.dtype) * d
 
 
 @dataclass
@@ -139,8 +164,8 @@ class MassFault(Fault):
             raise ValueError(f"mass.factor must be > 0, got {self.factor}")
 
     def mass_scale(self, t):
-        f = torch.where(self.active(t), self._factor, torch.ones_like(self._factor))
-        return 1 + (f[:, None] - 1) * self._mask  # (B, 6)
+        f = self._gate(t, self._factor, 1.0)
+        return None if f is None else 1 + (f[:, None] - 1) * self._mask  # (B, 6)
 
 
 @dataclass
@@ -163,11 +188,14 @@ class NonlinearFault(Fault):
         self._mag = self._per_rollout("magnitude", self.magnitude)
 
     def torque(self, t, theta, thd, M):
-        on = torch.where(self.active(t), self._mag, torch.zeros_like(self._mag))
-        f = torch.zeros_like(theta)
-        f[:, 3] = self.a4 * theta[:, 3] ** 2 * thd[:, 4] ** 2
-        f[:, 4] = self.a5 * thd[:, 3] * theta[:, 4]
-        return on[:, None] * (M @ f.unsqueeze(-1)).squeeze(-1)
+        on = self._gate(t, self._mag, 0.0)
+        if on is None:
+            return None
+        # Only columns 4 and 5 of M meet the non-zero entries of the bracket.
+        f4 = self.a4 * (theta[:, 3] * thd[:, 4]).square()  # a4 theta4^2 thd5^2
+        f5 = self.a5 * thd[:, 3] * theta[:, 4]  # a5 thd4 theta5
+        F = M[:, :, 3] * f4[:, None] + M[:, :, 4] * f5[:, None]
+        return on[:, None] * F
 
 
 @dataclass
@@ -187,8 +215,8 @@ class ActuatorLoss(Fault):
             raise ValueError(f"actuator.effectiveness must lie in [0, 1], got {self.effectiveness}")
 
     def actuator_gain(self, t):
-        e = torch.where(self.active(t), self._eff, torch.ones_like(self._eff))
-        return 1 + (e[:, None] - 1) * self._mask
+        e = self._gate(t, self._eff, 1.0)
+        return None if e is None else 1 + (e[:, None] - 1) * self._mask
 
 
 @dataclass
@@ -206,8 +234,8 @@ class TorqueBias(Fault):
         self._bias = self._per_rollout("bias", self.bias)
 
     def torque(self, t, theta, thd, M):
-        b = torch.where(self.active(t), self._bias, torch.zeros_like(self._bias))
-        return b[:, None] * self._mask.expand_as(theta)
+        b = self._gate(t, self._bias, 0.0)
+        return None if b is None else b[:, None] * self._mask.expand_as(theta)
 
 
 @dataclass
@@ -229,6 +257,8 @@ class SensorFault(Fault):
             raise ValueError(f"sensor.noise_std must be >= 0 rad, got {self.noise_std}")
 
     def measure(self, t, step, theta, seeds):
+        if self.phase(t) == "off":
+            return theta
         on = self.active(t).to(theta.dtype)[:, None]
         out = theta + on * self._mask * self._bias[:, None]
         if bool((self._std > 0).any()):
@@ -273,8 +303,11 @@ class FaultSet:
             if not isinstance(f, Fault):
                 raise ValueError(f"FaultSet takes Fault objects, got {type(f).__name__}")
             f.bind(self.batch, fk)
-        self._has_mass = any(type(f).mass_scale is not Fault.mass_scale for f in self.faults)
-        self._has_gain = any(type(f).actuator_gain is not Fault.actuator_gain for f in self.faults)
+        def uses(hook):
+            return [f for f in self.faults if getattr(type(f), hook) is not getattr(Fault, hook)]
+
+        self._torque_faults, self._mass_faults = uses("torque"), uses("mass_scale")
+        self._gain_faults, self._sensor_faults = uses("actuator_gain"), uses("measure")
 
     @classmethod
     def paper_case(cls, case: int, batch: int = 1, **kw) -> "FaultSet":
@@ -286,41 +319,28 @@ class FaultSet:
         raise ValueError(f"the paper has cases 1 and 2, got {case!r}")
 
     def external_torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
-        """D + F + biases at time t (B, 6), N m; None if no fault adds torque."""
-        total = None
-        for f in self.faults:
-            tq = f.torque(t, theta, thd, M)
-            if tq is not None:
-                total = tq if total is None else total + tq
-        return total
+        """D + F + biases at time t (B, 6), N m; None if no fault adds torque now."""
+        return _combine((f.torque(t, theta, thd, M) for f in self._torque_faults), torch.add)
 
     def mass_scale(self, t: float) -> Tensor | None:
-        """The true robot's per-link mass and inertia factors (B, 6); None if no mass fault."""
-        if not self._has_mass:
-            return None
-        s = None
-        for f in self.faults:
-            m = f.mass_scale(t)
-            if m is not None:
-                s = m if s is None else s * m
-        return s
+        """The true robot's per-link mass and inertia factors (B, 6); None if no mass fault acts."""
+        return _combine((f.mass_scale(t) for f in self._mass_faults), torch.mul)
 
     def actuator_gain(self, t: float) -> Tensor | None:
-        """Per-joint actuator effectiveness (B, 6); None if no actuator fault."""
-        if not self._has_gain:
-            return None
-        g = None
-        for f in self.faults:
-            a = f.actuator_gain(t)
-            if a is not None:
-                g = a if g is None else g * a
-        return g
+        """Per-joint actuator effectiveness (B, 6); None if no actuator fault acts."""
+        return _combine((f.actuator_gain(t) for f in self._gain_faults), torch.mul)
 
     def measure(self, t: float, step: int, theta: Tensor, seeds: Tensor) -> Tensor:
-        """The angles the controller sees (B, 6), rad."""
-        for f in self.faults:
+        """The angles the controller sees (B, 6), rad (theta itself when no sensor fault acts)."""
+        for f in self._sensor_faults:
             theta = f.measure(t, step, theta, seeds)
         return theta
+
+    def change_times(self, kinds: str = "all") -> list[float]:
+        """Sorted times (s) at which a mass or actuator fault ("model") or any fault ("all")
+        switches for some rollout: between two of them those terms are constant."""
+        faults = self._mass_faults + self._gain_faults if kinds == "model" else self.faults
+        return sorted({t for f in faults for t in f.change_times()})
 
     def onsets(self, horizon: float) -> Tensor:
         """(B, F) onset times (s) of the faults that start inside (0, horizon), sorted per rollout.
@@ -337,6 +357,15 @@ class FaultSet:
 
     def describe(self) -> list[dict]:
         return [f.describe() for f in self.faults]
+
+
+def _combine(terms, op):
+    """Fold the non-None terms with op; None if there are none."""
+    out = None
+    for x in terms:
+        if x is not None:
+            out = x if out is None else op(out, x)
+    return out
 
 
 # ------------------------------------------------------------- counter-based noise

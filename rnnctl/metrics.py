@@ -28,53 +28,83 @@ class TrackingMetrics:
         onsets: (B, F) fault onset times in s (inf where a rollout has fewer onsets), sorted.
         dt: the sampling period Ts, s.
         horizon: run length, s.
+        steps: number of samples that will be added (for the recovery-time buffer).
         recovery_tol: rad, threshold of max_j |e_j| for the recovery time.
         first_n: the number of initial samples of the early MSE (paper: 20).
+
+    Per sample it does two tensor operations: squared errors go into an accumulator that is
+    folded into the per-segment sums only when some rollout crosses an onset (the segment of
+    every rollout is constant in between), and max_j |e_j| goes into a (steps, B) buffer from
+    which the recovery times are found at the end.
     """
 
-    def __init__(self, onsets: Tensor, dt: float, horizon: float, recovery_tol: float = 0.01, first_n: int = 20):
+    def __init__(self, onsets: Tensor, dt: float, horizon: float, steps: int,
+                 recovery_tol: float = 0.01, first_n: int = 20):
         B, F = onsets.shape
         fk = {"dtype": onsets.dtype, "device": onsets.device}
         self.onsets, self.dt, self.horizon, self.tol, self.first_n = onsets, dt, horizon, recovery_tol, first_n
-        self.sum_all = torch.zeros(B, 6, **fk)
-        self.n_all = 0
         self.sum_first = torch.zeros(B, 6, **fk)
         self.n_first = 0
         self.sum_seg = torch.zeros(B, F + 1, 6, **fk)
         self.n_seg = torch.zeros(B, F + 1, **fk)
-        self.last_exceed = torch.full((B, F), -math.inf, **fk)
-        self.seg_last_t = torch.full((B, F), -math.inf, **fk)
+        self._acc = torch.zeros(B, 6, **fk)  # squared errors since the last segment change
+        self._n_acc = 0
+        self._hot = None  # (B, F+1) one-hot of each rollout's current segment
+        self._changes = sorted({float(o) for o in onsets.flatten().tolist() if math.isfinite(o)})
+        self._next = 0
         self._seg_ids = torch.arange(F + 1, device=onsets.device)
+        self.emax = torch.zeros(steps, B, **fk)  # max_j |e_j| per sample
+        self.times: list[float] = []
+        self.n = 0
+
+    def _flush(self) -> None:
+        if self._hot is not None and self._n_acc:
+            self.sum_seg += self._hot[:, :, None] * self._acc[:, None, :]
+            self.n_seg += self._n_acc * self._hot
+        self._acc.zero_()
+        self._n_acc = 0
 
     def update(self, t: float, e: Tensor) -> None:
         """Add the sample e (B, 6) of the true tracking error taken at time t (s)."""
-        sq = e * e
-        self.sum_all += sq
-        self.n_all += 1
+        if self._hot is None or (self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]):
+            self._flush()
+            while self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]:
+                self._next += 1
+            seg = (self.onsets <= t + 1e-12).sum(-1)  # (B,) segment index of this sample
+            self._hot = (seg[:, None] == self._seg_ids).to(e.dtype)
+        self._acc.addcmul_(e, e)
+        self._n_acc += 1
         if self.n_first < self.first_n:
-            self.sum_first += sq
+            self.sum_first.addcmul_(e, e)
             self.n_first += 1
-        if self.onsets.shape[1] == 0:
-            self.sum_seg[:, 0] += sq
-            self.n_seg[:, 0] += 1
-            return
-        seg = (self.onsets <= t + 1e-12).sum(-1)  # (B,) segment index of this sample
-        hot = (seg[:, None] == self._seg_ids).to(sq.dtype)  # (B, F+1) one-hot
-        self.sum_seg += hot[:, :, None] * sq[:, None, :]
-        self.n_seg += hot
-        in_seg = hot[:, 1:].bool()  # (B, F): this sample lies in the segment after onset f
-        exceed = (e.abs().amax(-1) > self.tol)[:, None] & in_seg
-        self.last_exceed = torch.where(exceed, torch.full_like(self.last_exceed, t), self.last_exceed)
-        self.seg_last_t = torch.where(in_seg, torch.full_like(self.seg_last_t, t), self.seg_last_t)
+        torch.linalg.vector_norm(e, ord=math.inf, dim=-1, out=self.emax[self.n])
+        self.times.append(t)
+        self.n += 1
+
+    def _recovery(self) -> tuple[Tensor, Tensor]:
+        """Per (rollout, onset): the last time max|e| exceeded tol in the onset's segment, and
+        the segment's last sample time (both -inf where there is none), each (B, F)."""
+        t = torch.tensor(self.times, dtype=self.emax.dtype, device=self.emax.device)[:, None, None]  # (T, 1, 1)
+        emax = self.emax[: self.n, :, None]  # (T, B, 1)
+        lo = self.onsets[None]  # (1, B, F)
+        hi = torch.cat((self.onsets[:, 1:], torch.full_like(self.onsets[:, :1], math.inf)), 1)[None]
+        in_seg = (t + 1e-12 >= lo) & (t + 1e-12 < hi)  # the segment after onset f
+        ninf = torch.tensor(-math.inf, dtype=t.dtype, device=t.device)
+        last = torch.where(in_seg & (emax > self.tol), t, ninf).amax(0)
+        end = torch.where(in_seg, t, ninf).amax(0)
+        return last, end
 
     def results(self, diverged: Tensor) -> list[dict]:
         """Per-rollout metrics (JSON-friendly); error metrics are None for diverged rollouts."""
+        self._flush()
         B, F = self.onsets.shape
-        mse_j = (self.sum_all / max(self.n_all, 1)).cpu()
+        n_all = self.n_seg.sum(1, keepdim=True).clamp(min=1)
+        mse_j = (self.sum_seg.sum(1) / n_all).cpu()
         first_j = (self.sum_first / max(self.n_first, 1)).cpu()
         seg_j = (self.sum_seg / self.n_seg.clamp(min=1)[..., None]).cpu()
         n_seg, onsets = self.n_seg.cpu(), self.onsets.cpu()
-        last, seg_end = self.last_exceed.cpu(), self.seg_last_t.cpu()
+        if F:
+            last, seg_end = (x.cpu() for x in self._recovery())
         out = []
         for b in range(B):
             bad = bool(diverged[b])

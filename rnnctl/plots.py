@@ -108,7 +108,7 @@ def fig_beta(res, specs, out: Path, n: int = 20) -> Path | None:
     a1.legend(fontsize=7)
     a1.set_title(f"first {n} steps")
     betas = [specs[i].beta for i in rnn if not bool(res.diverged[i])]
-    vals = [float(e2[:, i].mean()) for i in rnn if not bool(res.diverged[i])]
+    vals = [res.metrics[i]["mse_first20"] for i in rnn if not bool(res.diverged[i])]  # e(1)..e(20)
     a2.plot(betas, vals, "o-", color=COLORS["pd_rnn"])
     div = [specs[i].beta for i in rnn if bool(res.diverged[i])]
     for b in div:

@@ -31,7 +31,7 @@ from typing import Iterable
 import torch
 from torch import Tensor
 
-from .biped import BipedModel, dynamics_terms
+from .biped import BipedModel, angle_terms, dynamics_terms
 from .compensator import RNNCompensator
 from .controller import ComputedTorquePD
 from .faults import FaultSet
@@ -179,8 +179,10 @@ def simulate(
     theta_prev = theta.clone()  # theta(-1) = theta(0): at rest
     base = plant_model if plant_model is not None else model
     C_k, h_k = base.link_terms()
-    c_true, h_true = base.c.expand(B, 6, 6), base.h.expand(B, 6)
-    scale_now = None
+    c_true, h_true = base.c, base.h
+    nominal_plant = plant_model is None  # the true robot is the nominal one until a mass fault
+    model_changes = _Schedule(faults.change_times("model"))
+    gain = None
 
     # Recording buffers.
     n_rec = (steps + record_every - 1) // record_every
@@ -189,9 +191,12 @@ def simulate(
         shape = (n_rec, B) if name in ("alpha", "guard_count") else (n_rec, B, 6)
         sig[name] = torch.zeros(shape, dtype=torch.int64 if name == "guard_count" else model.dtype,
                                 device=model.device)
-    metrics = TrackingMetrics(faults.onsets(steps * dt), dt, steps * dt, recovery_tol)
+    want_d = "d" in sig
+    metrics = TrackingMetrics(faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol)
     alive = torch.ones(B, dtype=torch.bool, device=model.device)
+    all_alive = True
     div_step = torch.full((B,), -1, dtype=torch.int64, device=model.device)
+    dtheta_max = velocity_bound * dt  # rad per step
 
     theta_m = faults.measure(0.0, 0, theta, seeds_t)
     e = ref[1] - theta_m  # measured e(0)
@@ -199,68 +204,73 @@ def simulate(
     theta_m_prev = theta_m.clone()
     e_true, e_true_prev = ref[1] - theta, ref[1] - theta
     zeros6 = torch.zeros(B, 6, **fk)
+    use_mask = rnn_on[:, None]
     bar = _Progress(steps, progress)
     t_start = time.perf_counter()
 
     for k in range(steps):
         t = k * dt
-        rec = k % record_every == 0
-        i = k // record_every
+        # ---- faults that change the robot or its actuators switch only at known times
+        if model_changes.due(t):
+            scale = faults.mass_scale(t)
+            if scale is None:
+                c_true, h_true, nominal_plant = base.c, base.h, plant_model is None
+            else:
+                c_true = torch.einsum("bk,...kij->bij", scale, C_k)
+                h_true = torch.einsum("bk,...ki->bi", scale, h_k)
+                nominal_plant = False
+            gain = faults.actuator_gain(t)
         # ---- Step 4: the RNN's output and the computed torque (Eq. 6, 13, 14)
         if compensator is not None:
             y_hat = compensator(theta_m if rnn_input == "theta" else e)
-            y_used = torch.where((rnn_on & alive)[:, None], y_hat, zeros6)
+            y_used = torch.where(use_mask, y_hat, zeros6) if all_alive else \
+                torch.where(use_mask & alive[:, None], y_hat, zeros6)
         else:
             y_hat = y_used = zeros6
-        tau0, tauc = controller.torques(theta_m, theta_m_prev, ref[k + 2], ref[k + 1], ref[k], e, e_prev,
-                                        y_used if compensator is not None else None)
-        tau = tau0 + tauc
-        gain = faults.actuator_gain(t)
-        if gain is not None:
-            tau = gain * tau
-        # ---- Step 5: the true plant (Eq. 11) with the faults active now
-        scale = faults.mass_scale(t)
-        if scale is not None and (scale_now is None or not torch.equal(scale, scale_now)):
-            scale_now = scale
-            c_true = torch.einsum("bk,...kij->bij", scale, C_k)
-            h_true = torch.einsum("bk,...ki->bi", scale, h_k)
         thd = (theta - theta_prev) / dt
-        M, Cthd, G = dynamics_terms(c_true, h_true, theta, thd)
+        measured_is_true = theta_m is theta
+        trig = angle_terms(theta)
+        nominal = controller.nominal_terms(theta_m, theta_m_prev, trig if measured_is_true else None)
+        tau0, tauc = controller.torques(theta_m, theta_m_prev, ref[k + 2], ref[k + 1], ref[k], e, e_prev,
+                                        y_used if compensator is not None else None, terms=nominal)
+        tau = tau0 + tauc if gain is None else gain * (tau0 + tauc)
+        # ---- Step 5: the true plant (Eq. 11) with the faults active now
+        if measured_is_true and nominal_plant:
+            M, Cthd, G = nominal  # the same robot at the same state: reuse, bit for bit
+        else:
+            M, Cthd, G = dynamics_terms(c_true, h_true, theta, thd, trig)
         rhs = tau - Cthd - G
         ext = faults.external_torque(t, theta, thd, M)
         if ext is not None:
             rhs = rhs - ext
         theta_next = advance(theta, theta_prev, M, rhs, dt)
-        # Divergence: non-finite, or past the bounds; such rollouts freeze at theta(k).
-        ok = torch.isfinite(theta_next).all(-1) & torch.isfinite(y_hat).all(-1)
-        ok &= (theta_next.abs() <= angle_bound).all(-1)
-        ok &= ((theta_next - theta).abs() <= velocity_bound * dt).all(-1)
-        newly = alive & ~ok
-        if bool(newly.any()):
+        # Divergence: non-finite, or past the bounds (NaN fails every comparison); such
+        # rollouts freeze at theta(k). One cheap batch-wide test, the per-rollout one if it fails.
+        step_max = (theta_next - theta).abs().amax()
+        if not (bool(theta_next.abs().amax() <= angle_bound) and bool(step_max <= dtheta_max)):
+            ok = ((theta_next.abs() <= angle_bound) & ((theta_next - theta).abs() <= dtheta_max)).all(-1)
+            newly = alive & ~ok
             div_step = torch.where(newly, torch.full_like(div_step, k), div_step)
             alive = alive & ok
-        if not bool(alive.all()):
+            all_alive = False
+        if not all_alive:
             theta_next = torch.where(alive[:, None], theta_next, theta)
         theta_m_next = faults.measure(t + dt, k + 1, theta_next, seeds_t)
         e_next = ref[k + 2] - theta_m_next
-        e_true_next = ref[k + 2] - theta_next
+        e_true_next = e_next if theta_m_next is theta_next else ref[k + 2] - theta_next
         # ---- Steps 1-3: r(k) from Eq. 15, then Eq. 22 on the rollouts that use the RNN
         r = controller.filtered_error(e_next, e, e_prev)
         if compensator is not None:
-            alpha = compensator.adapt(r, active=rnn_on & alive)
-        if rec:
+            alpha = compensator.adapt(r, active=rnn_on if all_alive else rnn_on & alive)
+        if k % record_every == 0 and sig:
+            i = k // record_every
             _store(sig, i, theta=theta, theta_d=ref[k + 1], e=e_true, tau0=tau0, tauc=tauc, y_hat=y_hat,
-                   theta_meas=theta_m)
-            if "r" in sig:
-                sig["r"][i] = r
-            if "d" in sig:
+                   theta_meas=theta_m, r=r)
+            if want_d:
                 sig["d"][i] = y_hat + controller.filtered_error(e_true_next, e_true, e_true_prev)
             if compensator is not None:
-                if "alpha" in sig:
-                    sig["alpha"][i] = alpha
-                if "guard_count" in sig:
-                    sig["guard_count"][i] = compensator.guard_count
-        metrics.update(t + dt, torch.where(alive[:, None], e_true_next, zeros6))
+                _store(sig, i, alpha=alpha, guard_count=compensator.guard_count)
+        metrics.update(t + dt, e_true_next)  # diverged rollouts: frozen, finite, reported as None
         # ---- Step 6: shift the histories
         theta_prev, theta = theta, theta_next
         theta_m_prev, theta_m = theta_m, theta_m_next
@@ -279,6 +289,21 @@ def simulate(
     times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
     return RolloutResult(times, sig, diverged, div_step, per, guard, wall,
                          extras={"theta_final": theta, "theta_prev_final": theta_prev})
+
+
+class _Schedule:
+    """Sorted event times; ``due(t)`` is True at the first call and once each time t passes one."""
+
+    def __init__(self, times):
+        self.times, self.i, self.first = list(times), 0, True
+
+    def due(self, t: float) -> bool:
+        fired = self.first
+        self.first = False
+        while self.i < len(self.times) and t + 1e-9 >= self.times[self.i]:
+            self.i += 1
+            fired = True
+        return fired
 
 
 def _store(sig: dict, i: int, **values: Tensor) -> None:

@@ -181,11 +181,12 @@ def test_guard_engages_exactly_where_it_should():
     # b = 3: s negative with 1 + ||S||^2 / s < 0 -> negative rate -> guard.
     Q[3, 0, 0] = -0.01 * h[3]
     Q[3, 1, 0] = 0.5
+    m.h_last.copy_(h)
     P = Q.clone()
     for n in range(Y):
         P[:, n, n, :] += h
-    m.h_last.copy_(h)
     m.dy_dV.copy_(P)
+    m.refresh_rate_terms()
     den = h.square().sum(-1) + Q.square().sum((1, 2, 3))
     s = torch.einsum("bnnj,bj->b", Q, h)
     SS = Q.sum(2).square().sum((1, 2))
@@ -313,7 +314,7 @@ def teacher_student(beta, N, seed=0, law="conic", v_scale=0.5):
         t = 0.05 * k
         u = torch.tensor([[math.sin(t) + 0.5 * math.sin(2.3 * t), math.cos(0.7 * t)]])
         r = teacher(u) - student(u)
-        den = student.h_last.square().sum() + student._q().square().sum()
+        den = student.h_last.square().sum() + student.q_terms[:, 0].sum()
         alpha = student.adapt(r)
         worst_correction = max(worst_correction, (alpha * den / 2 - 1).item())  # Eq. 23's bracket - 1
         total += r.square().sum().item()

@@ -135,7 +135,7 @@ def test_sensor_fault_acts_from_onset_and_noise_is_per_rollout(model, ctl):
 
 def test_fault_end_and_composition(model, ctl):
     fs = FaultSet([MassFault(onset=0.1, end=0.2, factor=2.0), MassFault(links=(4,), onset=0.15, factor=1.5)], 1)
-    assert fs.mass_scale(0.05).tolist() == [[1, 1, 1, 1, 1, 1]]
+    assert fs.mass_scale(0.05) is None  # no mass fault acts yet: the nominal robot
     assert fs.mass_scale(0.17).tolist() == [[1, 2, 1, 3, 1, 1]]
     assert fs.mass_scale(0.25).tolist() == [[1, 1, 1, 1.5, 1, 1]]
     with pytest.raises(ValueError, match="unknown fault type"):

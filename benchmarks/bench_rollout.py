@@ -1,0 +1,235 @@
+"""Throughput and memory of the batched closed loop, the plant alone, and two baselines.
+
+    python benchmarks/bench_rollout.py                        # the full table
+    python benchmarks/bench_rollout.py --batch 1 1024 --steps 200 --dtype float32 --json
+
+Each measurement runs in a fresh subprocess, so ``peak_rss_mb`` is that measurement's own
+peak resident memory. What is measured:
+
+* closed_loop: rnnctl.simulate, paper case 2 (friction, mass fault, F), PD+RNN on every
+  rollout (RNN with its recursive sensitivity and the conic rate, beta = 0.5 so that no seed
+  diverges), metrics only (nothing recorded).
+* plant: Eq. 11 alone (rnnctl.plant.plant_step), zero torque.
+* numpy_baseline: the same closed loop written as a per-rollout NumPy loop, the way a
+  straightforward reproduction would (full P tensor, np.linalg.solve, one rollout at a time).
+* autograd_baseline: the closed loop with the sensitivity computed by torch.func (vmap of
+  jacrev of the one-step map) at every step, as one would check or prototype it (run beside
+  the recursion, which costs little next to it).
+
+Baselines are timed on fewer rollouts or steps (their cost is linear in both) and reported in
+rollout-steps per second like the rest.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+STEPS_DEFAULT = 1000
+BATCHES_DEFAULT = (1, 16, 256, 1024, 4096)
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _setup(B, dtype_name, threads):
+    import torch
+
+    torch.set_num_threads(threads)
+    dtype = getattr(torch, dtype_name)
+    from rnnctl import (BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, RNNCompensator,
+                        gains_from_frequency)
+
+    model = BipedModel.paper(dtype=dtype)
+    kp, kd = gains_from_frequency(20.0, 1.0, 0.005)
+    ctl = ComputedTorquePD(model, 0.005, kp, kd)
+    faults = FaultSet.paper_case(2, B, dtype=dtype)
+    comp = RNNCompensator(6, 6, 50, batch=B, beta=0.5, dtype=dtype,
+                          generator=[torch.Generator().manual_seed(i) for i in range(B)])
+    return torch, model, ctl, faults, comp, GaitTrajectory()
+
+
+def bench_closed_loop(B, steps, dtype_name, threads):
+    torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
+    from rnnctl import simulate
+
+    t = time.perf_counter()
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=())
+    el = time.perf_counter() - t
+    return el, B * steps, int(res.diverged.sum())
+
+
+def bench_plant(B, steps, dtype_name, threads):
+    torch, model, *_ = _setup(1, dtype_name, threads)
+    from rnnctl.plant import plant_step
+
+    theta = torch.tensor([0.37, -1.0, 0.75, -0.15, 0.56, 3.85], dtype=model.dtype).expand(B, 6).clone()
+    prev = theta.clone()
+    tau = torch.zeros(B, 6, dtype=model.dtype)
+    c, h = model.c, model.h
+    t = time.perf_counter()
+    for _ in range(steps):
+        prev, theta = theta, plant_step(c, h, theta, prev, tau, 0.005)
+    el = time.perf_counter() - t
+    return el, B * steps
+
+
+def bench_numpy(B, steps, dtype_name, threads):
+    """A per-rollout NumPy reproduction of the same loop (straightforward, not optimized)."""
+    import numpy as np
+
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    torch, model, ctl, faults, comp, traj = _setup(1, dtype_name, threads)
+    dt_ = np.float64 if dtype_name == "float64" else np.float32
+    c0, h0 = model.c.numpy().astype(dt_), model.h.numpy().astype(dt_)
+    C_k, h_k = (x.numpy().astype(dt_) for x in model.link_terms())
+    ref = traj.table(steps, 0.005).numpy().astype(dt_)
+    Ts, kp, kd, lam, beta = 0.005, float(ctl.kp), float(ctl.kd), 1.0, 0.8
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _b in range(B):
+        W = rng.uniform(-1, 1, (50, 24)).astype(dt_)
+        V = np.zeros((6, 50), dt_)
+        P1 = np.zeros((6, 6, 50), dt_)
+        P2 = np.zeros((6, 6, 50), dt_)
+        u_prev, y1, y2 = np.zeros(6, dt_), np.zeros(6, dt_), np.zeros(6, dt_)
+        th = ref[1].copy()
+        th_prev = th.copy()
+        e = ref[1] - th
+        e_prev = e.copy()
+        for k in range(steps):
+            t = k * Ts
+            scale = np.ones(6, dt_)
+            if t >= 1.7 - 1e-9:
+                scale[[1, 3]] = 1.5
+            c = np.einsum("k,kij->ij", scale, C_k)
+            h = np.einsum("k,ki->i", scale, h_k)
+            x = np.concatenate((th, u_prev, y1, y2))
+            hid = 1 / (1 + np.exp(-lam * W @ x))
+            y = V @ hid
+            A = V @ np.diag(lam * hid * (1 - hid)) @ W
+            P = np.zeros((6, 6, 50), dt_)
+            for n in range(6):
+                P[n, n] = hid
+            P += np.einsum("nm,mij->nij", A[:, 12:18], P1) + np.einsum("nm,mij->nij", A[:, 18:], P2)
+            thd = (th - th_prev) / Ts
+            d = th[:, None] - th[None, :]
+            Mn = c0 * np.cos(d)
+            incr = ref[k + 2] - 2 * ref[k + 1] + ref[k] + kp * e + kd * (e - e_prev)
+            tau = Mn @ (incr + y) / Ts**2 + (c0 * np.sin(d)) @ thd**2 - h0 * np.sin(th)
+            M = c * np.cos(d)
+            f = np.zeros(6, dt_)
+            if t >= 3.6 - 1e-9:
+                f[3] = 0.6 * th[3] ** 2 * thd[4] ** 2
+                f[4] = 0.5 * thd[3] * th[4]
+            ext = 0.5 * np.sign(thd) + 2 * thd + M @ f
+            rhs = tau - (c * np.sin(d)) @ thd**2 + h * np.sin(th) - ext
+            th_next = 2 * th - th_prev + Ts**2 * np.linalg.solve(M, rhs)
+            e_next = ref[k + 2] - th_next
+            r = e_next + (kp + kd - 2) * e + (1 - kd) * e_prev
+            Q = P.copy()
+            for n in range(6):
+                Q[n, n] -= hid
+            den = hid @ hid + (Q**2).sum()
+            s = sum(Q[n, n] @ hid for n in range(6))
+            SS = (Q.sum(1) ** 2).sum()
+            alpha = 2 * (1 + SS / s) / den if abs(s) > 1e-3 * np.sqrt((Q**2).sum() * (hid @ hid)) else 2 / den
+            alpha = alpha if np.isfinite(alpha) and alpha > 0 else 2 / den
+            V = V + beta * alpha * np.einsum("n,nij->ij", r, P)
+            P2, P1 = P1, P
+            u_prev, y2, y1 = th, y1, y
+            th_prev, th = th, th_next
+            e_prev, e = e, e_next
+    el = time.perf_counter() - t0
+    return el, B * steps
+
+
+def bench_autograd(B, steps, dtype_name, threads):
+    """The closed loop with the sensitivity also computed by torch.func (vmap of jacrev of the
+    one-step map) at every step: RNNCompensator(check_autograd=True), which runs it beside the
+    recursion and compares the two. An upper bound on an autograd-only loop by the (small) cost
+    of the recursion."""
+    torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
+    from rnnctl import simulate
+
+    comp.check_autograd = True
+    t = time.perf_counter()
+    simulate(model, ctl, traj, steps, B, faults, comp, record=())
+    return time.perf_counter() - t, B * steps
+
+
+KINDS = {
+    "closed_loop": bench_closed_loop,
+    "plant": bench_plant,
+    "numpy_baseline": bench_numpy,
+    "autograd_baseline": bench_autograd,
+}
+
+
+def _worker(what, B, steps, dtype, threads):
+    el, n, *diverged = KINDS[what](B, steps, dtype, threads)
+    out = {"what": what, "batch": B, "steps": steps, "dtype": dtype, "threads": threads,
+           "seconds": el, "rollout_steps_per_s": n / el, "peak_rss_mb": _peak_rss_mb()}
+    if diverged:
+        out["diverged"] = diverged[0]  # frozen rollouts cost the same; reported for honesty
+    return out
+
+
+def _run_isolated(what, B, steps, dtype, threads, timeout):
+    cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if p.returncode != 0:
+        return {"what": what, "batch": B, "steps": steps, "dtype": dtype, "error": p.stderr.strip().splitlines()[-1:]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, nargs="+", default=list(BATCHES_DEFAULT), help="batch sizes B")
+    ap.add_argument("--steps", type=int, default=STEPS_DEFAULT, help="steps per rollout (default 1000)")
+    ap.add_argument("--dtype", choices=("float64", "float32"), nargs="+", default=["float64", "float32"])
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
+    ap.add_argument("--what", nargs="+", choices=list(KINDS), default=list(KINDS))
+    ap.add_argument("--json", action="store_true", help="one JSON object per measurement, one per line")
+    ap.add_argument("--timeout", type=float, default=900, help="seconds per measurement")
+    ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a._worker:
+        what, B, steps, dtype, threads = a._worker
+        print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))
+        return 0
+    if any(b < 1 for b in a.batch) or a.steps < 1:
+        ap.error("--batch values and --steps must be positive")
+    if not a.json:
+        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}; rollout-steps/s (higher is better)")
+        print(f"{'what':<18} {'dtype':<8} {'batch':>6} {'steps':>6} {'seconds':>9} {'steps/s':>12} {'peak MB':>9}")
+    for dtype in a.dtype:
+        for what in a.what:
+            for B in a.batch:
+                steps = a.steps
+                if what == "numpy_baseline":  # a Python loop per rollout: time a slice, cost is linear
+                    B_run, steps = min(B, 4), min(a.steps, 300)
+                elif what == "autograd_baseline":
+                    B_run, steps = min(B, 256), min(a.steps, 100)
+                else:
+                    B_run = B
+                r = _run_isolated(what, B_run, steps, dtype, a.threads, a.timeout)
+                r["batch_requested"] = B
+                if a.json:
+                    print(json.dumps(r), flush=True)
+                elif "error" in r:
+                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6}  failed: {r['error']}", flush=True)
+                else:
+                    note = f"  (timed at B={B_run})" if B_run != B else ""
+                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6} {r['seconds']:>9.3f} "
+                          f"{r['rollout_steps_per_s']:>12,.0f} {r['peak_rss_mb']:>9.0f}{note}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,2 @@
+- experiment=beta_sweep
+- sim.progress=false

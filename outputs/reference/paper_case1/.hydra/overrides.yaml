@@ -1,0 +1,2 @@
+- experiment=paper_case1
+- sim.progress=false
