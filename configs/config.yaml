@@ -13,3 +13,5 @@ defaults:
   - _self_
 
 seed: 0
+resume: null
+overwrite: false

@@ -14,11 +14,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from .biped import BipedModel
 from .compensator import RNNCompensator
@@ -103,6 +105,8 @@ def run(cfg: AppConfig, out_dir: str | Path) -> dict:
     (a trajectory file, a fault onset outside the run); nothing is written then.
     """
     out = Path(out_dir)
+    if (out / "metrics.json").exists() and not cfg.overwrite:
+        raise ConfigError(f"{out} already holds the results of a run; choose another hydra.run.dir or pass overwrite=true")
     torch.set_num_threads(cfg.sim.threads or os.cpu_count() or 1)  # per job: joblib reuses workers
     torch.manual_seed(cfg.seed)
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.sim.dtype]
@@ -136,27 +140,38 @@ def run(cfg: AppConfig, out_dir: str | Path) -> dict:
             generator=[torch.Generator().manual_seed(s.seed) for s in specs], lr=r.lr, truncate=r.truncate,
             train_w=r.train_w, lr_w=r.lr_w, guard_tol=r.guard_tol)
 
+    fingerprint = config_fingerprint(cfg)
+    start_state = load_checkpoint(cfg.resume, fingerprint, device) if cfg.resume else None
+    ckpt_dir = out / "checkpoints"
+
+    def save_checkpoint(k: int, state: dict) -> None:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        atomic_torch_save({"format": CHECKPOINT_FORMAT, "config": fingerprint, "state": state},
+                          ckpt_dir / f"step_{k}.pt")
+
     print(f"rnnctl: {cfg.experiment.name}: {B} rollout(s) x {steps} steps of {dt * 1e3:g} ms "
-          f"({cfg.sim.dtype}, {device}); writing to {out}")
+          f"({cfg.sim.dtype}, {device}); writing to {out}"
+          + (f"; resuming at step {start_state['k']}" if start_state else ""))
     res = simulate(nominal, controller, ref, steps, B, faults, compensator, use_rnn,
                    plant_model=plant_model, seeds=[s.seed for s in specs], rnn_input=r.input,
                    record=cfg.sim.record, record_every=cfg.sim.record_every, angle_bound=cfg.sim.angle_bound,
                    velocity_bound=cfg.sim.velocity_bound, recovery_tol=cfg.sim.recovery_tol,
-                   progress=cfg.sim.progress)
+                   progress=cfg.sim.progress, checkpoint_every=cfg.sim.checkpoint_every,
+                   on_checkpoint=save_checkpoint, start_state=start_state)
 
     rows = []
     for spec, m in zip(specs, res.metrics):
         rows.append({"label": spec.label, "controller": spec.controller, "beta": spec.beta, "seed": spec.seed,
                      "faults": spec.faults, **m})
-    summary = {
-        "experiment": cfg.experiment.name,
-        "gains": {"kp": kp, "kd": kd},
-        "batch": batch_summary(rows),
-        "wall_time_s": res.wall_time,
-        "rollout_steps_per_s": B * steps / res.wall_time if res.wall_time > 0 else None,
-    }
+    # metrics.json holds only what the simulation determines (same config and seed: same bytes);
+    # timing and provenance go beside it.
+    summary = {"experiment": cfg.experiment.name, "gains": {"kp": kp, "kd": kd}, "batch": batch_summary(rows)}
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "metrics.json", {"rollouts": rows, "summary": summary, "provenance": provenance()})
+    write_text(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    write_json(out / "provenance.json", {**provenance(), "resumed_from": cfg.resume})
+    write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": B, "steps": steps,
+                                     "rollout_steps_per_s": B * steps / res.wall_time if res.wall_time > 0 else None})
+    write_json(out / "metrics.json", {"rollouts": rows, "summary": summary})
     save_signals(out / "rollout.npz", res, specs)
     if cfg.experiment.plots:
         from . import plots  # matplotlib only when figures are wanted
@@ -169,18 +184,41 @@ def run(cfg: AppConfig, out_dir: str | Path) -> dict:
 
 
 # ----------------------------------------------------------------------- outputs
-def write_json(path: Path, obj) -> None:
-    """Write JSON atomically: a temporary file in the same directory, then a rename."""
+CHECKPOINT_FORMAT = "rnnctl-checkpoint-1"
+# Settings that may differ between a run and its resumption (they do not change the result).
+RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
+               ("experiment", "plots")}
+
+
+@contextmanager
+def atomic_path(path: Path):
+    """Yield a temporary path beside ``path``; on success rename it over ``path`` (atomic), so an
+    interrupted job never leaves a half-written file."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, allow_nan=False)
+        yield Path(tmp)
         os.chmod(tmp, 0o644)  # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_text(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: Path, obj) -> None:
+    """JSON, atomically; NaN or inf is an error (none may reach the outputs)."""
+    write_text(path, json.dumps(obj, indent=1, allow_nan=False))
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def save_signals(path: Path, res: RolloutResult, specs: list[RolloutSpec]) -> None:
@@ -191,15 +229,48 @@ def save_signals(path: Path, res: RolloutResult, specs: list[RolloutSpec]) -> No
     arrays["controllers"] = np.array([s.controller for s in specs])
     arrays["betas"] = np.array([np.nan if s.beta is None else s.beta for s in specs])
     arrays["diverged"] = res.diverged.cpu().numpy()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:  # a file object, so numpy does not append ".npz" to the name
+            np.savez(f, **arrays)
+
+
+def config_fingerprint(cfg: AppConfig) -> dict:
+    """The resolved config as a plain dict, less the settings that do not change a result."""
+    d = OmegaConf.to_container(OmegaConf.structured(cfg))
+    for path in RESUME_FREE:
+        node = d
+        for key in path[:-1]:
+            node = node[key]
+        node.pop(path[-1], None)
+    return d
+
+
+def _diff(a, b, prefix=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r}, now {b!r}"]
+
+
+def load_checkpoint(path: str, fingerprint: dict, device) -> dict:
+    """The loop state of a checkpoint written by this config; ConfigError if it is not one."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"resume={path}: no such checkpoint file")
     try:
-        np.savez(tmp, **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        ck = torch.load(p, map_location=device, weights_only=True)
+    except Exception as err:  # a truncated, corrupt or foreign file
+        raise ConfigError(f"resume={path}: not a readable rnnctl checkpoint ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "state" not in ck:
+        raise ConfigError(f"resume={path}: not an rnnctl checkpoint (expected format {CHECKPOINT_FORMAT})")
+    diffs = _diff(ck.get("config"), fingerprint)
+    if diffs:
+        raise ConfigError(f"resume={path}: the checkpoint was written with another config; resume with the same "
+                          f"settings. Differences: " + "; ".join(diffs[:8]))
+    return ck["state"]
 
 
 def provenance() -> dict:

@@ -180,6 +180,7 @@ class SimConfig:
     velocity_bound: float = 1000.0  # rad/s; |thd| past it = diverged
     recovery_tol: float = 0.01  # rad, max_j |e_j| threshold of the recovery time
     progress: Optional[bool] = None  # progress bar; null: when attached to a terminal
+    checkpoint_every: int = 0  # steps between checkpoints/step_<k>.pt in the run dir; 0: none
 
     def __post_init__(self):
         _need(isinstance(self.steps, int) and self.steps >= 1, f"sim.steps must be an integer >= 1, got {self.steps}")
@@ -201,6 +202,8 @@ class SimConfig:
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")
         _need(_finite_pos(self.angle_bound) and _finite_pos(self.velocity_bound), "sim.angle_bound and sim.velocity_bound must be > 0")
         _need(_finite_pos(self.recovery_tol), f"sim.recovery_tol must be > 0 rad, got {self.recovery_tol}")
+        _need(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0,
+              f"sim.checkpoint_every must be an integer >= 0 (0: no checkpoints), got {self.checkpoint_every}")
 
 
 @dataclass
@@ -228,10 +231,13 @@ class AppConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     seed: int = 0  # base seed: RNN weights and measurement noise of rollout i use seed + (i's seed index)
+    resume: Optional[str] = None  # a checkpoints/step_<k>.pt to continue from (same config) to sim.steps
+    overwrite: bool = False  # allow writing into a run dir that already holds results
 
     def __post_init__(self):
         kp, kd = self.controller.gains(self.sim.dt) if self.controller.kp is None else (self.controller.kp, self.controller.kd)
         _need(kp > 0 and 0 < kd < 2 and kp + 2 * kd < 4, f"controller gains KP={kp}, KD={kd} leave {JURY_REGION}")
+        _need(self.resume is None or bool(self.resume), "resume must be a path to a checkpoint file")
         n = len(self.faults.items)
         if self.sweep.onset or self.sweep.magnitude:
             _need(n > 0 and -n <= self.sweep.fault < n,
@@ -243,8 +249,29 @@ def register_configs() -> None:
     ConfigStore.instance().store(name="base_config", node=AppConfig)
 
 
+def _unknown_keys(node, schema, prefix="") -> list[str]:
+    """Keys of a composed config that the dataclass schema does not define (e.g. added with +)."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    out = []
+    for key in node.keys():
+        if key == "hydra":
+            continue
+        if key not in fields:
+            out.append(f"{prefix}{key}")
+            continue
+        sub = fields[key].default_factory if fields[key].default_factory is not dataclasses.MISSING else None
+        if isinstance(node[key], DictConfig) and sub is not None and dataclasses.is_dataclass(sub):
+            out += _unknown_keys(node[key], sub, f"{prefix}{key}.")
+    return out
+
+
 def to_app_config(cfg: DictConfig) -> AppConfig:
     """Build (and so validate) the dataclasses; raises ConfigError with a field-naming message."""
+    unknown = _unknown_keys(cfg, AppConfig)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {unknown}; see rnnctl/config.py for the valid keys")
     try:
         obj = OmegaConf.to_object(cfg)
     except ConfigError:

@@ -81,6 +81,24 @@ class TrackingMetrics:
         self.times.append(t)
         self.n += 1
 
+    _STATE = ("sum_first", "n_first", "sum_seg", "n_seg", "_acc", "_n_acc", "_hot", "_next", "emax", "times", "n")
+
+    def state_dict(self) -> dict:
+        """Everything accumulated so far (tensors, ints and a list of floats)."""
+        return {k: (getattr(self, k).clone() if isinstance(getattr(self, k), Tensor) else
+                    list(getattr(self, k)) if isinstance(getattr(self, k), list) else getattr(self, k))
+                for k in self._STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        missing = [k for k in self._STATE if k not in state]
+        if missing:
+            raise ValueError(f"metrics state lacks {missing}")
+        for k in self._STATE:
+            cur, new = getattr(self, k), state[k]
+            if isinstance(cur, Tensor) and (not isinstance(new, Tensor) or new.shape != cur.shape):
+                raise ValueError(f"metrics state {k!r} has the wrong shape for this run")
+            setattr(self, k, new.clone() if isinstance(new, Tensor) else (list(new) if isinstance(new, list) else new))
+
     def _recovery(self) -> tuple[Tensor, Tensor]:
         """Per (rollout, onset): the last time max|e| exceeded tol in the onset's segment, and
         the segment's last sample time (both -inf where there is none), each (B, F)."""

@@ -152,7 +152,10 @@ def fig_posture(res, specs, model: BipedModel, out: Path, frames: int = 9) -> Pa
 
 
 def _save(fig, path: Path) -> Path:
-    fig.savefig(path, dpi=110)
+    from .app import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
     plt.close(fig)
     return path
 

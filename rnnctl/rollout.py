@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
 import torch
 from torch import Tensor
@@ -112,6 +112,9 @@ def simulate(
     velocity_bound: float = 1e3,
     recovery_tol: float = 0.01,
     progress: bool | None = False,
+    checkpoint_every: int = 0,
+    on_checkpoint: Callable[[int, dict], None] | None = None,
+    start_state: dict | None = None,
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
 
@@ -132,6 +135,12 @@ def simulate(
             declared diverged.
         recovery_tol: rad, for the recovery time metric.
         progress: draw a progress bar (None: when stderr is a terminal).
+        checkpoint_every: every this many steps (0: never) call ``on_checkpoint(k, state)``
+            with the full loop state after k steps (tensors, numbers and lists only, so that
+            ``torch.save`` / ``torch.load(weights_only=True)`` round-trip it). The
+            compensator's state is in it.
+        start_state: such a state: continue from it (same arguments otherwise) to ``steps``;
+            the result equals the uninterrupted run's bit for bit.
     """
     dt = controller.dt
     if not isinstance(steps, int) or steps < 1:
@@ -205,10 +214,28 @@ def simulate(
     e_true, e_true_prev = ref[1] - theta, ref[1] - theta
     zeros6 = torch.zeros(B, 6, **fk)
     use_mask = rnn_on[:, None]
+    k0, wall0 = 0, 0.0
+    if start_state is not None:
+        st = start_state
+        if st.get("batch") != B or st.get("steps_total") != steps or not 0 < st.get("k", -1) < steps:
+            raise ValueError(f"start_state is for batch {st.get('batch')} and {st.get('steps_total')} steps at "
+                             f"step {st.get('k')}; this run has batch {B} and {steps} steps")
+        k0, wall0 = int(st["k"]), float(st["wall_time"])
+        theta, theta_prev, theta_m, theta_m_prev = st["theta"], st["theta_prev"], st["theta_m"], st["theta_m_prev"]
+        e, e_prev, e_true, e_true_prev = st["e"], st["e_prev"], st["e_true"], st["e_true_prev"]
+        alive, div_step, all_alive = st["alive"], st["div_step"], bool(st["all_alive"])
+        for name in sig:
+            if name not in st["signals"] or st["signals"][name].shape != sig[name].shape:
+                raise ValueError(f"start_state does not hold the recorded signal {name!r} in shape {tuple(sig[name].shape)}")
+            sig[name] = st["signals"][name].clone()
+        metrics.load_state_dict(st["metrics"])
+        if compensator is not None:
+            compensator.load_state_dict(st["compensator"])
+        torch.set_rng_state(st["rng"])
     bar = _Progress(steps, progress)
     t_start = time.perf_counter()
 
-    for k in range(steps):
+    for k in range(k0, steps):
         t = k * dt
         # ---- faults that change the robot or its actuators switch only at known times
         if model_changes.due(t):
@@ -277,8 +304,18 @@ def simulate(
         e_prev, e = e, e_next
         e_true_prev, e_true = e_true, e_true_next
         bar(k)
+        if checkpoint_every and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < steps:
+            on_checkpoint(k + 1, _detached_copy({
+                "k": k + 1, "batch": B, "steps_total": steps, "wall_time": wall0 + time.perf_counter() - t_start,
+                "theta": theta, "theta_prev": theta_prev, "theta_m": theta_m, "theta_m_prev": theta_m_prev,
+                "e": e, "e_prev": e_prev, "e_true": e_true, "e_true_prev": e_true_prev,
+                "alive": alive, "div_step": div_step, "all_alive": all_alive,
+                "signals": sig, "metrics": metrics.state_dict(),
+                "compensator": compensator.state_dict() if compensator is not None else {},
+                "rng": torch.get_rng_state(),
+            }))
 
-    wall = time.perf_counter() - t_start
+    wall = wall0 + time.perf_counter() - t_start
     diverged = ~alive
     guard = compensator.guard_count.clone() if compensator is not None else torch.zeros(B, dtype=torch.int64)
     per = metrics.results(diverged.cpu())
@@ -289,6 +326,17 @@ def simulate(
     times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
     return RolloutResult(times, sig, diverged, div_step, per, guard, wall,
                          extras={"theta_final": theta, "theta_prev_final": theta_prev})
+
+
+def _detached_copy(obj):
+    """A deep copy of nested dicts/lists of tensors, so a saved state cannot change later."""
+    if isinstance(obj, Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: _detached_copy(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_detached_copy(v) for v in obj)
+    return obj
 
 
 class _Schedule:

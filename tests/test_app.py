@@ -29,7 +29,9 @@ def test_every_experiment_composes_and_runs(compose_cfg, tmp_path, experiment, n
         assert r["controller"] in ("pd", "pd_rnn")
         for s in r["segments"]:
             assert {"t0", "t1", "mse", "mse_per_joint"} <= set(s)
-    assert data["provenance"]["torch"]
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov["torch"] and prov["rnnctl"] and "git_rev" in prov
+    assert (tmp_path / "config.yaml").is_file() and (tmp_path / "timing.json").is_file()
     assert np.isfinite(summary["objective"]) or experiment == "beta_sweep"
     with np.load(tmp_path / "rollout.npz") as z:
         assert z["theta"].shape == (740, n_rows, 6) and z["labels"].shape == (n_rows,)

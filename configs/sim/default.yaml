@@ -10,3 +10,4 @@ angle_bound: 100.0
 velocity_bound: 1000.0
 recovery_tol: 0.01
 progress: null
+checkpoint_every: 0
