@@ -26,46 +26,48 @@ def _onset_lines(ax, specs, i):
             ax.axvline(f["onset"], color="0.6", ls=":", lw=0.8)
 
 
-def fig_tracking(res, specs, out: Path) -> Path:
-    """Figs. 6 and 8: actual and desired joint angles."""
+def _per_joint(res, specs, out: Path, name: str, title: str, ylabel: str, draw) -> Path:
+    """A 3 x 2 grid, one panel per joint; ``draw(ax, t, j)`` fills panel j."""
     t = res.times.numpy()
     fig, axes = plt.subplots(3, 2, figsize=(10, 7.5), sharex=True)
     for j, ax in enumerate(axes.flat):
-        ax.plot(t, res.signals["theta_d"][:, 0, j].numpy(), color=COLORS["ref"], lw=1.2, ls="--", label="desired")
-        for c in ("pd", "pd_rnn"):
-            i = _pick(specs, c)
-            if i is not None:
-                ax.plot(t, res.signals["theta"][:, i, j].numpy(), color=COLORS[c], lw=1, label=specs[i].label)
+        draw(ax, t, j)
         _onset_lines(ax, specs, 0)
         ax.set_title(f"link {j + 1} ({LINK_NAMES[j]})", fontsize=9)
-        ax.set_ylabel("angle (rad)")
+        ax.set_ylabel(ylabel)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Actual and desired joint angles (cf. paper Figs. 6, 8)")
+    fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, out / "fig6_8_tracking.png")
+    return _save(fig, out / name)
+
+
+def _one_of_each(specs):
+    """(controller, rollout index) for the first PD and the first PD+RNN rollout present."""
+    return [(c, i) for c in ("pd", "pd_rnn") if (i := _pick(specs, c)) is not None]
+
+
+def fig_tracking(res, specs, out: Path) -> Path:
+    """Figs. 6 and 8: actual and desired joint angles."""
+    def draw(ax, t, j):
+        ax.plot(t, res.signals["theta_d"][:, 0, j].numpy(), color=COLORS["ref"], lw=1.2, ls="--", label="desired")
+        for c, i in _one_of_each(specs):
+            ax.plot(t, res.signals["theta"][:, i, j].numpy(), color=COLORS[c], lw=1, label=specs[i].label)
+
+    return _per_joint(res, specs, out, "fig6_8_tracking.png", "Actual and desired joint angles (cf. paper Figs. 6, 8)",
+                      "angle (rad)", draw)
 
 
 def fig_squared_error(res, specs, out: Path) -> Path:
     """Figs. 7 and 9: squared tracking error, PD against PD+RNN."""
-    t = res.times.numpy()
-    fig, axes = plt.subplots(3, 2, figsize=(10, 7.5), sharex=True)
-    for j, ax in enumerate(axes.flat):
-        for c in ("pd", "pd_rnn"):
-            i = _pick(specs, c)
-            if i is not None:
-                ax.semilogy(t, np.maximum(res.signals["e"][:, i, j].numpy() ** 2, 1e-16), color=COLORS[c],
-                            lw=0.9, label=specs[i].label)
-        _onset_lines(ax, specs, 0)
-        ax.set_title(f"link {j + 1} ({LINK_NAMES[j]})", fontsize=9)
-        ax.set_ylabel("e^2 (rad^2)")
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Squared tracking error (cf. paper Figs. 7, 9)")
-    fig.tight_layout()
-    return _save(fig, out / "fig7_9_squared_error.png")
+    def draw(ax, t, j):
+        for c, i in _one_of_each(specs):
+            ax.semilogy(t, np.maximum(res.signals["e"][:, i, j].numpy() ** 2, 1e-16), color=COLORS[c], lw=0.9,
+                        label=specs[i].label)
+
+    return _per_joint(res, specs, out, "fig7_9_squared_error.png", "Squared tracking error (cf. paper Figs. 7, 9)",
+                      "e^2 (rad^2)", draw)
 
 
 def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
