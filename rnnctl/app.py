@@ -121,13 +121,16 @@ def run(cfg: AppConfig, out_dir: str | Path) -> dict:
         faults = build_faults(specs, dtype, device)
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    for s in specs[0].faults:
-        onset = s.get("onset", 0.0)
-        if not onset < steps * dt:
-            raise ConfigError(f"a {s['type']} fault has onset {onset} s, after the run ends at {steps * dt:g} s "
-                              "(sim.steps * sim.dt); move the onset or lengthen the run")
+    late = sorted({(f["type"], f.get("onset", 0.0)) for spec in specs for f in spec.faults
+                   if not f.get("onset", 0.0) < steps * dt})
+    if late:
+        kind, onset = late[0]
+        raise ConfigError(f"a {kind} fault has onset {onset} s, after the run ends at {steps * dt:g} s "
+                          "(sim.steps * sim.dt); move the onset or lengthen the run")
     nominal = BipedModel.paper(dtype=dtype, device=device)
-    plant_model = nominal.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
+    plant_model = None  # the true robot is the nominal one unless robot.mass_scale says otherwise
+    if any(x != 1.0 for x in cfg.robot.mass_scale):
+        plant_model = nominal.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
     kp, kd = cfg.controller.gains(dt)
     controller = ComputedTorquePD(nominal, dt, kp, kd)
     use_rnn = torch.tensor([s.controller == "pd_rnn" for s in specs], device=device)
@@ -176,7 +179,7 @@ def run(cfg: AppConfig, out_dir: str | Path) -> dict:
     if cfg.experiment.plots:
         from . import plots  # matplotlib only when figures are wanted
 
-        plots.make_all(res, specs, ref.cpu(), nominal, out)
+        plots.make_all(res, specs, nominal, out)
     print_table(rows)
     pd_rnn = [x["mse"] for x in rows if x["controller"] == "pd_rnn"]
     summary["objective"] = (float(np.mean(pd_rnn)) if pd_rnn and all(v is not None for v in pd_rnn) else float("inf"))

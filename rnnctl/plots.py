@@ -162,7 +162,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def make_all(res, specs, ref, model, out: Path) -> list[Path]:
+def make_all(res, specs, model, out: Path) -> list[Path]:
     """Every figure the recorded signals allow; returns the paths written."""
     paths = []
     if {"theta", "theta_d"} <= set(res.signals):

@@ -22,7 +22,6 @@ frozen at its last sane state and flagged with its step, and the others go on.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field

@@ -149,3 +149,13 @@ def test_multirun_gives_one_result_per_job(tmp_path, launcher):
     lines = (tmp_path / "report.csv").read_text().strip().splitlines()
     assert len(lines) == 1 + 4
     assert _is_image(tmp_path / "report.png")
+
+
+def test_robot_mass_scale_is_a_model_error_the_controller_does_not_know(compose_cfg, tmp_path):
+    base = ("faults=none", "sim.steps=300", "experiment.plots=false", "experiment.controllers=[pd]",
+            "sim.record=[e]")
+    run(compose_cfg(*base), tmp_path / "exact")
+    run(compose_cfg(*base, "robot.mass_scale=[1,1.5,1,1.5,1,1]"), tmp_path / "heavy")
+    exact = json.loads((tmp_path / "exact" / "metrics.json").read_text())["rollouts"][0]["mse"]
+    heavy = json.loads((tmp_path / "heavy" / "metrics.json").read_text())["rollouts"][0]["mse"]
+    assert exact < 1e-12 < heavy  # computed torque on an exact model tracks the gait exactly
