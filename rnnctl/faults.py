@@ -108,15 +108,6 @@ class Fault:
     def measure(self, t: float, step: int, theta: Tensor, seeds: Tensor) -> Tensor:
         return theta
 
-    def describe(self) -> dict:
-        """A JSON-friendly description (for metrics.json)."""
-        out = {"type": self.kind}
-        for k, v in self.__dict__.items():
-            if k.startswith("_"):
-                continue
-            out[k] = v.tolist() if isinstance(v, Tensor) else (list(v) if isinstance(v, tuple) else v)
-        return out
-
 
 @dataclass
 class Friction(Fault):
@@ -354,9 +345,6 @@ class FaultSet:
         o = torch.stack(cols, dim=-1)
         o = torch.where((o > 0) & (o < horizon), o, torch.full_like(o, math.inf))
         return torch.sort(o, dim=-1).values
-
-    def describe(self) -> list[dict]:
-        return [f.describe() for f in self.faults]
 
 
 def _combine(terms, op):

@@ -157,11 +157,6 @@ class TrackingMetrics:
         return out
 
 
-def mse_per_joint(e: Tensor) -> Tensor:
-    """Mean over time of e^2: e (T, B, 6) -> (B, 6), rad^2."""
-    return (e * e).mean(0)
-
-
 def cvar(values: Tensor, level: float = 0.9) -> float:
     """Conditional value at risk: the mean of the worst (1 - level) fraction of values (at least one)."""
     v = values.flatten()

@@ -296,3 +296,14 @@ def test_finding_paper_init_diverges(model, ctl):
                    rnn(B, beta=torch.tensor(BETAS), init="paper", seeds=[0] * B), record=())
     assert res.diverged.all()
     assert max(m["diverged_step"] for m in res.metrics) < 50
+
+
+def test_batch_summary_failure_rate_and_cvar():
+    from rnnctl.metrics import batch_summary, cvar
+
+    v = torch.arange(1.0, 11.0)  # 1..10
+    assert cvar(v, 0.9) == 10.0 and cvar(v, 0.8) == 9.5 and cvar(v, 0.0) == 5.5
+    rows = [{"diverged": False, "mse": float(x)} for x in range(1, 10)] + [{"diverged": True, "mse": None}]
+    s = batch_summary(rows)
+    assert s["failure_rate"] == 0.1 and s["n_rollouts"] == 10
+    assert s["cvar90_mse"] == 9.0 and s["mean_mse"] == 5.0  # over the 9 healthy rollouts
