@@ -90,6 +90,7 @@ sim:
   velocity_bound: 1000.0
   recovery_tol: 0.01
   progress: false
+  checkpoint_every: 0
 experiment:
   name: beta_sweep
   controllers:
@@ -97,3 +98,5 @@ experiment:
   - pd_rnn
   plots: true
 seed: 0
+resume: null
+overwrite: false

@@ -75,6 +75,7 @@ sim:
   velocity_bound: 1000.0
   recovery_tol: 0.01
   progress: false
+  checkpoint_every: 0
 experiment:
   name: paper_case1
   controllers:
@@ -82,3 +83,5 @@ experiment:
   - pd_rnn
   plots: true
 seed: 0
+resume: null
+overwrite: false
