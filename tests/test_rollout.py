@@ -307,3 +307,44 @@ def test_batch_summary_failure_rate_and_cvar():
     s = batch_summary(rows)
     assert s["failure_rate"] == 0.1 and s["n_rollouts"] == 10
     assert s["cvar90_mse"] == 9.0 and s["mean_mse"] == 5.0  # over the 9 healthy rollouts
+
+
+@pytest.mark.parametrize("B", [1, 3])
+def test_optimized_loop_matches_a_straightforward_one_through_faults(model, ctl, B):
+    """200 steps of case 2 with the faults moved early (mass at step 60, F at step 120) against a
+    plain loop that rebuilds the true robot every step and solves with torch.linalg.solve: the
+    optimized loop (shared trig and M, fault phases, event-time mass switching) stays within
+    1e-12 rad."""
+    steps, k_mass, k_f = 200, 60, 120
+    faults = FaultSet([Friction(), MassFault(onset=k_mass * DT), NonlinearFault(onset=k_f * DT)], B)
+    betas = torch.linspace(0.3, 0.8, B)
+    res = simulate(model, ctl, GaitTrajectory(), steps, B, faults, rnn(B, beta=betas), record=("theta", "y_hat"))
+    ref = GaitTrajectory().table(steps, DT)
+    net = rnn(B, beta=betas)
+    heavy = torch.ones(6)
+    heavy[[1, 3]] = 1.5
+    th_prev = th = ref[1].expand(B, 6).clone()
+    e_prev = e = ref[1] - th
+    worst = 0.0
+    for k in range(steps):
+        worst = max(worst, (res.signals["theta"][k] - th).abs().max().item())
+        true = model.with_mass_scale(heavy) if k >= k_mass else model
+        y = net(th)
+        thd = (th - th_prev) / DT
+        Mn = model.mass_matrix(th)
+        a = ref[k + 2] - 2 * ref[k + 1] + ref[k] + KP * e + KD * (e - e_prev) + y
+        tau = (Mn @ a[..., None])[..., 0] / DT**2 + model.coriolis(th, thd) + model.gravity(th)
+        M = true.mass_matrix(th)
+        ext = 0.5 * torch.sign(thd) + 2 * thd
+        if k >= k_f:
+            f = torch.zeros(B, 6)
+            f[:, 3] = 0.6 * th[:, 3] ** 2 * thd[:, 4] ** 2
+            f[:, 4] = 0.5 * thd[:, 3] * th[:, 4]
+            ext = ext + (M @ f[..., None])[..., 0]
+        acc = torch.linalg.solve(M, tau - true.coriolis(th, thd) - true.gravity(th) - ext)
+        th_next = 2 * th - th_prev + DT**2 * acc
+        e_next = ref[k + 2] - th_next
+        net.adapt(e_next + (KP + KD - 2) * e + (1 - KD) * e_prev)
+        th_prev, th, e_prev, e = th, th_next, e, e_next
+    assert worst < 1e-12, worst
+    assert (res.signals["y_hat"][-1].abs() > 0).all()
