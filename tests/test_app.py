@@ -159,3 +159,10 @@ def test_robot_mass_scale_is_a_model_error_the_controller_does_not_know(compose_
     exact = json.loads((tmp_path / "exact" / "metrics.json").read_text())["rollouts"][0]["mse"]
     heavy = json.loads((tmp_path / "heavy" / "metrics.json").read_text())["rollouts"][0]["mse"]
     assert exact < 1e-12 < heavy  # computed torque on an exact model tracks the gait exactly
+
+
+@pytest.mark.slow
+def test_shipped_slurm_launcher_config_composes():
+    p = _cli("hydra/launcher=slurm", "--cfg", "hydra")
+    assert p.returncode == 0, p.stderr
+    assert "SlurmLauncher" in p.stdout and "timeout_min: 30" in p.stdout
