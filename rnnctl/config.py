@@ -235,8 +235,13 @@ class AppConfig:
     overwrite: bool = False  # allow writing into a run dir that already holds results
 
     def __post_init__(self):
-        kp, kd = self.controller.gains(self.sim.dt) if self.controller.kp is None else (self.controller.kp, self.controller.kd)
-        _need(kp > 0 and 0 < kd < 2 and kp + 2 * kd < 4, f"controller gains KP={kp}, KD={kd} leave {JURY_REGION}")
+        if self.controller.kp is None:  # explicit gains were checked by ControllerConfig
+            c = self.controller
+            try:
+                gains_from_frequency(c.omega_n, c.zeta, self.sim.dt)  # raises outside the Jury region
+            except ValueError as err:
+                raise ConfigError(f"controller.omega_n={c.omega_n}, controller.zeta={c.zeta} at sim.dt={self.sim.dt}: "
+                                  f"{err}") from None
         _need(self.resume is None or bool(self.resume), "resume must be a path to a checkpoint file")
         n = len(self.faults.items)
         if self.sweep.onset or self.sweep.magnitude:

@@ -110,12 +110,14 @@ def fig_beta(res, specs, out: Path, n: int = 20) -> Path | None:
     a1.legend(fontsize=7)
     a1.set_title(f"first {n} steps")
     betas = [specs[i].beta for i in rnn if not bool(res.diverged[i])]
-    vals = [res.metrics[i]["mse_first20"] for i in rnn if not bool(res.diverged[i])]  # e(1)..e(20)
-    a2.plot(betas, vals, "o-", color=COLORS["pd_rnn"])
+    vals = [max(res.metrics[i]["mse_first20"], 1e-16) for i in rnn if not bool(res.diverged[i])]  # e(1)..e(20)
+    if vals:
+        a2.semilogy(betas, vals, "o-", color=COLORS["pd_rnn"])
+    else:
+        a2.text(0.5, 0.5, "no PD+RNN rollout that did not diverge", ha="center", transform=a2.transAxes)
     div = [specs[i].beta for i in rnn if bool(res.diverged[i])]
     for b in div:
         a2.axvline(b, color="tab:red", ls=":", lw=1)
-    a2.set_yscale("log")
     a2.set_xlabel("beta")
     a2.set_ylabel(f"MSE over the first {n} steps (rad^2)")
     a2.set_title("red dotted: diverged" if div else "")

@@ -260,3 +260,14 @@ def test_fuzz_random_valid_configs_complete_or_fail_with_documented_errors(compo
         outcomes["diverged_rollouts"] += sum(r["diverged"] for r in rows)
     print("fuzz outcomes", outcomes)
     assert outcomes["completed"] >= 10  # most draws are valid and must run
+
+
+def test_figures_survive_a_batch_in_which_every_rollout_diverges(compose_cfg, tmp_path):
+    # Ts = 50 ms is far too coarse for this robot: both rollouts blow up within a few steps.
+    cfg = compose_cfg("sim.dt=0.05", "sim.steps=100", "controller.omega_n=1000", "faults=paper_case1",
+                      "sim.progress=false")
+    run(cfg, tmp_path)
+    rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
+    assert all(r["diverged"] for r in rows)
+    for name in ("fig6_8_tracking.png", "fig7_9_squared_error.png", "fig11_beta.png", "posture_filmstrip.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
