@@ -22,9 +22,12 @@ def main(cfg: DictConfig) -> float:
 
     from rnnctl.app import run
 
+    hc = HydraConfig.get()
+    # Under multirun, each job's table is headed by its number and overrides.
+    job = f"#{hc.job.num}: {' '.join(hc.overrides.task) or '(defaults)'}" if hc.mode.name == "MULTIRUN" else None
     try:
         app_cfg = to_app_config(cfg)
-        summary = run(app_cfg, HydraConfig.get().runtime.output_dir)
+        summary = run(app_cfg, hc.runtime.output_dir, job=job)
     except ConfigError as err:
         print(f"rnnctl: configuration error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -24,12 +24,17 @@ the recursion, exact when they are frozen). With ``A(k) = V diag(H'(W x)) W`` (B
 Conic-sector rate (Eq. 23) with ``den = ||h||^2 + sum_i ||A J_i||_F^2``,
 ``s = sum_n A_n J_n h`` and ``S = A sum_n J_n``::
 
-    alpha = 2 (1 + ||S||_F^2 / s) / den                                            (23)
+    alpha = c (1 + ||S||_F^2 / s) / den,   c = rate_scale (printed: 2)             (23)
     V    <- V - beta alpha df/dV,     beta in (0, 1]                               (22)
 
 With J = 0 the bracket's correction ``||S||^2 / s`` (which scales linearly with J) vanishes and
-the law is normalized LMS: the a-posteriori output error is ``(1 - 2 beta) r`` (deadbeat at
-beta = 0.5, sign-alternating towards beta = 1).
+the law is normalized LMS: the a-posteriori output error is ``(1 - c beta) r``. Under the
+printed c = 2 that is deadbeat at beta = 0.5 and sign-alternating towards beta = 1; under
+c = 1 (the constant the proof's energy balance supports, README) deadbeat at beta = 1, as
+Remark 2 says. Only the product c beta enters, so ``rate_scale=c`` with beta equals
+``rate_scale=2`` with ``beta c / 2``.
+
+**Beyond the paper**: ``bracket_max`` caps the bracket ``1 + ||S||^2 / s`` (None: the paper).
 
 **Guard** (Eq. 23 divides by s, which can vanish or turn negative): the correction is used only
 where ``|s| > guard_tol * ||Q||_F * ||h||`` (a scale-free test: both sides scale alike with J);
@@ -39,6 +44,8 @@ normalized rate ``2 / den`` and the rollout's ``guard_count`` goes up by one. ``
 """
 from __future__ import annotations
 
+import copy
+import math
 from typing import Sequence
 
 import torch
@@ -61,22 +68,35 @@ class RNNCompensator(nn.Module):
         init: "paper" (V, W ~ U(-1, 1)) or "zero_output" (W ~ U(-1, 1), V = 0: silent start).
         generator: a torch.Generator for the initial weights, or a sequence of B generators
             (one per network, so a network's weights do not depend on what shares its batch).
+            None draws from torch's global RNG, so the weights then depend on what drew from
+            it before (seed it, or better pass a generator, for reproducible weights).
         lr: the constant rate of law="fixed".
         truncate: drop the recurrent terms of J (Q = 0; a truncated, feed-forward gradient).
         train_w: also train W by a plain gradient with rate ``lr_w``: ``W <- W - lr_w df/dW``
             with ``df/dW = -(V^T r * H'(W x)) x^T``, treating x(k) as a constant input (no
             recurrent sensitivity for W). The theory (Theorem 2) covers V only.
         guard_tol: relative threshold of the Eq. 23 guard (see the module docstring).
+        rate_scale: the constant c of Eq. 23 and of the nlms law, in (0, 2] (printed: 2).
+        bracket_max: an upper bound (>= 1) on Eq. 23's bracket ``1 + ||S||^2 / s``; None
+            (default) leaves it unbounded as printed. Beyond the paper.
         check_autograd: debug switch; at each forward, recompute the one-step sensitivity by
             torch.autograd (through x(k)'s dependence on V via the stored P(k-1), P(k-2)) and
             raise RuntimeError if it differs from the recursion.
 
-    State (all in ``state_dict()``): weights ``V`` (B, Y, H) and ``W`` (B, H, X); histories
+    Use: ``yhat = net(u)`` (Step 4), then, once the error filter gives r(k), ``net.adapt(r)``
+    (Steps 2-3); every ``adapt`` needs a ``forward`` before it. With ``batch=1``, u of shape
+    (U,) gives yhat of shape (Y,). ``forward`` returns a tensor the caller owns (autograd
+    flows through it from u), and ``adapt`` replaces V rather than writing into it, so a graph
+    built through an earlier yhat survives training. The network keeps its histories detached.
+
+    State (all in ``state_dict()``, V and W included: they are buffers, not parameters, since
+    they are trained by Eq. 22 and not by an optimizer): weights ``V`` (B, Y, H) and ``W`` (B, H, X); histories
     ``u_last`` (B, U), ``y_last`` = yhat(k) and ``y_last2`` = yhat(k-1) (B, Y); sensitivities
     ``dy_dV`` = P(k) and ``dy_dV_prev`` = P(k-1) (B, Y, Y, H); the last hidden output
     ``h_last`` (B, H) and input ``x_last`` (B, X); ``S_hist`` (B, 2Y, H), the sums over i of
     P(k)[:, i, :] and P(k-1)[:, i, :]; ``q_terms`` (B, 3), the Q-terms of Eq. 23 for the last
-    forward; ``guard_count`` (B,); ``beta`` (B,).
+    forward; ``guard_count`` (B,); ``beta`` (B,). ``dy_dV`` is a slot of a ring buffer,
+    valid until the next forward; :meth:`sensitivity` returns a copy.
 
     Implementation: ``Q(k) = A1 P(k-1) + A2 P(k-2)`` is two batched matrix products into a
     preallocated buffer (a ring of three, so nothing is allocated per step). The Eq. 23 terms
@@ -105,6 +125,8 @@ class RNNCompensator(nn.Module):
         lr_w: float = 0.0,
         guard_tol: float = 1e-3,
         check_autograd: bool = False,
+        rate_scale: float = 2.0,
+        bracket_max: float | None = None,
     ):
         super().__init__()
         for name, v in (("n_u", n_u), ("n_y", n_y), ("n_hidden", n_hidden), ("batch", batch)):
@@ -124,13 +146,18 @@ class RNNCompensator(nn.Module):
             raise ValueError(f"lr (the fixed rate of law='fixed') must be > 0, got {lr!r}")
         if train_w and not (lr_w > 0):
             raise ValueError("train_w=True needs a positive lr_w (the rate of the plain gradient on W)")
+        if not (isinstance(rate_scale, (int, float)) and 0 < rate_scale <= 2):
+            raise ValueError(f"rate_scale (the constant c of Eq. 23) must lie in (0, 2], got {rate_scale!r}")
+        if bracket_max is not None and not (isinstance(bracket_max, (int, float)) and 1 <= bracket_max < math.inf):
+            raise ValueError(f"bracket_max must be a finite number >= 1 (or None: unbounded), got {bracket_max!r}")
         self.n_u, self.n_y, self.n_hidden, self.batch = n_u, n_y, n_hidden, batch
         self.n_x = 2 * n_u + 2 * n_y
         self.lam, self.law, self.init_kind = float(lam), law, init
         self.lr, self.truncate, self.train_w, self.lr_w = float(lr), bool(truncate), bool(train_w), float(lr_w)
         self.guard_tol, self.check_autograd = float(guard_tol), bool(check_autograd)
-
-
+        self.rate_scale = float(rate_scale)
+        self.bracket_max = None if bracket_max is None else float(bracket_max)
+        self._pending = False  # a forward whose adapt has not run yet
         fk = {"dtype": dtype, "device": device}
         beta_t = torch.as_tensor(beta, **fk).expand(batch).clone() if torch.as_tensor(beta).ndim == 0 \
             else torch.as_tensor(beta, **fk).clone()
@@ -141,8 +168,8 @@ class RNNCompensator(nn.Module):
         self.register_buffer("beta", beta_t)
 
         V, W = self._initial_weights(generator, dtype, device)
-        self.V = nn.Parameter(V, requires_grad=False)  # (B, Y, H) output layer, trained by Eq. 22
-        self.W = nn.Parameter(W, requires_grad=False)  # (B, H, X) hidden layer, fixed unless train_w
+        self.register_buffer("V", V)  # (B, Y, H) output layer, trained by Eq. 22
+        self.register_buffer("W", W)  # (B, H, X) hidden layer, fixed unless train_w
         Y, H, X = n_y, n_hidden, self.n_x
         self.register_buffer("u_last", torch.zeros(batch, n_u, **fk))
         self.register_buffer("y_last", torch.zeros(batch, Y, **fk))
@@ -156,7 +183,10 @@ class RNNCompensator(nn.Module):
         self.register_buffer("q_terms", torch.zeros(batch, 3, **fk))
         self.register_buffer("x_last", torch.zeros(batch, X, **fk))
         self.register_buffer("guard_count", torch.zeros(batch, dtype=torch.int64, device=device))
-        self.register_buffer("steps", torch.zeros((), dtype=torch.int64, device=device))
+        # Whether a forward awaits its adapt: a Python flag for the checks, mirrored in this
+        # buffer so that a state_dict taken between the two resumes exactly.
+        self.register_buffer("pending", torch.zeros((), dtype=torch.bool, device=device))
+        self.register_load_state_dict_post_hook(RNNCompensator._after_load)
 
     def _initial_weights(self, generator, dtype, device) -> tuple[Tensor, Tensor]:
         B, Y, H, X = self.batch, self.n_y, self.n_hidden, self.n_x
@@ -180,35 +210,59 @@ class RNNCompensator(nn.Module):
         u_prev: optional (B, U) value of u(-1); zeros otherwise.
         """
         # Fresh tensors rather than in-place zeroing: the old ones may be held by an autograd graph.
-        for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "steps"):
+        for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms"):
             setattr(self, name, torch.zeros_like(getattr(self, name)))
+        self._P_spare = torch.zeros_like(self._P_spare)
+        self._pending = False
+        self.pending = torch.zeros_like(self.pending)
         if u_prev is None:
             self.u_last = torch.zeros_like(self.u_last)
         else:
-            self.u_last = self._check_input("u_prev", u_prev, self.n_u).detach().clone()
+            self.u_last = self._check_input("u_prev", u_prev, self.n_u)[0].detach().clone()
 
-    def _check_input(self, name: str, t: Tensor, n: int) -> Tensor:
-        if not isinstance(t, Tensor) or t.shape != (self.batch, n):
-            shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
-            raise ValueError(f"{name} must have shape (batch, {n}) = ({self.batch}, {n}), got {shape}")
-        return t.to(self.V.dtype)
+    def _check_input(self, name: str, t: Tensor, n: int) -> tuple[Tensor, bool]:
+        """t as (B, n), and whether it came unbatched as (n,) (allowed when batch == 1)."""
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{name} must be a tensor of shape (batch, {n}) = ({self.batch}, {n}), got {type(t).__name__}")
+        unbatched = self.batch == 1 and t.shape == (n,)
+        if not unbatched and t.shape != (self.batch, n):
+            also = f" or ({n},)" if self.batch == 1 else ""
+            raise ValueError(f"{name} must have shape (batch, {n}) = ({self.batch}, {n}){also}, got {tuple(t.shape)}")
+        if t.dtype != self.V.dtype or t.device != self.V.device:
+            raise ValueError(f"{name} is {t.dtype} on {t.device}; this network is {self.V.dtype} on {self.V.device}: "
+                             f"pass {name}.to(dtype={self.V.dtype}, device='{self.V.device}')")
+        return (t.unsqueeze(0) if unbatched else t), unbatched
+
+    @staticmethod
+    def _after_load(module: "RNNCompensator", incompatible) -> None:
+        module._pending = bool(module.pending)  # read once here, never in the loop
+
+    def sensitivity(self) -> Tensor:
+        """A copy of P(k) = d yhat(k) / dV (B, Y, Y, H) of the last forward (Eq. 20)."""
+        return self.dy_dV.clone()
 
     def forward(self, u: Tensor) -> Tensor:
-        """yhat(k) (B, Y) from u(k) (B, U); advances the histories and the sensitivity P(k)."""
-        u = self._check_input("u", u, self.n_u)
+        """yhat(k) (B, Y) from u(k) (B, U); advances the histories and the sensitivity P(k).
+
+        With batch == 1, u of shape (U,) gives (Y,). The result is the caller's own tensor.
+        """
+        u, unbatched = self._check_input("u", u, self.n_u)
         x = torch.cat((u, self.u_last, self.y_last, self.y_last2), dim=-1)  # (B, X)     Eq. 7
         h = torch.sigmoid(self.lam * torch.bmm(self.W, x.unsqueeze(-1)).squeeze(-1))  # (B, H)
         y = torch.bmm(self.V, h.unsqueeze(-1)).squeeze(-1)  # (B, Y)                     Eq. 6
         with torch.no_grad():
-            hd = h.detach()
+            hd = h.detach().clone()  # own storage: nothing done to the state touches the graph
             P = self._sensitivity(hd)
             if self.check_autograd and not self.truncate:
                 self._autograd_check(u.detach(), P)
             self._P_spare, self.dy_dV_prev, self.dy_dV = self.dy_dV_prev, self.dy_dV, P
-            self.h_last, self.x_last = hd, x.detach()
-            self.steps = self.steps + 1
-        self.u_last, self.y_last2, self.y_last = u.clone(), self.y_last, y
-        return y
+            self.h_last, self.x_last = hd, x.detach().clone()
+        # Histories are detached copies: no graph grows across steps, and nothing the caller
+        # does to the returned y can rewrite them.
+        self.u_last, self.y_last2, self.y_last = u.detach().clone(), self.y_last, y.detach().clone()
+        self._pending = True
+        self.pending.fill_(True)
+        return y.squeeze(0) if unbatched else y
 
     def _sensitivity(self, h: Tensor) -> Tensor:
         """P(k) = delta h(k) + Q(k), Q(k) = A1 P(k-1) + A2 P(k-2), (B, Y, Y, H), Eq. 20.
@@ -239,7 +293,10 @@ class RNNCompensator(nn.Module):
         return self._P_spare
 
     def refresh_rate_terms(self) -> None:
-        """Recompute ``q_terms`` from dy_dV and h_last (only needed after writing them by hand)."""
+        """Recompute ``q_terms`` from dy_dV and h_last, after writing them by hand; the state
+        then stands for a forward, so one ``adapt`` may follow."""
+        self._pending = True
+        self.pending.fill_(True)
         Q = self.dy_dV.clone()
         torch.diagonal(Q, dim1=1, dim2=2).sub_(self.h_last.unsqueeze(-1))
         self.q_terms[:, 0] = Q.square().sum((1, 2, 3))
@@ -269,8 +326,9 @@ class RNNCompensator(nn.Module):
     # ------------------------------------------------------------- training law
     def grad_V(self, r: Tensor) -> Tensor:
         """df/dV (B, Y, H) of Eq. 21 for the last forward, r = d - yhat(k) (B, Y)."""
-        r = self._check_input("r", r, self.n_y)
-        return -self._r_dot_p(r)
+        r, unbatched = self._check_input("r", r, self.n_y)
+        g = -self._r_dot_p(r)
+        return g.squeeze(0) if unbatched else g
 
     def _r_dot_p(self, r: Tensor) -> Tensor:
         """sum_n r_n P[n, i, j], (B, Y, H)."""
@@ -289,16 +347,26 @@ class RNNCompensator(nn.Module):
         """Eq. 23 with its guard: (alpha (B,), fell_back (B,) bool)."""
         hh, qq = self._rate_terms()
         den = hh + qq  # ||h||^2 + sum_i ||A J_i||_F^2
+        c = self.rate_scale
         if self.truncate:
-            return 2 / den, torch.zeros_like(den, dtype=torch.bool)
+            return c / den, torch.zeros_like(den, dtype=torch.bool)
         s, SS = self.q_terms[:, 1], self.q_terms[:, 2]  # sum_n A_n J_n h; ||A sum_n J_n||_F^2
         exact_nlms = qq == 0
         small = (s.abs() <= self.guard_tol * qq.sqrt() * hh.sqrt()) & ~exact_nlms
         use = ~(exact_nlms | small)
         corr = torch.where(use, SS / torch.where(use, s, torch.ones_like(s)), torch.zeros_like(s))
-        rate = 2 * (1 + corr) / den
+        bracket = 1 + corr
+        if self.bracket_max is not None:
+            bracket = bracket.clamp(max=self.bracket_max)
+        rate = c * bracket / den
         bad = small | ~torch.isfinite(rate) | (rate <= 0)
-        return torch.where(bad, 2 / den, rate), bad
+        return torch.where(bad, c / den, rate), bad
+
+    def bracket(self) -> Tensor:
+        """Eq. 23's bracket 1 + ||S||^2 / s of the last forward, unguarded and unbounded (B,)
+        (1 where Q = 0); for diagnostics."""
+        s, SS = self.q_terms[:, 1], self.q_terms[:, 2]
+        return torch.where(self.q_terms[:, 0] == 0, torch.ones_like(s), 1 + SS / s)
 
     def conic_rate(self) -> Tensor:
         """alpha(k) of Eq. 23 (guarded) for the last forward, (B,)."""
@@ -311,18 +379,25 @@ class RNNCompensator(nn.Module):
         no = torch.zeros(self.batch, dtype=torch.bool, device=self.V.device)
         if self.law == "nlms":
             hh, qq = self._rate_terms()
-            return 2 / (hh + qq), no
+            return self.rate_scale / (hh + qq), no
         return torch.full((self.batch,), self.lr, dtype=self.V.dtype, device=self.V.device), no
 
     @torch.no_grad()
     def adapt(self, r: Tensor, active: Tensor | None = None) -> Tensor:
         """Apply Eq. 22 for the last forward: ``V <- V - beta alpha df/dV``; returns alpha (B,).
 
-        r: (B, Y) the estimation error d - yhat(k) (in the closed loop, from Eq. 15).
+        r: (B, Y) the estimation error d - yhat(k) (in the closed loop, from Eq. 15); (Y,)
+            when batch == 1.
         active: optional (B,) bool; networks where it is False, or whose r is not finite, are
             left untouched (their alpha is still returned) and count no guard event.
+
+        V (and W with train_w) are replaced, not written into, so an autograd graph through
+        an earlier yhat stays valid. Raises RuntimeError unless a forward came before.
         """
-        r = self._check_input("r", r, self.n_y)
+        if not self._pending:
+            raise RuntimeError("RNNCompensator.adapt needs a forward first: call net(u) for step k, then "
+                               "net.adapt(r) once (a second adapt would re-apply a stale gradient)")
+        r, unbatched = self._check_input("r", r, self.n_y)
         alpha, fell_back = self.learning_rate()
         ok = torch.isfinite(r).all(-1) & torch.isfinite(alpha)
         if active is not None:
@@ -334,11 +409,35 @@ class RNNCompensator(nn.Module):
             # recurrent sensitivity for W).
             hp = self.lam * self.h_last * (1 - self.h_last)
             g = (self.V.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) * hp  # (B, H)
-            self.W.add_(self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2))
-        self.V.add_(step[:, None, None] * self._r_dot_p(r0))  # V - step * df/dV
+            self.W = self.W + self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2)
+        self.V = self.V + step[:, None, None] * self._r_dot_p(r0)  # V - step * df/dV
         self.guard_count += (fell_back & ok).to(torch.int64)
-        return alpha
+        self._pending = False
+        self.pending.fill_(False)
+        return alpha.squeeze(0) if unbatched else alpha
+
+    def select(self, index: Tensor | Sequence[int]) -> "RNNCompensator":
+        """A compensator holding the networks ``index`` of this batch (weights, histories,
+        sensitivities, guard counts and betas, copied), e.g. to drop diverged rollouts.
+
+        index: integer indices or a (B,) bool mask.
+        """
+        idx = torch.as_tensor(index, device=self.V.device)
+        if idx.dtype == torch.bool:
+            if idx.shape != (self.batch,):
+                raise ValueError(f"a boolean index must have shape ({self.batch},), got {tuple(idx.shape)}")
+            idx = idx.nonzero().flatten()
+        idx = idx.to(torch.int64).flatten()
+        if idx.numel() == 0 or bool(((idx < -self.batch) | (idx >= self.batch)).any()):
+            raise ValueError(f"index must name at least one of the {self.batch} networks, got {idx.tolist()}")
+        new = copy.copy(self)
+        new._buffers = {name: None if b is None else (b[idx].clone() if b.ndim else b.clone())
+                        for name, b in self._buffers.items()}
+        new._parameters, new._modules = {}, {}
+        new.batch = int(idx.numel())
+        return new
 
     def extra_repr(self) -> str:
         return (f"n_u={self.n_u}, n_y={self.n_y}, n_hidden={self.n_hidden}, batch={self.batch}, "
-                f"lam={self.lam}, law={self.law!r}, truncate={self.truncate}, train_w={self.train_w}")
+                f"lam={self.lam}, law={self.law!r}, rate_scale={self.rate_scale}, bracket_max={self.bracket_max}, "
+                f"truncate={self.truncate}, train_w={self.train_w}")

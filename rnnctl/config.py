@@ -15,9 +15,9 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from .compensator import INITS, LAWS
-from .controller import JURY_REGION, gains_from_frequency
+from .controller import JURY_REGION, gains_from_frequency, in_jury_region
 from .faults import FAULT_TYPES, make_fault
-from .rollout import SIGNALS
+from .rollout import DEFAULT_RECORD, SIGNALS
 from .trajectory import GAIT_AMPLITUDE, THETA0_PAPER
 
 CONTROLLERS = ("pd", "pd_rnn")
@@ -78,7 +78,7 @@ class ControllerConfig:
                   f"controller.omega_n (rad/s) and controller.zeta must be > 0, got {self.omega_n}, {self.zeta}")
         else:
             kp, kd = self.kp, self.kd
-            _need(kp > 0 and 0 < kd < 2 and kp + 2 * kd < 4,
+            _need(bool(in_jury_region(kp, kd)),
                   f"controller.kp={kp}, controller.kd={kd} lie outside the Jury stability region {JURY_REGION}")
 
 
@@ -97,6 +97,11 @@ class RNNConfig:
     train_w: bool = False  # also train W by a plain gradient with rate lr_w
     lr_w: float = 0.0
     guard_tol: float = 1e-3  # relative threshold of the Eq. 23 guard
+    # The constant c of Eq. 23, alpha = c (1 + ||S||^2 / s) / den, in (0, 2]: 2 as printed; 1
+    # is the reading the paper's proof supports (README). Also scales the nlms law.
+    rate_scale: float = 2.0
+    # Beyond the paper: cap Eq. 23's bracket 1 + ||S||^2 / s at this value (>= 1); null: unbounded.
+    bracket_max: Optional[float] = None
 
     def __post_init__(self):
         _need(isinstance(self.hidden, int) and self.hidden >= 1, f"rnn.hidden must be an integer >= 1, got {self.hidden}")
@@ -108,6 +113,10 @@ class RNNConfig:
         _need(_finite_pos(self.lr), f"rnn.lr must be > 0, got {self.lr}")
         _need(not self.train_w or _finite_pos(self.lr_w), "rnn.train_w=true needs rnn.lr_w > 0")
         _need(self.guard_tol >= 0, f"rnn.guard_tol must be >= 0, got {self.guard_tol}")
+        _need(_finite_pos(self.rate_scale) and self.rate_scale <= 2,
+              f"rnn.rate_scale (the constant c of Eq. 23) must lie in (0, 2]; 2 is the printed value, got {self.rate_scale}")
+        _need(self.bracket_max is None or (math.isfinite(self.bracket_max) and self.bracket_max >= 1),
+              f"rnn.bracket_max must be a number >= 1, or null for the paper's unbounded bracket, got {self.bracket_max}")
 
 
 @dataclass
@@ -173,12 +182,14 @@ class SimConfig:
     device: str = "cpu"
     dtype: str = "float64"  # float64 | float32
     threads: int = 0  # torch intra-op threads for this job; 0: all cores
-    record: list[str] = field(default_factory=lambda: ["theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r",
-                                                       "d", "alpha"])
+    record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     angle_bound: float = 100.0  # rad; |theta| past it = diverged
     velocity_bound: float = 1000.0  # rad/s; |thd| past it = diverged
     recovery_tol: float = 0.01  # rad, max_j |e_j| threshold of the recovery time
+    # rad: a rollout whose max_j |e_j| over the run exceeds it has failed ("tracking"); 0.3 rad
+    # (17 degrees) is 2.5 times the worst PD error of the paper cases (README).
+    failure_tol: float = 0.3
     progress: Optional[bool] = None  # progress bar; null: when attached to a terminal
     checkpoint_every: int = 0  # steps between checkpoints/step_<k>.pt in the run dir; 0: none
 
@@ -202,6 +213,7 @@ class SimConfig:
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")
         _need(_finite_pos(self.angle_bound) and _finite_pos(self.velocity_bound), "sim.angle_bound and sim.velocity_bound must be > 0")
         _need(_finite_pos(self.recovery_tol), f"sim.recovery_tol must be > 0 rad, got {self.recovery_tol}")
+        _need(_finite_pos(self.failure_tol), f"sim.failure_tol must be > 0 rad, got {self.failure_tol}")
         _need(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0,
               f"sim.checkpoint_every must be an integer >= 0 (0: no checkpoints), got {self.checkpoint_every}")
 
@@ -286,3 +298,28 @@ def to_app_config(cfg: DictConfig) -> AppConfig:
     if not isinstance(obj, AppConfig):
         raise ConfigError("the config does not follow the rnnctl schema (base_config missing from the defaults list)")
     return obj
+
+
+def compose(*overrides: str, config_dir: str | None = None) -> AppConfig:
+    """The validated AppConfig of ``train_sim.py`` with these command-line overrides, for use
+    from Python (a notebook, a script): ``compose("experiment=beta_sweep", "sim.steps=200")``.
+
+    config_dir: the configs/ folder (default: the one beside the rnnctl package, as in a
+    checkout or an editable install).
+    """
+    from pathlib import Path
+
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    d = Path(config_dir) if config_dir else Path(__file__).resolve().parents[1] / "configs"
+    if not (d / "config.yaml").is_file():
+        raise ConfigError(f"no configs/config.yaml at {d}; pass config_dir= the project's configs folder")
+    register_configs()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(d), version_base="1.3"):
+            return to_app_config(hydra_compose("config", overrides=list(overrides)))
+    finally:
+        GlobalHydra.instance().clear()

@@ -24,15 +24,21 @@ import torch
 from torch import Tensor
 
 from .biped import BipedModel, dynamics_terms
+from .plant import backward_velocity
 
 JURY_REGION = "KP > 0, 0 < KD < 2 and KP + 2 KD < 4"
+
+
+def in_jury_region(kp, kd) -> Tensor:
+    """Elementwise: do (KP, KD) make Eq. 16 stable? (the one place the inequality is written)"""
+    kp_t, kd_t = torch.as_tensor(kp, dtype=torch.float64), torch.as_tensor(kd, dtype=torch.float64)
+    return (kp_t > 0) & (kd_t > 0) & (kd_t < 2) & (kp_t + 2 * kd_t < 4)
 
 
 def check_jury(kp, kd) -> None:
     """Raise ValueError unless every (KP, KD) pair lies in the Jury stability region."""
     kp_t, kd_t = torch.as_tensor(kp, dtype=torch.float64), torch.as_tensor(kd, dtype=torch.float64)
-    ok = (kp_t > 0) & (kd_t > 0) & (kd_t < 2) & (kp_t + 2 * kd_t < 4)
-    if not bool(ok.all()):
+    if not bool(in_jury_region(kp_t, kd_t).all()):
         raise ValueError(
             f"PD gains KP={kp_t.tolist()}, KD={kd_t.tolist()} make the discrete error dynamics "
             f"z^2 + (KP + KD - 2) z + (1 - KD) unstable; choose gains with {JURY_REGION}"
@@ -60,24 +66,53 @@ def gains_from_frequency(omega_n: float, zeta: float, dt: float) -> tuple[float,
     return kp, kd
 
 
+def filtered_error(e_next: Tensor, e: Tensor, e_prev: Tensor, kp, kd) -> Tensor:
+    """r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1), Eq. 15 (rad per step).
+
+    The RNN's training signal in any loop closed by the PD law of Eq. 13: with the nominal
+    model exact, r(k) = d(k) - yhat(k). e_*: (..., n) errors in rad; kp, kd: floats or
+    tensors that broadcast against them (a (B,) gain needs ``[:, None]``).
+    """
+    return e_next + (kp + kd - 2) * e + (1 - kd) * e_prev
+
+
+def _gain_tensor(name: str, g, fk) -> Tensor:
+    t = torch.as_tensor(g, **fk)
+    if t.ndim > 2 or (t.ndim == 2 and t.shape[-1] != 6):
+        raise ValueError(f"{name} must be a float, a (B,) tensor (one gain per rollout) or a (B, 6) / (1, 6) "
+                         f"tensor (per rollout and joint), got shape {tuple(t.shape)}")
+    return t
+
+
 class ComputedTorquePD:
-    """Eq. 13-14 on the nominal model, with gains shared by the batch or per rollout.
+    """Eq. 13-14 on the nominal model, with gains shared by the batch or per rollout and joint.
 
     Args:
         model: the nominal robot the controller believes in (faults do not change it).
         dt: sampling period Ts, s.
-        kp, kd: dimensionless discrete gains (floats, or (B,) tensors for per-rollout gains);
-            rejected outside the Jury region.
+        kp, kd: dimensionless discrete gains, each a float (shared), a (B,) tensor (one per
+            rollout) or a (B, 6) / (1, 6) tensor (per rollout and joint; (1, 6): per joint,
+            shared by the batch). A 1-D tensor is always per rollout: per-joint gains are
+            (1, 6). Rejected outside the Jury region; :meth:`check_batch` checks the shapes
+            against a batch.
     """
 
     def __init__(self, model: BipedModel, dt: float, kp: float | Tensor, kd: float | Tensor):
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt (the sampling period Ts) must be a positive number of seconds, got {dt!r}")
-        check_jury(kp, kd)
-        self.model, self.dt = model, float(dt)
         fk = {"dtype": model.dtype, "device": model.device}
-        self.kp = torch.as_tensor(kp, **fk)
-        self.kd = torch.as_tensor(kd, **fk)
+        self.kp, self.kd = _gain_tensor("kp", kp, fk), _gain_tensor("kd", kd, fk)
+        check_jury(self.kp.cpu(), self.kd.cpu())
+        self.model, self.dt = model, float(dt)
+
+    def check_batch(self, batch: int) -> None:
+        """Raise ValueError unless the gains fit a batch of ``batch`` rollouts."""
+        for name, g in (("kp", self.kp), ("kd", self.kd)):
+            if g.ndim == 1 and g.shape[0] != batch:
+                raise ValueError(f"{name} has shape {tuple(g.shape)}: a 1-D gain is one per rollout and needs "
+                                 f"shape ({batch},); for per-joint gains pass shape (1, 6) or ({batch}, 6)")
+            if g.ndim == 2 and g.shape[0] not in (1, batch):
+                raise ValueError(f"{name} has shape {tuple(g.shape)}; per-joint gains need (1, 6) or ({batch}, 6)")
 
     @classmethod
     def from_frequency(cls, model: BipedModel, dt: float, omega_n: float, zeta: float = 1.0) -> "ComputedTorquePD":
@@ -121,10 +156,9 @@ class ComputedTorquePD:
 
     def nominal_terms(self, theta: Tensor, theta_prev: Tensor, trig=None) -> tuple[Tensor, Tensor, Tensor]:
         """Mn, Cn thd, Gn of the nominal model at the measured state (thd by Eq. 10)."""
-        thd = (theta - theta_prev) / self.dt
+        thd = backward_velocity(theta, theta_prev, self.dt)
         return dynamics_terms(self.model.c, self.model.h, theta, thd, trig)
 
     def filtered_error(self, e_next: Tensor, e: Tensor, e_prev: Tensor) -> Tensor:
-        """r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1), Eq. 15 (rad per step)."""
-        kp, kd = self._gain(self.kp), self._gain(self.kd)
-        return e_next + (kp + kd - 2) * e + (1 - kd) * e_prev
+        """r(k) of Eq. 15 with this controller's gains (see :func:`filtered_error`)."""
+        return filtered_error(e_next, e, e_prev, self._gain(self.kp), self._gain(self.kd))

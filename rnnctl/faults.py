@@ -18,6 +18,7 @@ noise does not depend on what else shares its batch.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import ClassVar, Sequence
@@ -48,8 +49,13 @@ class Fault:
     kind: ClassVar[str] = "fault"
 
     def bind(self, batch: int, fk: dict) -> None:
-        """Turn parameters into tensors for a batch of B rollouts (called by FaultSet)."""
+        """Turn parameters into tensors for a batch of B rollouts.
+
+        FaultSet calls it on its own copy of each fault, so a Fault object can be shared by
+        several FaultSets of different batch sizes.
+        """
         self._B, self._fk = batch, fk
+        self._salt = id_salt(self)
         self._onset = self._per_rollout("onset", self.onset)
         if not bool(torch.isfinite(self._onset).all()) or bool((self._onset < 0).any()):
             raise ValueError(f"{self.kind}: onset must be finite and >= 0 s, got {self.onset}")
@@ -57,8 +63,11 @@ class Fault:
             raise ValueError(f"{self.kind}: end ({self.end} s) must come after the onset")
         self._on_min, self._on_max = float(self._onset.min()), float(self._onset.max())
 
-    def _per_rollout(self, name: str, v: Num) -> Tensor:
-        """A scalar or (B,) parameter as a (B,) tensor."""
+    def _per_rollout(self, name: str, v: Num | None = None, lo: float | None = None,
+                     hi: float | None = None) -> Tensor:
+        """The parameter ``name`` (or the value v), a scalar or (B,), as a (B,) tensor, checked
+        to be finite and within [lo, hi] where given."""
+        v = getattr(self, name) if v is None else v
         t = torch.as_tensor(v, **self._fk)
         if t.ndim == 0:
             t = t.expand(self._B)
@@ -66,7 +75,16 @@ class Fault:
             raise ValueError(f"{self.kind}.{name} must be a float or have shape (batch,) = ({self._B},), got {tuple(t.shape)}")
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{self.kind}.{name} must be finite")
+        if (lo is not None and bool((t < lo).any())) or (hi is not None and bool((t > hi).any())):
+            rng = (f"lie in [{lo:g}, {hi:g}]" if lo is not None and hi is not None
+                   else f"be >= {lo:g}" if lo is not None else f"be <= {hi:g}")
+            raise ValueError(f"{self.kind}.{name} must {rng}, got {v if t.numel() <= 8 else 'values outside'}")
         return t
+
+    def _joint_mask(self, name: str) -> Tensor:
+        """The (6,) 0/1 mask of the links or joints listed in the parameter ``name``."""
+        setattr(self, name, tuple(getattr(self, name)))
+        return _joints_mask(getattr(self, name), self._fk)
 
     def active(self, t: float) -> Tensor:
         """(B,) bool: is the fault acting at time t (s)?"""
@@ -122,8 +140,9 @@ class Friction(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self._c = self._per_rollout("coulomb", self.coulomb)[:, None]
-        self._v = self._per_rollout("viscous", self.viscous)[:, None]
+        # Negative friction would feed energy in: not friction.
+        self._c = self._per_rollout("coulomb", lo=0.0)[:, None]
+        self._v = self._per_rollout("viscous", lo=0.0)[:, None]
 
     def torque(self, t, theta, thd, M):
         ph = self.phase(t)
@@ -148,9 +167,8 @@ class MassFault(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self.links = tuple(self.links)
-        self._mask = _joints_mask(self.links, fk)
-        self._factor = self._per_rollout("factor", self.factor)
+        self._mask = self._joint_mask("links")
+        self._factor = self._per_rollout("factor")
         if bool((self._factor <= 0).any()):
             raise ValueError(f"mass.factor must be > 0, got {self.factor}")
 
@@ -176,7 +194,7 @@ class NonlinearFault(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self._mag = self._per_rollout("magnitude", self.magnitude)
+        self._mag = self._per_rollout("magnitude")
 
     def torque(self, t, theta, thd, M):
         on = self._gate(t, self._mag, 0.0)
@@ -199,11 +217,8 @@ class ActuatorLoss(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self.joints = tuple(self.joints)
-        self._mask = _joints_mask(self.joints, fk)
-        self._eff = self._per_rollout("effectiveness", self.effectiveness)
-        if bool(((self._eff < 0) | (self._eff > 1)).any()):
-            raise ValueError(f"actuator.effectiveness must lie in [0, 1], got {self.effectiveness}")
+        self._mask = self._joint_mask("joints")
+        self._eff = self._per_rollout("effectiveness", lo=0.0, hi=1.0)
 
     def actuator_gain(self, t):
         e = self._gate(t, self._eff, 1.0)
@@ -220,9 +235,8 @@ class TorqueBias(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self.joints = tuple(self.joints)
-        self._mask = _joints_mask(self.joints, fk)
-        self._bias = self._per_rollout("bias", self.bias)
+        self._mask = self._joint_mask("joints")
+        self._bias = self._per_rollout("bias")
 
     def torque(self, t, theta, thd, M):
         b = self._gate(t, self._bias, 0.0)
@@ -240,20 +254,18 @@ class SensorFault(Fault):
 
     def bind(self, batch, fk):
         super().bind(batch, fk)
-        self.joints = tuple(self.joints)
-        self._mask = _joints_mask(self.joints, fk)
-        self._bias = self._per_rollout("bias", self.bias)
-        self._std = self._per_rollout("noise_std", self.noise_std)
-        if bool((self._std < 0).any()):
-            raise ValueError(f"sensor.noise_std must be >= 0 rad, got {self.noise_std}")
+        self._mask = self._joint_mask("joints")
+        self._bias = self._per_rollout("bias")
+        self._std = self._per_rollout("noise_std", lo=0.0)
+        self._noisy = bool((self._std > 0).any())  # decided once, not per step
 
     def measure(self, t, step, theta, seeds):
         if self.phase(t) == "off":
             return theta
         on = self.active(t).to(theta.dtype)[:, None]
         out = theta + on * self._mask * self._bias[:, None]
-        if bool((self._std > 0).any()):
-            noise = counter_normal(seeds, step, N_JOINTS, salt=id_salt(self)).to(theta)
+        if self._noisy:
+            noise = counter_normal(seeds, step, N_JOINTS, salt=self._salt).to(theta)
             out = out + on * self._mask * self._std[:, None] * noise
         return out
 
@@ -293,12 +305,32 @@ class FaultSet:
         for f in self.faults:
             if not isinstance(f, Fault):
                 raise ValueError(f"FaultSet takes Fault objects, got {type(f).__name__}")
+        # Bind copies: the caller's Fault objects stay as they were (and reusable).
+        self.faults = [copy.copy(f) for f in self.faults]
+        seen: dict[str, int] = {}
+        for f in self.faults:
             f.bind(self.batch, fk)
+            # Each noise source its own stream: the type's salt plus its ordinal among the
+            # set's faults of that type (two sensor faults on one joint draw different noise).
+            n = seen[f.kind] = seen.get(f.kind, -1) + 1
+            f._salt = (f._salt + 0x2F1 * n) & 0xFFFF
         def uses(hook):
             return [f for f in self.faults if getattr(type(f), hook) is not getattr(Fault, hook)]
 
         self._torque_faults, self._mass_faults = uses("torque"), uses("mass_scale")
         self._gain_faults, self._sensor_faults = uses("actuator_gain"), uses("measure")
+
+    @property
+    def has_sensor_faults(self) -> bool:
+        """Whether the controller may see anything but the true angles."""
+        return bool(self._sensor_faults)
+
+    def acting_by(self, t_last: float) -> Tensor:
+        """(B, F) bool: does fault f act in rollout b at some step up to time ``t_last`` (s),
+        the time of a run's last step ((steps - 1) Ts)? A fault with a later onset never acts."""
+        if not self.faults:
+            return torch.zeros(self.batch, 0, dtype=torch.bool)
+        return torch.stack([f._onset.cpu() <= t_last + 1e-9 for f in self.faults], dim=-1)
 
     @classmethod
     def paper_case(cls, case: int, batch: int = 1, **kw) -> "FaultSet":

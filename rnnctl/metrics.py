@@ -8,7 +8,12 @@ Shape legend: B batch (rollouts), F fault onsets, n = 6 joints.
 * Recovery time after each onset (s): from the onset to the last sample in that segment at
   which ``max_j |e_j|`` exceeds ``recovery_tol`` (rad), plus one period; 0 if it never does;
   None if it still does at the end of the segment (not recovered).
-* Over a batch: the failure (divergence) rate and the CVaR of the per-rollout MSE.
+* The largest error over the run, max_k max_j |e_j(k)| (rad).
+* Failure labels (:func:`label_failures`): "diverged" (non-finite or past the bounds),
+  "tracking" (the largest error passed ``failure_tol``), "worse_than_pd" (a PD+RNN rollout
+  whose whole-run MSE exceeds that of the PD rollout facing the same faults).
+* Per group of rollouts that differ only by seed (:func:`group_summary`): median, p10, p90
+  and worst of the MSE, failure counts, CVaR; over a batch (:func:`batch_summary`).
 
 A rollout that diverged gets ``None`` for its error metrics: they would describe only the part
 of the run before it blew up, and must not pass for a good result.
@@ -16,6 +21,7 @@ of the run before it blew up, and must not pass for a good result.
 from __future__ import annotations
 
 import math
+import re
 
 import torch
 from torch import Tensor
@@ -84,20 +90,31 @@ class TrackingMetrics:
     _STATE = ("sum_first", "n_first", "sum_seg", "n_seg", "_acc", "_n_acc", "_hot", "_next", "emax", "times", "n")
 
     def state_dict(self) -> dict:
-        """Everything accumulated so far (tensors, ints and a list of floats)."""
-        return {k: (getattr(self, k).clone() if isinstance(getattr(self, k), Tensor) else
-                    list(getattr(self, k)) if isinstance(getattr(self, k), list) else getattr(self, k))
-                for k in self._STATE}
+        """Everything accumulated so far (tensors, ints and a list of floats); of the per-sample
+        buffer only the samples taken so far."""
+        out = {}
+        for k in self._STATE:
+            v = getattr(self, k)
+            out[k] = (v[: self.n].clone() if k == "emax" else v.clone()) if isinstance(v, Tensor) else \
+                list(v) if isinstance(v, list) else v
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         missing = [k for k in self._STATE if k not in state]
         if missing:
             raise ValueError(f"metrics state lacks {missing}")
+        n = state["n"]
         for k in self._STATE:
             cur, new = getattr(self, k), state[k]
-            if isinstance(cur, Tensor) and (not isinstance(new, Tensor) or new.shape != cur.shape):
+            want = (n, *cur.shape[1:]) if k == "emax" else getattr(cur, "shape", None)
+            if isinstance(cur, Tensor) and (not isinstance(new, Tensor) or new.shape != want):
                 raise ValueError(f"metrics state {k!r} has the wrong shape for this run")
-            setattr(self, k, new.clone() if isinstance(new, Tensor) else (list(new) if isinstance(new, list) else new))
+            if k == "emax":
+                if n > cur.shape[0]:
+                    raise ValueError("metrics state holds more samples than this run has steps")
+                cur[:n] = new.to(cur.device)
+            else:
+                setattr(self, k, new.clone() if isinstance(new, Tensor) else (list(new) if isinstance(new, list) else new))
 
     def _recovery(self) -> tuple[Tensor, Tensor]:
         """Per (rollout, onset): the last time max|e| exceeded tol in the onset's segment, and
@@ -123,6 +140,7 @@ class TrackingMetrics:
         n_seg, onsets = self.n_seg.cpu(), self.onsets.cpu()
         if F:
             last, seg_end = (x.cpu() for x in self._recovery())
+        worst = self.emax[: self.n].amax(0).cpu() if self.n else torch.zeros(B)
         out = []
         for b in range(B):
             bad = bool(diverged[b])
@@ -151,6 +169,7 @@ class TrackingMetrics:
                 "mse": None if bad else float(mse_j[b].mean()),
                 "mse_per_joint": None if bad else mse_j[b].tolist(),
                 "mse_first20": None if bad else float(first_j[b].mean()),
+                "max_abs_error": None if bad else float(worst[b]),
                 "segments": segs,
                 "recovery_time": rec,
             })
@@ -167,13 +186,94 @@ def cvar(values: Tensor, level: float = 0.9) -> float:
     return float(torch.topk(v, k).values.mean())
 
 
+FAILURES = ("diverged", "tracking", "worse_than_pd")
+
+
+def label_failures(rows: list[dict], failure_tol: float) -> None:
+    """Add ``failed`` (bool) and ``failure`` (None or one of FAILURES) to each row, in place.
+
+    rows: dicts with controller, faults, diverged, mse and max_abs_error (one per rollout).
+    The first label that applies wins: diverged, then tracking (max |e| > failure_tol rad),
+    then worse_than_pd (MSE above that of a PD rollout with the same faults in ``rows``; with
+    several such PD rollouts, as under measurement noise, above their median).
+    """
+    import json
+
+    pd_mse: dict[str, list[float]] = {}
+    for r in rows:
+        if r["controller"] == "pd" and r["mse"] is not None:
+            pd_mse.setdefault(json.dumps(r["faults"], sort_keys=True), []).append(r["mse"])
+    for r in rows:
+        twin = pd_mse.get(json.dumps(r["faults"], sort_keys=True))
+        if r["diverged"]:
+            label = "diverged"
+        elif r["max_abs_error"] is not None and r["max_abs_error"] > failure_tol:
+            label = "tracking"
+        elif r["controller"] != "pd" and twin and r["mse"] > float(torch.tensor(twin).median()):
+            label = "worse_than_pd"
+        else:
+            label = None
+        r["failed"], r["failure"] = label is not None, label
+
+
+def _quantiles(values: list[float], qs=(0.1, 0.5, 0.9)) -> list[float | None]:
+    """Quantiles by linear interpolation between order statistics (numpy's default)."""
+    if not values:
+        return [None] * len(qs)
+    v = torch.tensor(sorted(values), dtype=torch.float64)
+    return [float(torch.quantile(v, q)) for q in qs]
+
+
+GROUP_KEYS = ("controller", "beta", "law", "rate_scale")
+
+
+def group_summary(rows: list[dict], level: float = 0.9) -> list[dict]:
+    """One entry per group of rows with equal (controller, beta, law, rate_scale, faults),
+    in order of first appearance.
+
+    MSE statistics are over the group's rollouts that did not diverge (a diverged rollout has
+    no MSE); n_diverged and n_failed count beside them, so read them together.
+    """
+    import json
+
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        key = tuple(r.get(k) for k in GROUP_KEYS) + (json.dumps(r["faults"], sort_keys=True),)
+        groups.setdefault(key, []).append(r)
+    out = []
+    for key, rs in groups.items():
+        mses = [r["mse"] for r in rs if r["mse"] is not None]
+        p10, med, p90 = _quantiles(mses)
+        f10, f50, f90 = _quantiles([r["mse_first20"] for r in rs if r["mse_first20"] is not None])
+        nseg = max(len(r["segments"]) for r in rs)
+        seg = [_quantiles([r["segments"][i]["mse"] for r in rs if i < len(r["segments"]) and
+                           r["segments"][i]["mse"] is not None]) for i in range(nseg)]
+        n, n_failed = len(rs), sum(1 for r in rs if r.get("failed", r["diverged"]))
+        out.append({
+            **dict(zip(GROUP_KEYS, key[:-1])), "faults": rs[0]["faults"],
+            "label": re.sub(r" seed=-?\d+", "", rs[0]["label"]),
+            "n": n, "mse_median": med, "mse_p10": p10, "mse_p90": p90, "mse_worst": max(mses) if mses else None,
+            "mse_first20_median": f50, "mse_first20_p10": f10, "mse_first20_p90": f90,
+            "segments": [{"t0": rs[0]["segments"][i]["t0"] if i < len(rs[0]["segments"]) else None,
+                          "mse_median": q[1], "mse_p10": q[0], "mse_p90": q[2]} for i, q in enumerate(seg)],
+            "n_diverged": sum(1 for r in rs if r["diverged"]), "n_failed": n_failed,
+            "failures": {f: sum(1 for r in rs if r.get("failure") == f) for f in FAILURES},
+            "failure_rate": n_failed / n,
+            f"cvar{int(level * 100)}_mse": cvar(torch.tensor(mses, dtype=torch.float64), level) if mses else None,
+        })
+    return out
+
+
 def batch_summary(rollouts: list[dict], level: float = 0.9) -> dict:
-    """Failure rate and CVaR of the MSE over the rollouts that did not diverge."""
+    """Failure rate (any failure label; divergence where rows carry no labels) and CVaR of the
+    MSE over the rollouts that did not diverge, across the whole batch (all controllers mixed:
+    see group_summary for statistics per setting)."""
     n = len(rollouts)
-    failed = sum(1 for r in rollouts if r["diverged"])
+    failed = sum(1 for r in rollouts if r.get("failed", r["diverged"]))
     mses = torch.tensor([r["mse"] for r in rollouts if r["mse"] is not None], dtype=torch.float64)
     return {
         "n_rollouts": n,
+        "n_diverged": sum(1 for r in rollouts if r["diverged"]),
         "failure_rate": failed / n if n else 0.0,
         f"cvar{int(level * 100)}_mse": cvar(mses, level) if len(mses) else None,
         "mean_mse": float(mses.mean()) if len(mses) else None,

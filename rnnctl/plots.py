@@ -1,4 +1,10 @@
-"""Figures of a run: the paper's Figs. 6-11 and a posture filmstrip (matplotlib, Agg backend)."""
+"""Figures of a run: the paper's Figs. 6-11 and a posture filmstrip (matplotlib, Agg backend).
+
+Every figure names the rollout it shows. With several seeds per setting, Figs. 6-10 show the
+*representative* PD+RNN rollout (the one whose whole-run MSE is nearest its group's median)
+beside the PD rollout with the same faults; Fig. 11 (written only when the run has several
+beta) shows per beta the median over seeds with a p10-p90 band.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,167 +17,250 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from .biped import LINK_NAMES, BipedModel  # noqa: E402
+from .io import atomic_path  # noqa: E402
 
 COLORS = {"pd": "tab:red", "pd_rnn": "tab:blue", "ref": "k"}
+ONSET_STYLE = dict(color="0.55", ls=":", lw=0.9)
 
 
-def _pick(specs, controller):
-    """Index of the first rollout of a controller (the figures show one of each)."""
-    return next((i for i, s in enumerate(specs) if s.controller == controller), None)
+def host(x) -> np.ndarray:
+    """A tensor (any device, any dtype) as a NumPy array: every host transfer goes through here."""
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-def _onset_lines(ax, specs, i):
+def _name(spec) -> str:
+    return spec.label + ("" if "seed=" in spec.label else f" (seed {spec.seed})" if spec.controller == "pd_rnn" else "")
+
+
+def shown_rollouts(res, specs) -> list[tuple[str, int]]:
+    """(controller, index) of the rollouts Figs. 6-10 show: the representative PD+RNN rollout of
+    the first PD+RNN setting, and the PD rollout facing the same faults (or the first PD one)."""
+    out = []
+    rnn = [i for i, s in enumerate(specs) if s.controller == "pd_rnn"]
+    i_rnn = None
+    if rnn:
+        first = [i for i in rnn if specs[i].group_key == specs[rnn[0]].group_key]
+        ok = [i for i in first if res.metrics[i]["mse"] is not None]
+        if ok:
+            med = float(np.median([res.metrics[i]["mse"] for i in ok]))
+            i_rnn = min(ok, key=lambda i: (abs(np.log(res.metrics[i]["mse"] / med)) if med > 0 else 0, i))
+        else:
+            i_rnn = first[0]
+    pds = [i for i, s in enumerate(specs) if s.controller == "pd"]
+    if pds:
+        same = [i for i in pds if i_rnn is not None and specs[i].fault_key == specs[i_rnn].fault_key]
+        out.append(("pd", (same or pds)[0]))
+    if i_rnn is not None:
+        out.append(("pd_rnn", i_rnn))
+    return out
+
+
+def _onset_lines(ax, specs, i, label: bool = False) -> None:
+    first = True
     for f in specs[i].faults:
         if f.get("onset", 0) > 0:
-            ax.axvline(f["onset"], color="0.6", ls=":", lw=0.8)
+            ax.axvline(f["onset"], **ONSET_STYLE, label=("fault onset" if label and first else None))
+            first = False
 
 
-def _per_joint(res, specs, out: Path, name: str, title: str, ylabel: str, draw) -> Path:
+def _per_joint(res, specs, shown, out: Path, name: str, title: str, ylabel: str, draw, log: bool = False) -> Path:
     """A 3 x 2 grid, one panel per joint; ``draw(ax, t, j)`` fills panel j."""
-    t = res.times.numpy()
+    t = host(res.times)
     fig, axes = plt.subplots(3, 2, figsize=(10, 7.5), sharex=True)
+    ref_i = shown[-1][1] if shown else 0
     for j, ax in enumerate(axes.flat):
         draw(ax, t, j)
-        _onset_lines(ax, specs, 0)
+        _onset_lines(ax, specs, ref_i, label=(j == 0))
         ax.set_title(f"link {j + 1} ({LINK_NAMES[j]})", fontsize=9)
         ax.set_ylabel(ylabel)
+        if log:
+            ax.set_yscale("log")
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(title)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title + "\n" + "; ".join(f"{c}: {_name(specs[i])}" for c, i in shown), fontsize=10)
     fig.tight_layout()
     return _save(fig, out / name)
 
 
-def _one_of_each(specs):
-    """(controller, rollout index) for the first PD and the first PD+RNN rollout present."""
-    return [(c, i) for c in ("pd", "pd_rnn") if (i := _pick(specs, c)) is not None]
-
-
 def fig_tracking(res, specs, out: Path) -> Path:
     """Figs. 6 and 8: actual and desired joint angles."""
-    def draw(ax, t, j):
-        ax.plot(t, res.signals["theta_d"][:, 0, j].numpy(), color=COLORS["ref"], lw=1.2, ls="--", label="desired")
-        for c, i in _one_of_each(specs):
-            ax.plot(t, res.signals["theta"][:, i, j].numpy(), color=COLORS[c], lw=1, label=specs[i].label)
+    shown = shown_rollouts(res, specs)
+    th, thd = host(res.signals["theta"]), host(res.signals["theta_d"])
 
-    return _per_joint(res, specs, out, "fig6_8_tracking.png", "Actual and desired joint angles (cf. paper Figs. 6, 8)",
-                      "angle (rad)", draw)
+    def draw(ax, t, j):
+        ax.plot(t, thd[:, shown[-1][1] if shown else 0, j], color=COLORS["ref"], lw=1.2, ls="--", label="desired")
+        for c, i in shown:
+            ax.plot(t, th[:, i, j], color=COLORS[c], lw=1, label=c)
+
+    return _per_joint(res, specs, shown, out, "fig6_8_tracking.png",
+                      "Actual and desired joint angles (cf. paper Figs. 6, 8)", "angle (rad)", draw)
 
 
 def fig_squared_error(res, specs, out: Path) -> Path:
     """Figs. 7 and 9: squared tracking error, PD against PD+RNN."""
-    def draw(ax, t, j):
-        for c, i in _one_of_each(specs):
-            ax.semilogy(t, np.maximum(res.signals["e"][:, i, j].numpy() ** 2, 1e-16), color=COLORS[c], lw=0.9,
-                        label=specs[i].label)
+    shown = shown_rollouts(res, specs)
+    e2 = host(res.signals["e"]) ** 2
+    k0 = 1 if e2.shape[0] > 1 else 0  # e(0) = 0 exactly: a log axis has no place for it
 
-    return _per_joint(res, specs, out, "fig7_9_squared_error.png", "Squared tracking error (cf. paper Figs. 7, 9)",
-                      "e^2 (rad^2)", draw)
+    def draw(ax, t, j):
+        for c, i in shown:
+            ax.plot(t[k0:], np.maximum(e2[k0:, i, j], 1e-30), color=COLORS[c], lw=0.9, label=c)
+
+    return _per_joint(res, specs, shown, out, "fig7_9_squared_error.png",
+                      "Squared tracking error (cf. paper Figs. 7, 9)", "e^2 (rad^2)", draw, log=True)
 
 
 def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
     """Fig. 10: the RNN's output against the true fault term for one link, and r(k)."""
-    i = _pick(specs, "pd_rnn")
-    if i is None or not {"y_hat", "d", "r"} <= set(res.signals):
+    shown = [i for c, i in shown_rollouts(res, specs) if c == "pd_rnn"]
+    if not shown or not {"y_hat", "d", "r"} <= set(res.signals):
         return None
-    t, j = res.times.numpy(), link - 1
+    i, t, j = shown[0], host(res.times), link - 1
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    a1.plot(t, res.signals["d"][:, i, j].numpy(), color="k", lw=1.2, label="true d(k) (fault + disturbance)")
-    a1.plot(t, res.signals["y_hat"][:, i, j].numpy(), color=COLORS["pd_rnn"], lw=0.9, ls="--", label="RNN output yhat(k)")
+    a1.plot(t, host(res.signals["d"][:, i, j]), color="k", lw=1.2, label="true d(k) (fault + disturbance)")
+    a1.plot(t, host(res.signals["y_hat"][:, i, j]), color=COLORS["pd_rnn"], lw=0.9, ls="--",
+            label="RNN output yhat(k)")
     a1.set_ylabel("rad per step")
-    a1.legend(fontsize=8)
-    a2.plot(t, res.signals["r"][:, i, j].numpy(), color="tab:green", lw=0.9)
+    a2.plot(t, host(res.signals["r"][:, i, j]), color="tab:green", lw=0.9)
     a2.set_ylabel("r(k) (rad per step)")
     a2.set_xlabel("time (s)")
     for ax in (a1, a2):
-        _onset_lines(ax, specs, i)
-    fig.suptitle(f"Compensation and estimation error of the RNN, link {link} (cf. paper Fig. 10)")
+        _onset_lines(ax, specs, i, label=ax is a1)
+    a1.legend(fontsize=8)
+    fig.suptitle(f"Compensation and estimation error of the RNN, link {link} (cf. paper Fig. 10)\n{_name(specs[i])}",
+                 fontsize=10)
     fig.tight_layout()
     return _save(fig, out / "fig10_compensation.png")
 
 
-def fig_beta(res, specs, out: Path, n: int = 20) -> Path | None:
-    """Fig. 11: the mean squared error over the first n steps, per beta, and its average against beta."""
-    if "e" not in res.signals:
+def _key(g: dict) -> tuple:
+    import json
+
+    return (g["controller"], g["beta"], g["law"], g["rate_scale"], json.dumps(g["faults"], sort_keys=True))
+
+
+def beta_curves(groups: list[dict]) -> dict[float, dict]:
+    """Per beta of the PD+RNN groups (first fault setting): first-20-step MSE median and
+    p10/p90 over seeds, and the failures."""
+    rnn = [g for g in groups if g["controller"] == "pd_rnn"]
+    if not rnn:
+        return {}
+    key = rnn[0]["faults"]
+    return {g["beta"]: g for g in sorted((g for g in rnn if g["faults"] == key), key=lambda g: g["beta"])}
+
+
+def draw_beta_panel(ax, curves: dict[float, dict], color, label: str) -> None:
+    """Median first-20-step MSE against beta with its p10-p90 band; x marks betas where every
+    rollout failed, and the failure counts n/N go beside each point."""
+    bs = [b for b, g in curves.items() if g["mse_first20_median"] is not None]
+    if bs:
+        med = [curves[b]["mse_first20_median"] for b in bs]
+        ax.fill_between(bs, [curves[b]["mse_first20_p10"] for b in bs], [curves[b]["mse_first20_p90"] for b in bs],
+                        color=color, alpha=0.2, lw=0)
+        ax.plot(bs, med, "o-", color=color, label=f"{label}: median, p10-p90 band")
+        for b, m in zip(bs, med):
+            g = curves[b]
+            if g["n_failed"]:
+                ax.annotate(f"{g['n_failed']}/{g['n']} failed", (b, m), textcoords="offset points", xytext=(4, 6),
+                            fontsize=7, color=color)
+    for b, g in curves.items():
+        if g["mse_first20_median"] is None:
+            ax.plot([b], [ax.get_ylim()[1] if bs else 1.0], "x", color=color, ms=9)
+            ax.annotate("all diverged", (b, ax.get_ylim()[1] if bs else 1.0), fontsize=7, color=color)
+    ax.set_yscale("log")
+    ax.set_xlabel("beta")
+    ax.set_ylabel("MSE over the first 20 steps (rad^2)")
+
+
+def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 20) -> Path | None:
+    """Fig. 11, only where the run has several beta: mean_j e_j^2 over the first n steps (the
+    median over seeds per beta), and the first-n-step MSE against beta (median, p10-p90)."""
+    curves = beta_curves(groups or [])
+    if len(curves) < 2 or "e" not in res.signals:
         return None
-    t = res.times.numpy()[:n]
-    e2 = (res.signals["e"][:n] ** 2).mean(-1).numpy()  # (n, B): mean over the 6 joints
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    t_all = host(res.times)
+    keep = [i for i, t in enumerate(t_all) if 0 < t <= n * res.dt + 1e-12]  # samples of k = 1..n, any record_every
+    e2 = (host(res.signals["e"])[keep] ** 2).mean(-1)  # (n', B)
+    t = t_all[keep]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.4))
     cmap = plt.get_cmap("viridis")
-    rnn = [i for i, s in enumerate(specs) if s.controller == "pd_rnn"]
-    for k, i in enumerate(rnn):
-        a1.semilogy(t, np.maximum(e2[:, i], 1e-16), color=cmap(k / max(len(rnn) - 1, 1)), label=specs[i].label)
-    pd = _pick(specs, "pd")
-    if pd is not None:
-        a1.semilogy(t, np.maximum(e2[:, pd], 1e-16), color=COLORS["pd"], ls="--", label="pd")
+    for k, (b, g) in enumerate(curves.items()):
+        idx = [i for i, s in enumerate(specs) if s.controller == "pd_rnn" and s.group_key == _key(g)
+               and not bool(res.diverged[i])]
+        if idx:
+            a1.plot(t, np.median(e2[:, idx], axis=1), color=cmap(k / max(len(curves) - 1, 1)), label=f"beta={b:g}")
+    pd = [i for c, i in shown_rollouts(res, specs) if c == "pd"]
+    if pd:
+        a1.plot(t, e2[:, pd[0]], color=COLORS["pd"], ls="--", label="pd")
+    a1.set_yscale("log")
     a1.set_xlabel("time (s)")
-    a1.set_ylabel("mean_j e_j^2 (rad^2)")
-    a1.legend(fontsize=7)
-    a1.set_title(f"first {n} steps")
-    betas = [specs[i].beta for i in rnn if not bool(res.diverged[i])]
-    vals = [max(res.metrics[i]["mse_first20"], 1e-16) for i in rnn if not bool(res.diverged[i])]  # e(1)..e(20)
-    if vals:
-        a2.semilogy(betas, vals, "o-", color=COLORS["pd_rnn"])
-    else:
-        a2.text(0.5, 0.5, "no PD+RNN rollout that did not diverge", ha="center", transform=a2.transAxes)
-    div = [specs[i].beta for i in rnn if bool(res.diverged[i])]
-    for b in div:
-        a2.axvline(b, color="tab:red", ls=":", lw=1)
-    a2.set_xlabel("beta")
-    a2.set_ylabel(f"MSE over the first {n} steps (rad^2)")
-    a2.set_title("red dotted: diverged" if div else "")
+    a1.set_ylabel("mean_j e_j^2 (rad^2), median over seeds")
+    if a1.get_legend_handles_labels()[0]:
+        a1.legend(fontsize=7)
+    a1.set_title(f"first {n} steps", fontsize=9)
+    rs = next(iter(curves.values()))["rate_scale"]
+    draw_beta_panel(a2, curves, COLORS["pd_rnn"], f"rate_scale c = {rs:g}")
+    if a2.get_legend_handles_labels()[0]:
+        a2.legend(fontsize=7)
+    a2.set_title(f"{next(iter(curves.values()))['n']} seeds per beta", fontsize=9)
     fig.suptitle("Tracking error of RNN compensation with different beta (cf. paper Fig. 11)")
     fig.tight_layout()
     return _save(fig, out / "fig11_beta.png")
 
 
 def fig_posture(res, specs, model: BipedModel, out: Path, frames: int = 9) -> Path | None:
-    """A filmstrip of stick figures over the run (actual in colour, reference in grey)."""
+    """A filmstrip of stick figures over the run: actual (solid) over the reference (dashed)."""
     if "theta" not in res.signals or "theta_d" not in res.signals:
         return None
-    i = _pick(specs, "pd_rnn")
-    i = 0 if i is None else i
+    shown = shown_rollouts(res, specs)
+    c, i = shown[-1] if shown else ("pd", 0)
     T = res.times.shape[0]
     ks = np.linspace(0, T - 1, frames).astype(int)
     m = model.to(dtype=torch.float64, device="cpu")
-    pts = m.joint_positions(res.signals["theta"][ks, i].double().cpu()).numpy()  # (F, 8, 2)
-    ref = m.joint_positions(res.signals["theta_d"][ks, i].double().cpu()).numpy()
-    fig, ax = plt.subplots(figsize=(13, 3.4))
+    pts = host(m.joint_positions(res.signals["theta"][ks, i].double().cpu()))  # (F, 8, 2) m
+    ref = host(m.joint_positions(res.signals["theta_d"][ks, i].double().cpu()))
+    fig, ax = plt.subplots(figsize=(13, 3.8))
     chains = [[7, 0, 1, 2, 3], [2, 4, 5, 6]]  # stance toe-ankle-knee-hip-trunk; hip-knee-ankle-foot
     span = 1.1
     for f, k in enumerate(ks):
         dx = f * span
-        for P, col, lw in ((ref, "0.75", 3.0), (pts, COLORS["pd_rnn"] if specs[i].controller == "pd_rnn" else COLORS["pd"], 1.6)):
-            for c in chains:
-                ax.plot(P[f, c, 0] + dx, P[f, c, 1], color=col, lw=lw, solid_capstyle="round")
-        ax.text(dx, -0.42, f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
+        for c_ in chains:
+            ax.plot(pts[f, c_, 0] + dx, pts[f, c_, 1], color=COLORS[c], lw=2.2, solid_capstyle="round",
+                    label="actual" if f == 0 and c_ is chains[0] else None)
+            ax.plot(ref[f, c_, 0] + dx, ref[f, c_, 1], color="k", lw=0.9, ls="--",
+                    label="reference" if f == 0 and c_ is chains[0] else None)
+        ax.text(dx, -0.45, f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
     ax.axhline(0, color="0.4", lw=0.8)
+    ax.plot([-0.5, 0.0], [0.9, 0.9], color="k", lw=2)  # scale bar
+    ax.text(-0.25, 0.93, "0.5 m", ha="center", fontsize=8)
     ax.set_aspect("equal")
-    ax.set_ylim(-0.5, 1.0)
+    ax.set_ylim(-0.55, 1.05)
     ax.axis("off")
-    ax.set_title(f"Posture over time, {specs[i].label} (grey: reference)", fontsize=10)
+    ax.legend(loc="upper right", fontsize=8, ncols=2)
+    ax.set_title(f"Posture over time, {_name(specs[i])}. Angles absolute from the upward vertical (MODEL.md); "
+                 "the single-support model has no ground contact, so the swing ankle may pass below the line",
+                 fontsize=9)
     fig.tight_layout()
     return _save(fig, out / "posture_filmstrip.png")
 
 
 def _save(fig, path: Path) -> Path:
-    from .app import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format=path.suffix.lstrip("."))
     plt.close(fig)
     return path
 
 
-def make_all(res, specs, model, out: Path) -> list[Path]:
+def make_all(res, specs, model, out: Path, groups: list[dict] | None = None) -> list[Path]:
     """Every figure the recorded signals allow; returns the paths written."""
     paths = []
     if {"theta", "theta_d"} <= set(res.signals):
         paths.append(fig_tracking(res, specs, out))
     if "e" in res.signals:
         paths.append(fig_squared_error(res, specs, out))
-    for f in (fig_compensation(res, specs, out), fig_beta(res, specs, out), fig_posture(res, specs, model, out)):
+    for f in (fig_compensation(res, specs, out), fig_beta(res, specs, out, groups),
+              fig_posture(res, specs, model, out)):
         if f is not None:
             paths.append(f)
     return paths

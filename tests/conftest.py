@@ -7,6 +7,18 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _float64_default():
+    """Tensors made without a dtype are float64 in the tests (physics and derivative checks),
+    restored afterwards so that no test module changes another's default."""
+    import torch
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
+
+
 @pytest.fixture
 def compose_cfg():
     """compose(overrides) -> the validated AppConfig, through Hydra's compose API."""

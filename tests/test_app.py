@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from rnnctl.app import expand_sweep, run
+from rnnctl.app import run
+from rnnctl.batch import expand_sweep
 from rnnctl.config import ConfigError
 from tests.conftest import ROOT
 
@@ -15,9 +16,20 @@ from tests.conftest import ROOT
 TINY = ("sim.steps=740", "experiment.plots=false", "sim.progress=false")
 
 
-@pytest.mark.parametrize("experiment, n_rows", [("paper_case1", 2), ("paper_case2", 2), ("beta_sweep", 7)])
+@pytest.mark.parametrize("experiment, n_beta", [("paper_case1", 1), ("paper_case2", 1), ("beta_sweep", 7)])
+def test_experiments_run_32_seeds_per_setting_and_pd_once(compose_cfg, experiment, n_beta):
+    specs = expand_sweep(compose_cfg(f"experiment={experiment}"))
+    rnn = [s for s in specs if s.controller == "pd_rnn"]
+    assert len(rnn) == 32 * n_beta and len({(s.beta, s.seed) for s in rnn}) == len(rnn)
+    assert [s.seed for s in specs if s.controller == "pd"] == [0]
+    # Measurement noise makes PD depend on its seed: then it runs once per seed too.
+    noisy = expand_sweep(compose_cfg(f"experiment={experiment}", "faults.items=[{type:friction},{type:sensor,noise_std:0.001}]"))
+    assert len([s for s in noisy if s.controller == "pd"]) == 32
+
+
+@pytest.mark.parametrize("experiment, n_rows", [("paper_case1", 3), ("paper_case2", 3), ("beta_sweep", 15)])
 def test_every_experiment_composes_and_runs(compose_cfg, tmp_path, experiment, n_rows):
-    cfg = compose_cfg(f"experiment={experiment}", *TINY)
+    cfg = compose_cfg(f"experiment={experiment}", *TINY, "sweep.seeds=2")
     summary = run(cfg, tmp_path)
     data = json.loads((tmp_path / "metrics.json").read_text())
     rows = data["rollouts"]
@@ -41,7 +53,9 @@ def test_vectorized_sweep_axes_expand_into_the_batch(compose_cfg, tmp_path):
     cfg = compose_cfg("sweep.beta=[0.3,0.6]", "sweep.seeds=2", "sweep.fault=1", "sweep.onset=[1.0,2.0]",
                       "sweep.magnitude=[1.2,1.6]", *TINY, "sim.record=[e]")
     specs = expand_sweep(cfg)
-    assert len(specs) == 2 * 2 * 2 + 2 * 2 * 2 * 2  # pd: onset x magnitude x seeds; pd_rnn: x beta
+    # pd: onset x magnitude (no noise fault: its result cannot depend on the seed, so one run);
+    # pd_rnn: onset x magnitude x seeds x beta.
+    assert len(specs) == 2 * 2 + 2 * 2 * 2 * 2
     run(cfg, tmp_path)
     rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
     assert len(rows) == len(specs) and len({r["label"] for r in rows}) == len(rows)
@@ -78,11 +92,21 @@ def test_bad_values_fail_validation_naming_the_field(compose_cfg, overrides, mat
         compose_cfg(*overrides)
 
 
-def test_onset_after_the_run_is_rejected_before_work(compose_cfg, tmp_path):
-    cfg = compose_cfg("sim.steps=100", "experiment.plots=false")
-    with pytest.raises(ConfigError, match="after the run ends"):
-        run(cfg, tmp_path / "x")
-    assert not (tmp_path / "x").exists()
+def test_a_short_run_warns_of_faults_past_its_end_and_says_which_acted(compose_cfg, tmp_path, capsys):
+    cfg = compose_cfg("sim.steps=400", "experiment.plots=false", "sweep.seeds=1")  # 2 s: mass acts, F does not
+    run(cfg, tmp_path / "x")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nonlinear@3.6s" in err[0] and "mass" not in err[0] and "sim.steps" in err[0], err
+    rows = json.loads((tmp_path / "x" / "metrics.json").read_text())["rollouts"]
+    assert all(r["faults_acted"] == ["friction", "mass"] for r in rows)
+    # The class default onset counts where a spec gives none (MassFault: 1.7 s).
+    cfg = compose_cfg("sim.steps=300", "experiment.plots=false", "sweep.seeds=1",
+                      "faults.items=[{type:friction},{type:mass}]")
+    run(cfg, tmp_path / "y")
+    err = capsys.readouterr().err
+    assert "mass@1.7s" in err
+    rows = json.loads((tmp_path / "y" / "metrics.json").read_text())["rollouts"]
+    assert all(r["faults_acted"] == ["friction"] for r in rows)
 
 
 def _cli(*args, timeout=300):
@@ -122,32 +146,42 @@ def test_default_run_writes_metrics_signals_and_figures(tmp_path):
     p = _cli(f"hydra.run.dir={tmp_path}")
     assert p.returncode == 0, p.stderr
     for f in ("metrics.json", "rollout.npz", "fig6_8_tracking.png", "fig7_9_squared_error.png",
-              "fig10_compensation.png", "fig11_beta.png", "posture_filmstrip.png"):
+              "fig10_compensation.png", "posture_filmstrip.png"):
         assert (tmp_path / f).is_file(), f
+    assert not (tmp_path / "fig11_beta.png").exists()  # one beta: Fig. 11 would be one dot
     for f in tmp_path.glob("*.png"):
         assert _is_image(f), f
-    assert "pd_rnn" in p.stdout and "mse" in p.stdout  # the summary table
+    assert "pd_rnn" in p.stdout and "median [p10, p90]" in p.stdout and "/32" in p.stdout  # the group table
     rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
-    assert [r["controller"] for r in rows] == ["pd", "pd_rnn"]
+    assert [r["controller"] for r in rows] == ["pd"] + ["pd_rnn"] * 32
+    groups = json.loads((tmp_path / "metrics.json").read_text())["summary"]["groups"]
+    assert [(g["controller"], g["n"]) for g in groups] == [("pd", 1), ("pd_rnn", 32)]
     assert (tmp_path / ".hydra" / "config.yaml").is_file()
+
+
+def test_fig11_is_written_for_several_betas_with_the_spread(compose_cfg, tmp_path):
+    cfg = compose_cfg("experiment=beta_sweep", "sweep.beta=[0.3,0.5]", "sweep.seeds=3", "sim.steps=60",
+                      "sim.progress=false")
+    run(cfg, tmp_path)
+    assert _is_image(tmp_path / "fig11_beta.png")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_multirun_gives_one_result_per_job(tmp_path, launcher):
-    p = _cli("-m", f"hydra/launcher={launcher}", "rnn.beta=0.3,0.6", *TINY, f"hydra.sweep.dir={tmp_path}",
-             timeout=600)
+    p = _cli("-m", f"hydra/launcher={launcher}", "rnn.beta=0.3,0.6", *TINY, "sweep.seeds=2",
+             f"hydra.sweep.dir={tmp_path}", timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     for job in ("0", "1"):
         rows = json.loads((tmp_path / job / "metrics.json").read_text())["rollouts"]
-        assert len(rows) == 2
+        assert len(rows) == 3  # PD once, PD+RNN for 2 seeds
     betas = sorted(json.loads((tmp_path / j / "metrics.json").read_text())["rollouts"][1]["beta"] for j in "01")
     assert betas == [0.3, 0.6]
     rep = subprocess.run([sys.executable, "-m", "rnnctl.report", str(tmp_path)], capture_output=True, text=True,
                          cwd=ROOT, env=dict(os.environ, MPLBACKEND="Agg"))
     assert rep.returncode == 0, rep.stderr
     lines = (tmp_path / "report.csv").read_text().strip().splitlines()
-    assert len(lines) == 1 + 4
+    assert len(lines) == 1 + 6
     assert _is_image(tmp_path / "report.png")
 
 

@@ -8,8 +8,7 @@ from torch.func import hessian, jacrev, jvp
 from rnnctl.biped import BipedModel
 from rnnctl.plant import BipedPlant, plant_step
 
-torch.set_default_dtype(torch.float64)
-THETA0 = torch.tensor([0.37, -1.0, 0.75, -0.15, 0.56, 3.85])
+THETA0 = torch.tensor([0.37, -1.0, 0.75, -0.15, 0.56, 3.85], dtype=torch.float64)
 
 # MODEL.md §2 test vectors, given to 6 decimals.
 C_REF = torch.tensor([
@@ -19,8 +18,8 @@ C_REF = torch.tensor([
     [-3.548622, -3.797486, 0.0, 3.304542, 1.814613, 0.472976],
     [-1.695694, -1.814613, 0.0, 1.814613, 1.427524, 0.44198],
     [-0.44198, -0.472976, 0.0, 0.472976, 0.44198, 0.18872],
-])
-H_REF = torch.tensor([198.888921, 168.65352, 4.05153, -90.420732, -43.207164, -11.26188])
+], dtype=torch.float64)
+H_REF = torch.tensor([198.888921, 168.65352, 4.05153, -90.420732, -43.207164, -11.26188], dtype=torch.float64)
 
 
 @pytest.fixture

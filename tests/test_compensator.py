@@ -8,7 +8,6 @@ from torch.func import functional_call
 
 from rnnctl.compensator import RNNCompensator
 
-torch.set_default_dtype(torch.float64)
 SIZES = [  # (n_u, n_y, n_hidden, batch)
     (6, 6, 50, 1),
     (6, 6, 50, 3),
@@ -80,18 +79,24 @@ def test_grad_v_matches_autograd(n_u, n_y, n_hidden, B):
     assert err < 1e-10, f"max |grad_V - autograd| = {err:.3e}"
 
 
-def test_gradcheck_forward_sequence():
+def test_gradcheck_one_step_from_a_warm_state():
+    """forward is differentiable in u, V and W at any state (the histories, stored detached,
+    are constants of the step; the recurrence through V is the RTRL test above)."""
     B, n_u, n_y, H = 2, 2, 3, 5
     m = RNNCompensator(n_u, n_y, H, batch=B, init="paper", generator=gens(B))
-    us = inputs(4, B, n_u).requires_grad_(True)
+    for u in inputs(3, B, n_u):
+        m(u)
+        m.adapt(0.1 * torch.ones(B, n_y))
+    warm = {k: v.clone() for k, v in m.state_dict().items()}
+    u = inputs(1, B, n_u, seed=3)[0].requires_grad_(True)
     V = m.V.detach().clone().requires_grad_(True)
     W = m.W.detach().clone().requires_grad_(True)
 
-    def f(us, V, W):
-        m.reset()
-        return torch.stack([functional_call(m, {"V": V, "W": W}, (u,)) for u in us])
+    def f(u, V, W):
+        m.load_state_dict(warm)
+        return functional_call(m, {"V": V, "W": W}, (u,))
 
-    assert torch.autograd.gradcheck(f, (us, V, W), eps=1e-6, atol=1e-8)
+    assert torch.autograd.gradcheck(f, (u, V, W), eps=1e-6, atol=1e-8)
 
 
 def test_check_autograd_switch_runs_while_training():
@@ -196,6 +201,9 @@ def test_guard_engages_exactly_where_it_should():
     expected[2] = 2 * (1 + SS[2] / s[2]) / den[2]
     assert torch.allclose(alpha, expected, rtol=1e-14, atol=0)
     assert m.guard_count.tolist() == [0, 1, 0, 1]
+    with pytest.raises(RuntimeError, match="forward first"):  # the same step twice
+        m.adapt(torch.ones(B, Y))
+    m.refresh_rate_terms()  # the hand-written state stands for a forward again
     m.adapt(torch.ones(B, Y), active=torch.tensor([True, False, True, True]))
     assert m.guard_count.tolist() == [0, 1, 0, 2]
 

@@ -71,7 +71,12 @@ def test_good_trajectory_file_runs(compose_cfg, tmp_path):
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (["faults.items.1.onset=9.0"], "after the run ends"),
+        (["faults.items.0.coulomb=-1"], "coulomb must be >= 0"),
+        (["faults.items.0.viscous=-0.5"], "viscous must be >= 0"),
+        (["rnn.rate_scale=0"], "rnn.rate_scale"),
+        (["rnn.rate_scale=2.5"], "rnn.rate_scale"),
+        (["rnn.bracket_max=0.5"], "rnn.bracket_max"),
+        (["sim.failure_tol=0"], "sim.failure_tol"),
         (["faults.items.1.onset=-1.0"], "onset must be finite and >= 0"),
         (["faults.items.1.links=[0,4]"], "1..6"),
         (["faults.items.1.factor=-2.0"], "factor must be > 0"),
@@ -105,7 +110,7 @@ def test_unknown_config_key_is_rejected(compose_cfg):
 
 # ------------------------------------------------------------------ numerics and outputs
 def test_diverging_rollout_is_reported_and_no_nan_reaches_outputs(compose_cfg, tmp_path):
-    cfg = compose_cfg("experiment=beta_sweep", "sweep.beta=[0.5,0.95]", *TINY)
+    cfg = compose_cfg("experiment=beta_sweep", "sweep.beta=[0.5,0.95]", "sweep.seeds=1", *TINY)
     run(cfg, tmp_path)
     rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]  # strict JSON: no NaN
     bad = [r for r in rows if r["diverged"]]
@@ -141,7 +146,7 @@ def test_rerun_into_existing_dir_is_refused_unless_overwrite(compose_cfg, tmp_pa
 
 
 def test_outputs_are_written_atomically(tmp_path, monkeypatch):
-    from rnnctl import app
+    from rnnctl import io as app
 
     app.write_json(tmp_path / "m.json", {"a": 1})
     with pytest.raises(ValueError):
@@ -215,7 +220,12 @@ def _random_overrides(rng: random.Random) -> list[str]:
          f"rnn.init={rng.choice(['zero_output', 'paper'])}", f"rnn.input={rng.choice(['theta', 'error'])}",
          f"rnn.hidden={rng.randint(1, 60)}", f"rnn.lam={rng.uniform(0.1, 4):.3f}",
          f"rnn.truncate={rng.choice(['true', 'false'])}", f"sim.record_every={rng.randint(1, 7)}",
-         f"experiment.controllers={rng.choice(['[pd]', '[pd_rnn]', '[pd,pd_rnn]'])}"]
+         f"experiment.controllers={rng.choice(['[pd]', '[pd_rnn]', '[pd,pd_rnn]'])}",
+         f"sweep.seeds={rng.randint(1, 3)}", f"rnn.rate_scale={rng.choice([2.0, 1.0, 0.5])}",
+         f"rnn.bracket_max={rng.choice(['null', '1.5', '3.0'])}", f"sim.checkpoint_every={rng.choice([0, 0, 7])}",
+         "robot.mass_scale=[" + ",".join(f"{rng.uniform(0.7, 1.5):.2f}" for _ in range(6)) + "]"]
+    if rng.random() < 0.3:
+        o += ["rnn.train_w=true", f"rnn.lr_w={rng.uniform(1e-4, 1e-2):.5f}"]
     if rng.random() < 0.5:
         o += [f"controller.omega_n={rng.uniform(3, 80):.2f}", f"controller.zeta={rng.uniform(0.3, 2.5):.2f}"]
     else:
@@ -225,9 +235,10 @@ def _random_overrides(rng: random.Random) -> list[str]:
     items = []
     for _ in range(rng.randint(0, 4)):
         kind = rng.choice(["friction", "mass", "nonlinear", "actuator", "bias", "sensor"])
-        onset = rng.uniform(0, horizon * 1.2)  # sometimes after the run: a documented error
+        onset = rng.uniform(0, horizon * 1.2)  # sometimes after the run: a warning, the fault does not act
         spec = {"friction": f"{{type:friction,coulomb:{rng.uniform(0, 2):.2f},viscous:{rng.uniform(0, 5):.2f}}}",
                 "mass": f"{{type:mass,links:[{rng.randint(1, 6)}],factor:{rng.uniform(0.5, 3):.2f},onset:{onset:.3f}}}",
+                # magnitudes, sometimes out of range: a documented error
                 "nonlinear": f"{{type:nonlinear,magnitude:{rng.uniform(0, 5):.2f},onset:{onset:.3f}}}",
                 "actuator": f"{{type:actuator,joints:[{rng.randint(1, 6)}],effectiveness:{rng.uniform(0, 1):.2f},onset:{onset:.3f}}}",
                 "bias": f"{{type:bias,joints:[{rng.randint(1, 6)}],bias:{rng.uniform(-10, 10):.2f},onset:{onset:.3f}}}",
@@ -237,6 +248,9 @@ def _random_overrides(rng: random.Random) -> list[str]:
     o.append(f"faults.items=[{','.join(items)}]")
     if items and rng.random() < 0.3:
         o += [f"sweep.onset=[{rng.uniform(0, horizon):.3f}]", f"sweep.fault={rng.randint(0, len(items) - 1)}"]
+    if items and rng.random() < 0.3:
+        o += [f"sweep.magnitude=[{rng.uniform(0, 2):.2f},{rng.uniform(0, 2):.2f}]",
+              f"sweep.fault={rng.randint(0, len(items) - 1)}"]
     if rng.random() < 0.3:
         o.append(f"sweep.beta=[{rng.uniform(0.1, 1):.2f},{rng.uniform(0.1, 1):.2f}]")
     return o
@@ -265,7 +279,7 @@ def test_fuzz_random_valid_configs_complete_or_fail_with_documented_errors(compo
 def test_figures_survive_a_batch_in_which_every_rollout_diverges(compose_cfg, tmp_path):
     # Ts = 50 ms is far too coarse for this robot: both rollouts blow up within a few steps.
     cfg = compose_cfg("sim.dt=0.05", "sim.steps=100", "controller.omega_n=1000", "faults=paper_case1",
-                      "sim.progress=false")
+                      "sim.progress=false", "sweep.beta=[0.5,0.8]", "sweep.seeds=1")
     run(cfg, tmp_path)
     rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
     assert all(r["diverged"] for r in rows)

@@ -12,7 +12,6 @@ from rnnctl.faults import (ActuatorLoss, FaultSet, Friction, MassFault, Nonlinea
 from rnnctl.rollout import simulate
 from rnnctl.trajectory import GaitTrajectory, HoldTrajectory
 
-torch.set_default_dtype(torch.float64)
 DT = 0.005
 KP, KD = gains_from_frequency(20.0, 1.0, DT)
 
@@ -53,6 +52,7 @@ def test_hand_stepped_three_steps(model, ctl):
     net = rnn(1, beta=0.7)
     th_prev = th = ref[1].clone()[None]
     e_prev = e = ref[1][None] - th
+    net.reset(u_prev=th)  # simulate starts the network at rest: u(-1) = theta(0)
     for k in range(3):
         assert torch.allclose(res.signals["theta"][k], th, rtol=0, atol=1e-13)
         y = net(th)
@@ -200,7 +200,7 @@ def test_metrics_match_recorded_error(model, ctl):
     res = simulate(model, ctl, GaitTrajectory(), 500, 1, FaultSet.paper_case(2, 1), rnn(1))
     m = res.metrics[0]
     # The online metric averages e(1)..e(500); the recording holds e(0)..e(499).
-    e_last = GaitTrajectory().table(500, DT)[501] - res.extras["theta_final"]
+    e_last = GaitTrajectory().table(500, DT)[501] - res.final_state.theta
     e = torch.cat((res.signals["e"][1:, 0], e_last))
     assert (e**2).mean().item() == pytest.approx(m["mse"], rel=1e-10)
     assert ((e**2).mean(0) - torch.tensor(m["mse_per_joint"])).abs().max() < 1e-15
@@ -324,6 +324,7 @@ def test_optimized_loop_matches_a_straightforward_one_through_faults(model, ctl,
     heavy = torch.ones(6)
     heavy[[1, 3]] = 1.5
     th_prev = th = ref[1].expand(B, 6).clone()
+    net.reset(u_prev=th)
     e_prev = e = ref[1] - th
     worst = 0.0
     for k in range(steps):

@@ -8,4 +8,5 @@ experiment:
   controllers: [pd, pd_rnn]
   plots: true
 sweep:
-  beta: [0.2, 0.35, 0.5, 0.65, 0.8, 0.9]
+  beta: [0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 1.0]
+  seeds: 32  # weight seeds per beta (PD without noise runs once)

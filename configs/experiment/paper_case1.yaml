@@ -7,3 +7,5 @@ experiment:
   name: paper_case1
   controllers: [pd, pd_rnn]
   plots: true
+sweep:
+  seeds: 32  # weight seeds per PD+RNN setting (PD without noise runs once)

@@ -10,3 +10,5 @@ truncate: false
 train_w: false
 lr_w: 0.0
 guard_tol: 1.0e-3
+rate_scale: 2.0
+bracket_max: null

@@ -1,13 +1,14 @@
-# The paper's run: 1000 steps of Ts = 5 ms.
+# The paper's run: 1000 steps of Ts = 5 ms. Units and ranges: rnnctl/config.py (SimConfig).
 steps: 1000
 dt: 0.005
 device: cpu
 dtype: float64
 threads: 0
-record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha]
+record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha, guard_count]
 record_every: 1
 angle_bound: 100.0
 velocity_bound: 1000.0
 recovery_tol: 0.01
+failure_tol: 0.3
 progress: null
 checkpoint_every: 0

@@ -1,0 +1,206 @@
+"""From a config to the objects of one batch: rollout specs, robot, controller, faults, network.
+
+    from rnnctl import build, compose
+    batch = build(compose("experiment=beta_sweep", "sim.steps=200"))
+    res = batch.simulate()                       # an rnnctl.rollout.RolloutResult
+    batch.specs[3].label, res.metrics[3]["mse"]
+
+The sweep axes of a config (``sweep.beta``, ``sweep.onset``, ``sweep.magnitude``,
+``sweep.seeds``) expand into the batch dimension: one rollout per combination, described by
+a :class:`RolloutSpec`. Nothing here writes files (that is rnnctl.app).
+"""
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from .biped import BipedModel
+from .compensator import RNNCompensator
+from .config import MAGNITUDE_PARAM, AppConfig, ConfigError
+from .controller import ComputedTorquePD
+from .faults import FAULT_TYPES, FaultSet, make_fault
+from .rollout import RolloutResult, simulate
+from .trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
+
+
+@dataclass
+class RolloutSpec:
+    """One rollout of the batch.
+
+    controller: "pd" or "pd_rnn"; beta, law, rate_scale: the training law (None for PD);
+    seed: the weight and noise seed; faults: the fault specs with this rollout's values.
+    """
+
+    label: str
+    controller: str
+    beta: float | None
+    seed: int
+    faults: list[dict]
+    law: str | None = None
+    rate_scale: float | None = None
+
+    @property
+    def fault_key(self) -> str:
+        """The fault setting as a canonical string: rollouts with equal keys face the same faults."""
+        return json.dumps(self.faults, sort_keys=True)
+
+    @property
+    def group_key(self) -> tuple:
+        """(controller, beta, law, rate_scale, fault setting): rollouts that differ only by seed."""
+        return (self.controller, self.beta, self.law, self.rate_scale, self.fault_key)
+
+
+def _seed_dependent_pd(items: list[dict], cfg: AppConfig) -> bool:
+    """Can a PD rollout's result depend on its seed? Only through measurement noise."""
+    noisy = any(f["type"] == "sensor" and f.get("noise_std", 0.0) > 0 for f in items)
+    sw = cfg.sweep
+    swept = bool(sw.magnitude) and items and items[sw.fault % len(items)]["type"] == "sensor"
+    return noisy or bool(swept)
+
+
+def expand_sweep(cfg: AppConfig) -> list[RolloutSpec]:
+    """The product of controllers x beta x onset x magnitude x seeds. PD rollouts carry no beta,
+    and run once per fault setting unless measurement noise makes them depend on the seed."""
+    items = [dict(s) for s in cfg.faults.items]
+    sw = cfg.sweep
+    betas = list(sw.beta) or [cfg.rnn.beta]
+    onsets = list(sw.onset) or [None]
+    mags = list(sw.magnitude) or [None]
+    seeds = [cfg.seed + i for i in range(sw.seeds)]
+    pd_seeds = seeds if _seed_dependent_pd(items, cfg) else seeds[:1]
+    target = sw.fault % len(items) if items else None
+    specs = []
+    for ctrl in cfg.experiment.controllers:
+        rnn = ctrl == "pd_rnn"
+        for beta, onset, mag, seed in itertools.product(betas if rnn else [None], onsets, mags,
+                                                        seeds if rnn else pd_seeds):
+            faults = [dict(s) for s in items]
+            tags = [ctrl if not rnn or len(betas) == 1 else f"{ctrl} beta={beta:g}"]
+            if onset is not None:
+                faults[target]["onset"] = float(onset)
+                tags.append(f"onset={onset:g}")
+            if mag is not None:
+                faults[target][MAGNITUDE_PARAM[faults[target]["type"]]] = float(mag)
+                tags.append(f"{MAGNITUDE_PARAM[faults[target]['type']]}={mag:g}")
+            if len(seeds if rnn else pd_seeds) > 1:
+                tags.append(f"seed={seed}")
+            specs.append(RolloutSpec(" ".join(tags), ctrl, beta, seed, faults,
+                                     cfg.rnn.law if rnn else None, cfg.rnn.rate_scale if rnn else None))
+    return specs
+
+
+def build_faults(specs: list[RolloutSpec], dtype, device) -> FaultSet:
+    """One FaultSet for the batch; parameters that differ between rollouts become (B,) tensors."""
+    B = len(specs)
+    if not specs[0].faults:
+        return FaultSet([], B, dtype, device)
+    faults = []
+    for i, first in enumerate(specs[0].faults):
+        params = {}
+        for key, v in first.items():
+            if key == "type":
+                continue
+            vals = [s.faults[i][key] for s in specs]
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and any(x != v for x in vals):
+                params[key] = torch.tensor(vals, dtype=dtype)
+            else:
+                params[key] = v
+        faults.append(make_fault(first["type"], **params))
+    return FaultSet(faults, B, dtype, device)
+
+
+def build_trajectory(cfg: AppConfig) -> Trajectory:
+    t = cfg.trajectory
+    if t.kind == "gait":
+        return GaitTrajectory(tuple(t.theta0), tuple(t.amplitude), t.period)
+    if t.kind == "hold":
+        return HoldTrajectory(tuple(t.theta0))
+    return FileTrajectory(t.path)
+
+
+def fault_onsets(items: list[dict]) -> list[float]:
+    """The onset (s) of each fault spec, the class default where the spec gives none."""
+    return [float(f.get("onset", FAULT_TYPES[f["type"]].__dataclass_fields__["onset"].default)) for f in items]
+
+
+@dataclass
+class Batch:
+    """Everything one job simulates, built from a config by :func:`build`.
+
+    specs: one RolloutSpec per rollout (B); model: the nominal robot; plant_model: the true
+    robot before faults (None: the nominal one); controller, faults, compensator (None when
+    no rollout uses the RNN); reference: (steps + 2, 6) theta_d (rad); use_rnn: (B,) bool;
+    acting: (B, F) bool, which fault acts in which rollout within the run; late: the
+    "type@onset" of the faults that act in no rollout (their onset is past the run's end).
+    """
+
+    cfg: AppConfig
+    specs: list[RolloutSpec]
+    model: BipedModel
+    plant_model: BipedModel | None
+    controller: ComputedTorquePD
+    faults: FaultSet
+    compensator: RNNCompensator | None
+    reference: Tensor
+    use_rnn: Tensor
+    acting: Tensor
+    late: list[str] = field(default_factory=list)
+
+    @property
+    def size(self) -> int:
+        return len(self.specs)
+
+    def faults_acted(self, b: int) -> list[str]:
+        """The types of the faults that act in rollout b."""
+        return [s["type"] for s, on in zip(self.specs[b].faults, self.acting[b].tolist()) if on]
+
+    def simulate(self, **kw) -> RolloutResult:
+        """rnnctl.simulate with the config's settings; keyword arguments override them
+        (progress, checkpoint_every, on_checkpoint, start_state, record, ...)."""
+        c = self.cfg
+        args = dict(plant_model=self.plant_model, seeds=[s.seed for s in self.specs], rnn_input=c.rnn.input,
+                    record=c.sim.record, record_every=c.sim.record_every, angle_bound=c.sim.angle_bound,
+                    velocity_bound=c.sim.velocity_bound, recovery_tol=c.sim.recovery_tol, progress=c.sim.progress,
+                    checkpoint_every=c.sim.checkpoint_every)
+        args.update(kw)
+        return simulate(self.model, self.controller, self.reference, c.sim.steps, self.size, self.faults,
+                        self.compensator, self.use_rnn, **args)
+
+
+def build(cfg: AppConfig) -> Batch:
+    """The batch of a config; ConfigError (one line, naming the fix) for inputs that show their
+    problem only once built (a trajectory file, a fault parameter)."""
+    dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.sim.dtype]
+    device = torch.device(cfg.sim.device)
+    dt, steps = cfg.sim.dt, cfg.sim.steps
+    specs = expand_sweep(cfg)
+    B = len(specs)
+    try:
+        ref = build_trajectory(cfg).table(steps, dt, dtype=dtype, device=device)
+        faults = build_faults(specs, dtype, device)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    acting = faults.acting_by((steps - 1) * dt)
+    late = [f"{s['type']}@{o:g}s" for f_i, (s, o) in enumerate(zip(specs[0].faults, fault_onsets(specs[0].faults)))
+            if not bool(acting[:, f_i].any())] if specs[0].faults else []
+    nominal = BipedModel.paper(dtype=dtype, device=device)
+    plant_model = None  # the true robot is the nominal one unless robot.mass_scale says otherwise
+    if any(x != 1.0 for x in cfg.robot.mass_scale):
+        plant_model = nominal.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
+    kp, kd = cfg.controller.gains(dt)
+    controller = ComputedTorquePD(nominal, dt, kp, kd)
+    use_rnn = torch.tensor([s.controller == "pd_rnn" for s in specs], device=device)
+    r = cfg.rnn
+    compensator = None
+    if bool(use_rnn.any()):
+        betas = torch.tensor([s.beta if s.beta is not None else r.beta for s in specs], dtype=dtype)
+        compensator = RNNCompensator(
+            6, 6, r.hidden, batch=B, lam=r.lam, beta=betas, law=r.law, init=r.init, dtype=dtype,
+            device=device, generator=[torch.Generator().manual_seed(s.seed) for s in specs], lr=r.lr,
+            truncate=r.truncate, train_w=r.train_w, lr_w=r.lr_w, guard_tol=r.guard_tol, rate_scale=r.rate_scale,
+            bracket_max=r.bracket_max)
+    return Batch(cfg, specs, nominal, plant_model, controller, faults, compensator, ref, use_rnn, acting, late)

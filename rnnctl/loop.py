@@ -1,0 +1,280 @@
+"""One step of the closed loop as an object: plant, computed-torque PD and RNN compensator.
+
+Shape legend: B batch (rollouts), n = 6 joints.
+
+:class:`ClosedLoop` holds what does not change during a run (the nominal and true robots, the
+controller, the faults, the compensator, the reference table); :class:`LoopState` holds what
+does (plant and controller histories, errors, which rollouts are alive). ``ClosedLoop.step``
+maps the state at step k to the state at k + 1, in the paper's order (its Steps 1-3 for k run
+at the end of step k, as soon as e(k+1) is measured, which is the same sequence)::
+
+    Step 4  yhat(k) = RNN(u(k)); tau(k) = tau0(k) + tauc(k)               (Eq. 6, 13, 14)
+    Step 5  theta(k+1) from the true plant with the faults active at t = k Ts   (Eq. 11)
+            and the measured angles theta_m(k+1), e(k+1) = theta_d(k+1) - theta_m(k+1)
+    Step 1  r(k) = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1)          (Eq. 15)
+    Step 2-3  V <- V - beta alpha(k) df/dV                                (Eq. 21-23)
+
+The step is plain tensor operations: no ``.item()`` or ``bool()`` on a tensor, no Python branch
+on data. What changes with time alone (which faults act, the true robot after a mass fault)
+is looked up from k, the only Python number the step reads. Divergence is a tensor too: a
+rollout whose theta(k+1) is non-finite or past the bounds is frozen at theta(k) and its step
+kept in ``div_step``; the driver (:func:`rnnctl.rollout.simulate`) reads it when it likes.
+The compensator, an ``nn.Module``, carries its own state (histories, sensitivities, weights)
+and advances inside the step.
+"""
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from .biped import BipedModel, angle_terms, dynamics_terms
+from .compensator import RNNCompensator
+from .controller import ComputedTorquePD
+from .faults import FaultSet
+from .plant import advance, backward_velocity
+
+
+@dataclass
+class LoopState:
+    """The closed loop's state after k steps (all (B, 6) in rad unless said).
+
+    theta, theta_prev: true angles theta(k), theta(k-1).
+    theta_m, theta_m_prev: what the controller measured (theta plus sensor faults).
+    e, e_prev: measured errors theta_d - theta_m at k and k-1 (what the controller acts on).
+    e_true, e_true_prev: true errors theta_d - theta at k and k-1 (what the metrics report).
+    alive: (B,) bool, False once a rollout diverged; div_step: (B,) int64, the step whose
+        theta(k+1) broke (-1: none).
+    k: the step; it also fixes the fault phase (which faults act), see ClosedLoop.phase.
+    """
+
+    theta: Tensor
+    theta_prev: Tensor
+    theta_m: Tensor
+    theta_m_prev: Tensor
+    e: Tensor
+    e_prev: Tensor
+    e_true: Tensor
+    e_true_prev: Tensor
+    alive: Tensor
+    div_step: Tensor
+    k: int = 0
+
+    def state_dict(self) -> dict:
+        """Copies of the tensors and k (``torch.save`` / ``torch.load(weights_only=True)`` safe)."""
+        return {f.name: (getattr(self, f.name).detach().clone() if f.name != "k" else int(self.k)) for f in fields(self)}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Take over a state_dict of a run with the same batch; ValueError if it does not fit."""
+        names = [f.name for f in fields(self)]
+        missing = [n for n in names if n not in state]
+        if missing:
+            raise ValueError(f"loop state lacks {missing}")
+        for n in names:
+            if n == "k":
+                continue
+            new, cur = state[n], getattr(self, n)
+            if not isinstance(new, Tensor) or new.shape != cur.shape or new.dtype != cur.dtype:
+                raise ValueError(f"loop state {n!r} is {getattr(new, 'shape', type(new).__name__)}; this loop has "
+                                 f"{tuple(cur.shape)} {cur.dtype}")
+        for n in names:
+            setattr(self, n, int(state[n]) if n == "k" else state[n].to(getattr(self, n).device).clone())
+
+
+@dataclass
+class StepSignals:
+    """What one step produced (B, 6) unless said; all at step k except e_next.
+
+    theta, theta_d, e: true angle, reference and true error at k (rad); theta_meas: measured
+    angle (rad); tau0, tauc: PD and RNN torques (N m); y_hat: RNN output (rad per step, zeros
+    without a compensator); r: its training error of Eq. 15 (rad per step); d: the output that
+    would have made the true r(k) zero, yhat(k) + r_true(k) (None unless asked for); alpha:
+    (B,) the rate of the training law (None without a compensator); e_next: the true error
+    e(k+1) (rad), the sample the metrics take.
+    """
+
+    theta: Tensor
+    theta_d: Tensor
+    e: Tensor
+    theta_meas: Tensor
+    tau0: Tensor
+    tauc: Tensor
+    y_hat: Tensor
+    r: Tensor
+    d: Tensor | None
+    alpha: Tensor | None
+    e_next: Tensor
+
+
+@dataclass
+class _Phase:
+    """The terms that switch only when a mass or actuator fault does (constant in between)."""
+
+    c: Tensor  # (6, 6) or (B, 6, 6) the true robot's inertia constants
+    h: Tensor  # (6,) or (B, 6) its gravity constants
+    gain: Tensor | None  # (B, 6) actuator effectiveness; None: all 1
+    nominal_plant: bool  # the true robot is the nominal one (its M can be reused)
+
+
+class ClosedLoop:
+    """B rollouts of the biped under computed-torque PD, with an optional RNN compensator.
+
+    Args:
+        model: the nominal robot (the controller's model).
+        controller: computed-torque PD; its gains may be per rollout or per joint.
+        reference: (steps + 2, 6) theta_d at k = -1..steps (rad), from ``Trajectory.table``.
+        batch: B.
+        faults: a FaultSet built for this batch (None: no faults).
+        compensator: an RNNCompensator with n_u = n_y = 6 and batch B (None: PD alone).
+        use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
+        plant_model: the true robot before faults (None: the nominal one).
+        seeds: (B,) integer seeds of the rollouts' measurement noise (default 0..B-1).
+        rnn_input: "theta" (u = measured angles, MODEL.md §5) or "error" (u = e).
+        angle_bound, velocity_bound: |theta| (rad) and |thd| (rad/s) past which a rollout
+            is declared diverged.
+        need_d: compute StepSignals.d (four more elementwise operations a step).
+    """
+
+    def __init__(
+        self,
+        model: BipedModel,
+        controller: ComputedTorquePD,
+        reference: Tensor,
+        batch: int = 1,
+        faults: FaultSet | None = None,
+        compensator: RNNCompensator | None = None,
+        use_rnn: Tensor | bool = True,
+        plant_model: BipedModel | None = None,
+        seeds: Tensor | None = None,
+        rnn_input: str = "theta",
+        angle_bound: float = 100.0,
+        velocity_bound: float = 1e3,
+        need_d: bool = False,
+    ):
+        B = batch
+        fk = {"dtype": model.dtype, "device": model.device}
+        if not isinstance(B, int) or B < 1:
+            raise ValueError(f"batch must be a positive integer, got {B!r}")
+        if rnn_input not in ("theta", "error"):
+            raise ValueError(f"rnn_input must be 'theta' or 'error', got {rnn_input!r}")
+        faults = faults if faults is not None else FaultSet([], B, **fk)
+        if faults.batch != B:
+            raise ValueError(f"faults were built for batch {faults.batch}, the rollout has batch {B}")
+        if compensator is not None:
+            if compensator.batch != B or compensator.n_u != 6 or compensator.n_y != 6:
+                raise ValueError(f"compensator must have n_u = n_y = 6 and batch = {B}; got n_u={compensator.n_u}, "
+                                 f"n_y={compensator.n_y}, batch={compensator.batch}")
+            if compensator.V.dtype != model.dtype or compensator.V.device != model.device:
+                raise ValueError(f"compensator is {compensator.V.dtype} on {compensator.V.device}, the model "
+                                 f"{model.dtype} on {model.device}; build both alike")
+        controller.check_batch(B)
+        ref = torch.as_tensor(reference, **fk)
+        if ref.ndim != 2 or ref.shape[1] != 6 or ref.shape[0] < 3:
+            raise ValueError(f"the reference table must have shape (steps + 2, 6), got {tuple(ref.shape)}")
+        if not bool(torch.isfinite(ref).all()):
+            raise ValueError("the reference trajectory contains non-finite values")
+        seeds_t = torch.arange(B, dtype=torch.int64) if seeds is None else torch.as_tensor(seeds, dtype=torch.int64)
+        if seeds_t.shape != (B,):
+            raise ValueError(f"seeds must have one integer per rollout ({B}), got shape {tuple(seeds_t.shape)}")
+        rnn_on = torch.as_tensor(use_rnn, device=model.device, dtype=torch.bool).expand(B).clone()
+        if compensator is None:
+            rnn_on.zero_()
+
+        self.model, self.controller, self.faults, self.compensator = model, controller, faults, compensator
+        self.ref, self.batch, self.dt, self.fk = ref, B, controller.dt, fk
+        self.steps = ref.shape[0] - 2
+        self.seeds = seeds_t.to(model.device)
+        self.rnn_on = rnn_on
+        self.rnn_input, self.need_d = rnn_input, bool(need_d)
+        self.angle_bound, self.dtheta_max = float(angle_bound), float(velocity_bound) * self.dt  # rad, rad per step
+        self.base = plant_model if plant_model is not None else model
+        self.plant_is_nominal = plant_model is None
+        self.sensed = faults.has_sensor_faults  # else theta_m is theta and the trig terms are shared
+        self._C_k, self._h_k = self.base.link_terms()
+        self._change_times = faults.change_times("model")
+        self._phases: dict[int, _Phase] = {}
+        self._zeros = torch.zeros(B, 6, **fk)
+
+    # ------------------------------------------------------------------ state
+    def init_state(self, theta0: Tensor | None = None) -> LoopState:
+        """The robot at rest at theta0 ((6,) or (B, 6) rad; default theta_d(0)):
+        theta(-1) = theta(0), e(-1) = e(0)."""
+        theta = (self.ref[1] if theta0 is None else torch.as_tensor(theta0, **self.fk)).expand(self.batch, 6).clone()
+        if not bool(torch.isfinite(theta).all()):
+            raise ValueError("theta0 contains non-finite values")
+        theta_m = self._measure(0, theta)
+        e = self.ref[1] - theta_m
+        e_true = self.ref[1] - theta
+        return LoopState(theta, theta.clone(), theta_m, theta_m.clone(), e, e.clone(), e_true, e_true.clone(),
+                         torch.ones(self.batch, dtype=torch.bool, device=self.model.device),
+                         torch.full((self.batch,), -1, dtype=torch.int64, device=self.model.device), 0)
+
+    def rnn_input_of(self, state: LoopState) -> Tensor:
+        """u(k) of the compensator at this state (B, 6)."""
+        return state.theta_m if self.rnn_input == "theta" else state.e
+
+    def _measure(self, k: int, theta: Tensor) -> Tensor:
+        return self.faults.measure(k * self.dt, k, theta, self.seeds) if self.sensed else theta
+
+    def phase(self, k: int) -> _Phase:
+        """The true robot and actuator gains at step k: constant between the change times of
+        the mass and actuator faults, so computed once per interval and cached."""
+        t = k * self.dt
+        i = bisect.bisect_right(self._change_times, t + 1e-9)  # change times passed by t
+        ph = self._phases.get(i)
+        if ph is None:
+            scale = self.faults.mass_scale(t)
+            if scale is None:
+                ph = _Phase(self.base.c, self.base.h, self.faults.actuator_gain(t), self.plant_is_nominal)
+            else:
+                ph = _Phase(torch.einsum("bk,...kij->bij", scale, self._C_k),
+                            torch.einsum("bk,...ki->bi", scale, self._h_k), self.faults.actuator_gain(t), False)
+            self._phases[i] = ph
+        return ph
+
+    # ------------------------------------------------------------------- step
+    def step(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        """Advance the B rollouts from step k to k + 1 (the module docstring's Steps 4, 5, 1-3)."""
+        dt, ref, ctl, comp = self.dt, self.ref, self.controller, self.compensator
+        t = k * dt
+        ph = self.phase(k)
+        # ---- Step 4: the RNN's output and the computed torque (Eq. 6, 13, 14)
+        if comp is not None:
+            y_hat = comp(self.rnn_input_of(s))
+            y_used = torch.where((self.rnn_on & s.alive)[:, None], y_hat, self._zeros)
+        else:
+            y_hat = y_used = self._zeros
+        thd = backward_velocity(s.theta, s.theta_prev, dt)
+        trig = angle_terms(s.theta)
+        nominal = ctl.nominal_terms(s.theta_m, s.theta_m_prev, None if self.sensed else trig)
+        tau0, tauc = ctl.torques(s.theta_m, s.theta_m_prev, ref[k + 2], ref[k + 1], ref[k], s.e, s.e_prev,
+                                 y_used if comp is not None else None, terms=nominal)
+        tau = tau0 + tauc if ph.gain is None else ph.gain * (tau0 + tauc)
+        # ---- Step 5: the true plant (Eq. 11) with the faults active now
+        if ph.nominal_plant and not self.sensed:
+            M, Cthd, G = nominal  # the same robot at the same state: reuse, bit for bit
+        else:
+            M, Cthd, G = dynamics_terms(ph.c, ph.h, s.theta, thd, trig)
+        rhs = tau - Cthd - G
+        ext = self.faults.external_torque(t, s.theta, thd, M)
+        if ext is not None:
+            rhs = rhs - ext
+        theta_next = advance(s.theta, s.theta_prev, M, rhs, dt)
+        # Divergence: non-finite (NaN fails every comparison) or past the bounds; such rollouts
+        # freeze at theta(k).
+        ok = ((theta_next.abs() <= self.angle_bound) & ((theta_next - s.theta).abs() <= self.dtheta_max)).all(-1)
+        div_step = torch.where(s.alive & ~ok, torch.full_like(s.div_step, k), s.div_step)
+        alive = s.alive & ok
+        theta_next = torch.where(alive[:, None], theta_next, s.theta)
+        theta_m_next = self._measure(k + 1, theta_next)
+        e_next = ref[k + 2] - theta_m_next
+        e_true_next = ref[k + 2] - theta_next if self.sensed else e_next
+        # ---- Steps 1-3: r(k) from Eq. 15, then Eq. 22 on the rollouts that use the RNN
+        r = ctl.filtered_error(e_next, s.e, s.e_prev)
+        alpha = comp.adapt(r, active=self.rnn_on & alive) if comp is not None else None
+        d = y_hat + ctl.filtered_error(e_true_next, s.e_true, s.e_true_prev) if self.need_d else None
+        new = LoopState(theta_next, s.theta, theta_m_next, s.theta_m, e_next, s.e, e_true_next, s.e_true,
+                        alive, div_step, k + 1)
+        return new, StepSignals(s.theta, ref[k + 1], s.e_true, s.theta_m, tau0, tauc, y_hat, r, d, alpha, e_true_next)
