@@ -79,6 +79,8 @@ class RNNCompensator(nn.Module):
         rate_scale: the constant c of Eq. 23 and of the nlms law, in (0, 2] (printed: 2).
         bracket_max: an upper bound (>= 1) on Eq. 23's bracket ``1 + ||S||^2 / s``; None
             (default) leaves it unbounded as printed. Beyond the paper.
+        guard: False applies Eq. 23 literally, without the guard: the rate may then be
+            negative or non-finite where s is near zero (for studying the law, not for use).
         check_autograd: debug switch; at each forward, recompute the one-step sensitivity by
             torch.autograd (through x(k)'s dependence on V via the stored P(k-1), P(k-2)) and
             raise RuntimeError if it differs from the recursion.
@@ -127,6 +129,7 @@ class RNNCompensator(nn.Module):
         check_autograd: bool = False,
         rate_scale: float = 2.0,
         bracket_max: float | None = None,
+        guard: bool = True,
     ):
         super().__init__()
         for name, v in (("n_u", n_u), ("n_y", n_y), ("n_hidden", n_hidden), ("batch", batch)):
@@ -155,7 +158,7 @@ class RNNCompensator(nn.Module):
         self.lam, self.law, self.init_kind = float(lam), law, init
         self.lr, self.truncate, self.train_w, self.lr_w = float(lr), bool(truncate), bool(train_w), float(lr_w)
         self.guard_tol, self.check_autograd = float(guard_tol), bool(check_autograd)
-        self.rate_scale = float(rate_scale)
+        self.rate_scale, self.guard = float(rate_scale), bool(guard)
         self.bracket_max = None if bracket_max is None else float(bracket_max)
         self._pending = False  # a forward whose adapt has not run yet
         fk = {"dtype": dtype, "device": device}
@@ -359,6 +362,11 @@ class RNNCompensator(nn.Module):
         if self.bracket_max is not None:
             bracket = bracket.clamp(max=self.bracket_max)
         rate = c * bracket / den
+        if not self.guard:  # the literal law: SS / s wherever Q != 0, whatever s is
+            lit = 1 + SS / torch.where(exact_nlms, torch.ones_like(s), s)
+            if self.bracket_max is not None:
+                lit = lit.clamp(max=self.bracket_max)
+            return torch.where(exact_nlms, c / den, c * lit / den), torch.zeros_like(den, dtype=torch.bool)
         bad = small | ~torch.isfinite(rate) | (rate <= 0)
         return torch.where(bad, c / den, rate), bad
 

@@ -28,6 +28,12 @@ def host(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
+def _positive(v: np.ndarray) -> np.ndarray:
+    """v with exact zeros (e(0) = 0, an unforced first step) as gaps, so that a log axis is
+    scaled to the data instead of to a floor."""
+    return np.where(v > 0, v, np.nan)
+
+
 def _name(spec) -> str:
     return spec.label + ("" if "seed=" in spec.label else f" (seed {spec.seed})" if spec.controller == "pd_rnn" else "")
 
@@ -105,7 +111,7 @@ def fig_squared_error(res, specs, out: Path) -> Path:
 
     def draw(ax, t, j):
         for c, i in shown:
-            ax.plot(t[k0:], np.maximum(e2[k0:, i, j], 1e-30), color=COLORS[c], lw=0.9, label=c)
+            ax.plot(t[k0:], _positive(e2[k0:, i, j]), color=COLORS[c], lw=0.9, label=c)
 
     return _per_joint(res, specs, shown, out, "fig7_9_squared_error.png",
                       "Squared tracking error (cf. paper Figs. 7, 9)", "e^2 (rad^2)", draw, log=True)
@@ -166,8 +172,9 @@ def draw_beta_panel(ax, curves: dict[float, dict], color, label: str) -> None:
                             fontsize=7, color=color)
     for b, g in curves.items():
         if g["mse_first20_median"] is None:
-            ax.plot([b], [ax.get_ylim()[1] if bs else 1.0], "x", color=color, ms=9)
-            ax.annotate("all diverged", (b, ax.get_ylim()[1] if bs else 1.0), fontsize=7, color=color)
+            y = ax.get_ylim()[1] if bs else 1.0
+            ax.plot([b], [y], "x", color=color, ms=9)
+            ax.annotate("all diverged", (b, y), textcoords="offset points", xytext=(-30, -14), fontsize=7, color=color)
     ax.set_yscale("log")
     ax.set_xlabel("beta")
     ax.set_ylabel("MSE over the first 20 steps (rad^2)")
@@ -189,10 +196,11 @@ def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 2
         idx = [i for i, s in enumerate(specs) if s.controller == "pd_rnn" and s.group_key == _key(g)
                and not bool(res.diverged[i])]
         if idx:
-            a1.plot(t, np.median(e2[:, idx], axis=1), color=cmap(k / max(len(curves) - 1, 1)), label=f"beta={b:g}")
+            a1.plot(t, _positive(np.median(e2[:, idx], axis=1)), color=cmap(k / max(len(curves) - 1, 1)),
+                    label=f"beta={b:g}")
     pd = [i for c, i in shown_rollouts(res, specs) if c == "pd"]
     if pd:
-        a1.plot(t, e2[:, pd[0]], color=COLORS["pd"], ls="--", label="pd")
+        a1.plot(t, _positive(e2[:, pd[0]]), color=COLORS["pd"], ls="--", label="pd")
     a1.set_yscale("log")
     a1.set_xlabel("time (s)")
     a1.set_ylabel("mean_j e_j^2 (rad^2), median over seeds")

@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# Regenerate the reference figures under outputs/reference/ (kept in git; rollout.npz is not).
+# Re-measure every number of the README over seeds: runs the jobs of scripts/reference_tables.py
+# into outputs/reference/ (figures and metrics kept in git; rollout.npz is not), writes
+# outputs/reference/tables.md and pastes it into the README. With --time-tests it also times
+# the README's test command.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MPLBACKEND=Agg
-rm -rf outputs/reference
-python train_sim.py hydra.run.dir=outputs/reference/paper_case2 sim.progress=false
-python train_sim.py experiment=paper_case1 hydra.run.dir=outputs/reference/paper_case1 sim.progress=false
-python train_sim.py experiment=beta_sweep hydra.run.dir=outputs/reference/beta_sweep sim.progress=false
+python scripts/reference_tables.py
+if [[ "${1:-}" == "--time-tests" ]]; then
+    start=$(date +%s)
+    python -m pytest -q
+    echo "pytest: $(( $(date +%s) - start )) s on $(nproc) cores"
+fi

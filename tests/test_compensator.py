@@ -346,19 +346,5 @@ def test_teacher_student_training_is_l2_stable(beta):
     assert max(run["dist"]) <= run["dist0"] * (1 + 1e-9), (max(run["dist"]), run["dist0"])
 
 
-@pytest.mark.slow
-@pytest.mark.finding
-def test_finding_conic_correction_can_destabilize_training():
-    """Documented finding: Eq. 23's bracket is not bounded, and training can diverge with it.
-
-    On teacher seed 1 with beta = 0.8, ``||S||^2 / s`` grows past 10^3 (the rate is 1000 times
-    the normalized rate 2/den) and r diverges within 20 steps; the same run with the bracket
-    dropped (law="nlms") stays bounded. Seeds 1-3 at beta in {0.5, 0.8} show the same (see the
-    closing note of the compensator issue). Theorem 2 is borne out only where the correction
-    stays small; the biped closed loop is such a case (||Q|| << ||h|| there).
-    """
-    conic = teacher_student(0.8, 2000, seed=1)
-    nlms = teacher_student(0.8, 2000, seed=1, law="nlms")
-    assert conic["sum_r2"][-1] >= 1e6 and len(conic["sum_r2"]) < 50
-    assert conic["worst_correction"] > 1e2
-    assert nlms["sum_r2"][-1] < 10 and len(nlms["sum_r2"]) == 2000
+# The guarded bracket's divergences are counted over teachers and betas in
+# tests/test_evidence.py (test_theorem2_outcomes_counted_over_teachers_and_betas).

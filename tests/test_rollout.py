@@ -261,29 +261,54 @@ def test_case2_pd_degrades_after_faults_and_rnn_recovers(case2):
 
 
 BETAS = [0.2, 0.35, 0.5, 0.65, 0.8]
+SEEDS = range(8)
+
+
+def _first20_medians(model, ctl, betas, rate_scale):
+    """Median over 8 weight seeds of the first-20-step MSE, per beta (100 steps of case 2)."""
+    runs = [(b, s) for b in betas for s in SEEDS]
+    B = len(runs)
+    res = simulate(model, ctl, GaitTrajectory(), 100, B, FaultSet.paper_case(2, B),
+                   rnn(B, beta=torch.tensor([b for b, _ in runs]), seeds=[s for _, s in runs], rate_scale=rate_scale),
+                   record=())
+    out = {}
+    for b in betas:
+        vals = [m["mse_first20"] for (bb, _), m in zip(runs, res.metrics) if bb == b]
+        out[b] = float(torch.tensor(vals).median())
+    return out
 
 
 @pytest.fixture(scope="module")
 def beta_study(model, ctl):
-    B = len(BETAS)
-    return simulate(model, ctl, GaitTrajectory(), 100, B, FaultSet.paper_case(2, B),
-                    rnn(B, beta=torch.tensor(BETAS), seeds=[0] * B), record=())
+    return _first20_medians(model, ctl, BETAS, 2.0)
 
 
 @pytest.mark.slow
 def test_first20_mse_falls_as_beta_rises_to_one_half(beta_study):
-    first = [m["mse_first20"] for m in beta_study.metrics]
-    assert first[0] > first[1] > first[2], dict(zip(BETAS, first))
+    first = beta_study
+    assert first[0.2] > first[0.35] > first[0.5], first
 
 
 @pytest.mark.slow
 @pytest.mark.finding
 def test_finding_first20_mse_rises_again_past_one_half(beta_study):
     """Documented finding: the paper's Fig. 11 has the first-20-step MSE falling all the way to
-    beta = 0.8. Here it is smallest near beta = 0.5 (normalized LMS is deadbeat there, MODEL.md
-    §4) and rises again: at beta = 0.8 it is several times the beta = 0.5 value."""
-    first = dict(zip(BETAS, [m["mse_first20"] for m in beta_study.metrics]))
-    assert first[0.8] > 3 * first[0.5], first
+    beta = 0.8. Under the printed constant c = 2 of Eq. 23 the median over seeds is smallest
+    near beta = 0.5 (normalized LMS is deadbeat there, MODEL.md §4) and rises again: at
+    beta = 0.8 it is several times the beta = 0.5 value (11 times in the 32-seed reference)."""
+    assert beta_study[0.8] > 3 * beta_study[0.5], beta_study
+
+
+@pytest.mark.slow
+@pytest.mark.finding
+def test_finding_fig11_claim_holds_with_the_proofs_constant(model, ctl):
+    """Under c = 1 (rnn.rate_scale=1, the constant the proof's energy balance supports) the
+    median first-20-step MSE falls monotonically over beta in 0.2 ... 1.0, as the paper's
+    Fig. 11 says (the 32-seed reference: 5.4e-7 at 0.2 down to 6.0e-8 at 1.0)."""
+    betas = [0.2, 0.5, 0.8, 1.0]
+    first = _first20_medians(model, ctl, betas, 1.0)
+    vals = [first[b] for b in betas]
+    assert all(a > 1.05 * b for a, b in zip(vals, vals[1:])), first
 
 
 @pytest.mark.slow

@@ -24,6 +24,8 @@ rnn:
   train_w: false
   lr_w: 0.0
   guard_tol: 0.001
+  rate_scale: 2.0
+  bracket_max: null
 trajectory:
   kind: gait
   theta0:
@@ -50,7 +52,7 @@ faults:
     viscous: 2.0
 sweep:
   beta: []
-  seeds: 1
+  seeds: 32
   fault: -1
   onset: []
   magnitude: []
@@ -70,10 +72,12 @@ sim:
   - r
   - d
   - alpha
+  - guard_count
   record_every: 1
   angle_bound: 100.0
   velocity_bound: 1000.0
   recovery_tol: 0.01
+  failure_tol: 0.3
   progress: false
   checkpoint_every: 0
 experiment:
@@ -84,4 +88,4 @@ experiment:
   plots: true
 seed: 0
 resume: null
-overwrite: false
+overwrite: true

@@ -24,6 +24,8 @@ rnn:
   train_w: false
   lr_w: 0.0
   guard_tol: 0.001
+  rate_scale: 2.0
+  bracket_max: null
 trajectory:
   kind: gait
   theta0:
@@ -59,7 +61,7 @@ faults:
     onset: 3.6
 sweep:
   beta: []
-  seeds: 1
+  seeds: 32
   fault: -1
   onset: []
   magnitude: []
@@ -79,10 +81,12 @@ sim:
   - r
   - d
   - alpha
+  - guard_count
   record_every: 1
   angle_bound: 100.0
   velocity_bound: 1000.0
   recovery_tol: 0.01
+  failure_tol: 0.3
   progress: false
   checkpoint_every: 0
 experiment:
@@ -93,4 +97,4 @@ experiment:
   plots: true
 seed: 0
 resume: null
-overwrite: false
+overwrite: true

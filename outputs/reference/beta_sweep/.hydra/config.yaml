@@ -24,6 +24,8 @@ rnn:
   train_w: false
   lr_w: 0.0
   guard_tol: 0.001
+  rate_scale: 2.0
+  bracket_max: null
 trajectory:
   kind: gait
   theta0:
@@ -65,7 +67,8 @@ sweep:
   - 0.65
   - 0.8
   - 0.9
-  seeds: 1
+  - 1.0
+  seeds: 32
   fault: -1
   onset: []
   magnitude: []
@@ -85,10 +88,12 @@ sim:
   - r
   - d
   - alpha
+  - guard_count
   record_every: 1
   angle_bound: 100.0
   velocity_bound: 1000.0
   recovery_tol: 0.01
+  failure_tol: 0.3
   progress: false
   checkpoint_every: 0
 experiment:
@@ -99,4 +104,4 @@ experiment:
   plots: true
 seed: 0
 resume: null
-overwrite: false
+overwrite: true

@@ -115,10 +115,11 @@ hydra:
     task:
     - experiment=beta_sweep
     - sim.progress=false
+    - overwrite=true
   job:
     name: train_sim
     chdir: false
-    override_dirname: experiment=beta_sweep,sim.progress=false
+    override_dirname: experiment=beta_sweep,overwrite=true,sim.progress=false
     id: ???
     num: ???
     config_name: config

@@ -1,2 +1,3 @@
 - experiment=beta_sweep
 - sim.progress=false
+- overwrite=true

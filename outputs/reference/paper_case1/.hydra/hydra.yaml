@@ -115,10 +115,11 @@ hydra:
     task:
     - experiment=paper_case1
     - sim.progress=false
+    - overwrite=true
   job:
     name: train_sim
     chdir: false
-    override_dirname: experiment=paper_case1,sim.progress=false
+    override_dirname: experiment=paper_case1,overwrite=true,sim.progress=false
     id: ???
     num: ???
     config_name: config

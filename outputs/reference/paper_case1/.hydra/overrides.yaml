@@ -1,2 +1,3 @@
 - experiment=paper_case1
 - sim.progress=false
+- overwrite=true

@@ -114,10 +114,11 @@ hydra:
     - hydra.mode=RUN
     task:
     - sim.progress=false
+    - overwrite=true
   job:
     name: train_sim
     chdir: false
-    override_dirname: sim.progress=false
+    override_dirname: overwrite=true,sim.progress=false
     id: ???
     num: ???
     config_name: config

@@ -1,1 +1,2 @@
 - sim.progress=false
+- overwrite=true

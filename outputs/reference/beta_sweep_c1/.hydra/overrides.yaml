@@ -1,0 +1,4 @@
+- experiment=beta_sweep
+- rnn.rate_scale=1.0
+- sim.progress=false
+- overwrite=true

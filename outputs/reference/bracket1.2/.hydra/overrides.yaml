@@ -1,0 +1,4 @@
+- rnn.bracket_max=1.2
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,4 @@
+- sim.dtype=float32
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

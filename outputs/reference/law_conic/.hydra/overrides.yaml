@@ -1,0 +1,4 @@
+- sweep.beta=[0.5,0.8]
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,5 @@
+- sweep.beta=[0.5,0.8]
+- rnn.law=fixed
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

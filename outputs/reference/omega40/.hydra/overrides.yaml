@@ -1,0 +1,4 @@
+- controller.omega_n=40
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

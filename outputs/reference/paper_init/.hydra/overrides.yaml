@@ -1,0 +1,6 @@
+- experiment=beta_sweep
+- rnn.init=paper
+- sim.steps=200
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,239 @@
+"""Re-measure every claim of the README over seeds and write the tables into it.
+
+    python scripts/reference_tables.py            # all jobs (a few minutes on 2 cores)
+    python scripts/reference_tables.py --tables   # only rebuild the tables from existing runs
+
+Each job is one ``python train_sim.py ...`` command (printed, so any number can be reproduced
+by hand) run into ``outputs/reference/<job>/``; the PD+RNN settings run 32 weight seeds each
+(the experiments' default). The tables (median [p10, p90] over the seeds of the rollouts that
+did not diverge, and failures n/N) go to ``outputs/reference/tables.md`` and replace the block
+between the ``reference:begin`` and ``reference:end`` markers of README.md;
+``outputs/reference/fig11_readings.png`` shows Fig. 11 under both readings of Eq. 23.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "outputs" / "reference"
+NOPLOT = ["experiment.plots=false"]
+
+# name -> overrides of train_sim.py
+JOBS: dict[str, list[str]] = {
+    "paper_case2": [],  # the default run: its wall time is the README's
+    "paper_case1": ["experiment=paper_case1"],
+    "beta_sweep": ["experiment=beta_sweep"],
+    "beta_sweep_c1": ["experiment=beta_sweep", "rnn.rate_scale=1.0"],
+    "law_conic": ["sweep.beta=[0.5,0.8]", *NOPLOT],
+    "law_nlms": ["sweep.beta=[0.5,0.8]", "rnn=nlms", *NOPLOT],
+    "law_fixed": ["sweep.beta=[0.5,0.8]", "rnn.law=fixed", *NOPLOT],
+    "law_truncated": ["sweep.beta=[0.5,0.8]", "rnn.truncate=true", *NOPLOT],
+    "omega10": ["controller.omega_n=10", *NOPLOT],
+    "omega40": ["controller.omega_n=40", *NOPLOT],
+    **{f"bracket{b}": [f"rnn.bracket_max={b}", *NOPLOT] for b in ("1.0", "1.2", "1.5", "2.0")},
+    "float32": ["sim.dtype=float32", *NOPLOT],
+    "paper_init": ["experiment=beta_sweep", "rnn.init=paper", "sim.steps=200", *NOPLOT],
+}
+
+
+def run_jobs(names: list[str]) -> dict[str, float]:
+    env = dict(os.environ, MPLBACKEND="Agg")
+    times = {}
+    for name in names:
+        cmd = [sys.executable, "train_sim.py", *JOBS[name], f"hydra.run.dir=outputs/reference/{name}",
+               "sim.progress=false", "overwrite=true"]
+        print("$ python", " ".join(cmd[1:]), flush=True)
+        t = time.perf_counter()
+        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+        times[name] = time.perf_counter() - t
+        if p.returncode != 0:
+            sys.exit(f"job {name} failed:\n{p.stderr[-3000:]}")
+        print("\n".join(p.stdout.strip().splitlines()[1:]), flush=True)
+    return times
+
+
+# ------------------------------------------------------------------------- tables
+def groups(name: str) -> list[dict]:
+    return json.loads((OUT / name / "metrics.json").read_text())["summary"]["groups"]
+
+
+def rows(name: str) -> list[dict]:
+    return json.loads((OUT / name / "metrics.json").read_text())["rollouts"]
+
+
+def f(x) -> str:
+    return "–" if x is None else f"{x:.2e}"
+
+
+def spread(med, p10, p90, n) -> str:
+    if med is None:
+        return "–"
+    return f(med) if n == 1 else f"{f(med)} [{f(p10)}, {f(p90)}]"
+
+
+def fails(g: dict) -> str:
+    kinds = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in g["failures"].items() if v)
+    return f"{g['n_failed']}/{g['n']}" + (f" ({kinds})" if kinds else "")
+
+
+def mse(g: dict) -> str:
+    return spread(g["mse_median"], g["mse_p10"], g["mse_p90"], g["n"])
+
+
+def pick(gs, controller, beta=None):
+    return next(g for g in gs if g["controller"] == controller and (beta is None or g["beta"] == beta))
+
+
+def table(head: list[str], lines: list[list[str]]) -> str:
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(l) + " |" for l in lines]
+    return "\n".join(out)
+
+
+def seg_cells(g):
+    return [spread(s["mse_median"], s["mse_p10"], s["mse_p90"], g["n"]) for s in g["segments"]]
+
+
+def make_tables(times: dict[str, float]) -> str:
+    import torch
+
+    parts = []
+    c2 = groups("paper_case2")
+    laws = {k: groups(f"law_{k}") for k in ("conic", "nlms", "fixed", "truncated")}
+    lines = [["PD", "1", mse(pick(c2, "pd")), *seg_cells(pick(c2, "pd")), fails(pick(c2, "pd"))]]
+    for label, g in (("PD+RNN, conic, beta = 0.8 (the paper's)", pick(c2, "pd_rnn")),
+                     ("PD+RNN, conic, beta = 0.5", pick(laws["conic"], "pd_rnn", 0.5)),
+                     ("PD+RNN, nlms, beta = 0.8", pick(laws["nlms"], "pd_rnn", 0.8))):
+        lines.append([label, str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    parts.append("**Case 2** (`python train_sim.py`; friction, mass fault at 1.7 s, F at 3.6 s). MSE of the true "
+                 "tracking error (rad^2):\n\n" + table(
+                     ["rollouts", "n", "whole run", "0-1.7 s", "1.7-3.6 s (mass fault)", "3.6-5 s (+ F)", "failed"], lines))
+
+    c1 = groups("paper_case1")
+    lines = [[lab, str(g["n"]), mse(g), fails(g)]
+             for lab, g in (("PD", pick(c1, "pd")), ("PD+RNN, beta = 0.8", pick(c1, "pd_rnn")))]
+    parts.append("**Case 1** (`experiment=paper_case1`, friction only):\n\n" + table(["rollouts", "n", "MSE", "failed"], lines))
+
+    b2, b1 = groups("beta_sweep"), groups("beta_sweep_c1")
+    lines = []
+    for beta in sorted({g["beta"] for g in b2 if g["controller"] == "pd_rnn"}):
+        cells = [f"{beta:g}"]
+        for gs in (b2, b1):
+            g = pick(gs, "pd_rnn", beta)
+            cells += [spread(g["mse_first20_median"], g["mse_first20_p10"], g["mse_first20_p90"], g["n"]), fails(g)]
+        lines.append(cells)
+    parts.append("**Fig. 11**: first-20-step MSE (rad^2) against beta, under the printed constant c = 2 of Eq. 23 "
+                 "(`experiment=beta_sweep`) and under c = 1 (`experiment=beta_sweep rnn.rate_scale=1`); failures are "
+                 "over the whole 5 s run:\n\n" + table(
+                     ["beta", "c = 2: first-20 MSE", "c = 2: failed", "c = 1: first-20 MSE", "c = 1: failed"], lines))
+
+    lines = []
+    for k, gs in laws.items():
+        cells = [k]
+        for beta in (0.5, 0.8):
+            g = pick(gs, "pd_rnn", beta)
+            cells += [mse(g), fails(g)]
+        lines.append(cells)
+    parts.append("**Training laws**, case 2 (`rnn.law=conic|nlms|fixed`, truncated: `rnn.truncate=true`), whole-run "
+                 "MSE:\n\n" + table(["law", "beta = 0.5", "failed", "beta = 0.8", "failed"], lines))
+
+    lines = []
+    for w, name in ((10, "omega10"), (20, "paper_case2"), (40, "omega40")):
+        gs = groups(name)
+        pd, rn = pick(gs, "pd"), pick(gs, "pd_rnn")
+        lines.append([f"{w}", f(pd["mse_median"]), mse(rn),
+                      f"{pd['mse_median'] / rn['mse_median']:.0f}" if rn["mse_median"] else "–", fails(rn)])
+    parts.append("**PD gains**, case 2, beta = 0.8 (`controller.omega_n=10|20|40` rad/s, zeta = 1):\n\n" + table(
+        ["omega_n", "PD MSE", "PD+RNN MSE", "PD / PD+RNN (medians)", "PD+RNN failed"], lines))
+
+    lines = [["none (the paper)", mse(pick(c2, "pd_rnn")), fails(pick(c2, "pd_rnn"))]]
+    for b in ("1.0", "1.2", "1.5", "2.0"):
+        g = pick(groups(f"bracket{b}"), "pd_rnn")
+        lines.append([b, mse(g), fails(g)])
+    g = pick(laws["nlms"], "pd_rnn", 0.8)
+    lines.append(["law = nlms (bracket = 1 always)", mse(g), fails(g)])
+    parts.append("**Bounded bracket** (beyond the paper: `rnn.bracket_max`), case 2, beta = 0.8, whole-run MSE:\n\n"
+                 + table(["bracket_max", "PD+RNN MSE", "failed"], lines))
+
+    g64, g32 = pick(c2, "pd_rnn"), pick(groups("float32"), "pd_rnn")
+    lines = [[name, *seg_cells(g), fails(g)] for name, g in (("float64", g64), ("float32", g32))]
+    parts.append("**float32** (`sim.dtype=float32`), case 2, PD+RNN beta = 0.8, MSE by segment:\n\n" + table(
+        ["dtype", "0-1.7 s", "1.7-3.6 s", "3.6-5 s", "failed"], lines))
+
+    pr = rows("paper_init")
+    lines = []
+    for beta in sorted({r["beta"] for r in pr if r["controller"] == "pd_rnn"}):
+        rs = [r for r in pr if r["beta"] == beta]
+        steps = sorted(r["diverged_step"] for r in rs if r["diverged"])
+        med = steps[len(steps) // 2] if steps else None
+        lines.append([f"{beta:g}", f"{len(steps)}/{len(rs)}", "–" if med is None else str(med)])
+    parts.append("**The paper's initialization** (`rnn.init=paper`: V, W ~ U(-1, 1)), case 2, 200 steps:\n\n" + table(
+        ["beta", "diverged", "median step of divergence"], lines))
+
+    t = times.get("paper_case2")
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, torch threads = all cores"
+    parts.append(f"Measured by `scripts/make_reference.sh` on {time.strftime('%Y-%m-%d')} ({machine})"
+                 + (f"; the default run (`python train_sim.py`, 33 rollouts x 1000 steps, figures included) took "
+                    f"{t:.1f} s end to end" if t else "") + ".")
+    return "\n\n".join(parts) + "\n"
+
+
+def fig11_readings(path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sys.path.insert(0, str(ROOT))
+    from rnnctl.plots import beta_curves, draw_beta_panel
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, color, label in (("beta_sweep", "tab:blue", "c = 2 (printed)"), ("beta_sweep_c1", "tab:orange",
+                                                                                 "c = 1 (the proof)")):
+        draw_beta_panel(ax, beta_curves(groups(name)), color, label)
+    ax.legend(fontsize=8)
+    ax.set_title("Fig. 11 under both readings of Eq. 23: 32 seeds per beta, case 2", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def paste_into_readme(text: str) -> None:
+    readme = ROOT / "README.md"
+    s = readme.read_text()
+    a, b = "<!-- reference:begin -->", "<!-- reference:end -->"
+    if a not in s or b not in s:
+        sys.exit("README.md lacks the reference:begin / reference:end markers")
+    head, rest = s.split(a, 1)
+    _, tail = rest.split(b, 1)
+    readme.write_text(head + a + "\n" + text + b + tail)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tables", action="store_true", help="only rebuild the tables from the runs already there")
+    ap.add_argument("--jobs", nargs="+", choices=list(JOBS), help="run only these jobs")
+    a = ap.parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    tfile = OUT / "job_times.json"
+    times = json.loads(tfile.read_text()) if tfile.is_file() else {}
+    if not a.tables:
+        times.update(run_jobs(a.jobs or list(JOBS)))
+        tfile.write_text(json.dumps(times, indent=1))
+    text = make_tables(times)
+    (OUT / "tables.md").write_text(text)
+    fig11_readings(OUT / "fig11_readings.png")
+    paste_into_readme(text)
+    print(f"wrote {OUT / 'tables.md'}, {OUT / 'fig11_readings.png'} and the README's reference block")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
