@@ -164,11 +164,6 @@ class BipedModel:
     def device(self) -> torch.device:
         return self.mass.device
 
-    @property
-    def batch_shape(self) -> torch.Size:
-        """() for one robot, (B,) for per-rollout parameters."""
-        return torch.broadcast_shapes(self.length.shape, self.mass.shape, self.com.shape, self.inertia.shape)[:-1]
-
     def _link_terms(self) -> tuple[Tensor, Tensor]:
         L = lever_arms(self.length, self.com)  # (..., k, j)
         eye = torch.eye(N_JOINTS, dtype=L.dtype, device=L.device)

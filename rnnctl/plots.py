@@ -140,6 +140,12 @@ def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
     return _save(fig, out / "fig10_compensation.png")
 
 
+def first_steps(res, n: int) -> list[int]:
+    """Indices of the recorded samples of steps k = 1..n (those the first-n-step MSE averages),
+    whatever the recording stride."""
+    return [i for i, t in enumerate(host(res.times)) if 0 < t <= n * res.dt + 1e-12]
+
+
 def _key(g: dict) -> tuple:
     import json
 
@@ -186,10 +192,9 @@ def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 2
     curves = beta_curves(groups or [])
     if len(curves) < 2 or "e" not in res.signals:
         return None
-    t_all = host(res.times)
-    keep = [i for i, t in enumerate(t_all) if 0 < t <= n * res.dt + 1e-12]  # samples of k = 1..n, any record_every
+    keep = first_steps(res, n)
     e2 = (host(res.signals["e"])[keep] ** 2).mean(-1)  # (n', B)
-    t = t_all[keep]
+    t = host(res.times)[keep]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.4))
     cmap = plt.get_cmap("viridis")
     for k, (b, g) in enumerate(curves.items()):

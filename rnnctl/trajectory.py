@@ -41,10 +41,6 @@ class Trajectory:
         t[0] = 0.0
         return torch.as_tensor(self.positions(t), dtype=dtype, device=device)
 
-    @property
-    def start(self) -> np.ndarray:
-        return self.positions(np.zeros(1))[0]
-
 
 @dataclass
 class GaitTrajectory(Trajectory):

@@ -200,3 +200,32 @@ def test_shipped_slurm_launcher_config_composes():
     p = _cli("hydra/launcher=slurm", "--cfg", "hydra")
     assert p.returncode == 0, p.stderr
     assert "SlurmLauncher" in p.stdout and "timeout_min: 30" in p.stdout
+
+
+def test_report_csv_holds_every_rollout_and_the_group_spread(compose_cfg, tmp_path):
+    import csv
+
+    from rnnctl import report
+
+    for job, beta in (("0", 0.3), ("1", 0.6)):
+        run(compose_cfg(f"rnn.beta={beta}", "sim.steps=60", "sweep.seeds=3", "experiment.plots=false",
+                        "sim.progress=false"), tmp_path / job)
+        (tmp_path / job / ".hydra").mkdir(exist_ok=True)
+        (tmp_path / job / ".hydra" / "overrides.yaml").write_text(f"- rnn.beta={beta}\n")
+    assert report.main([str(tmp_path)]) == 0
+    with open(tmp_path / "report.csv") as f:
+        rows = list(csv.DictReader(f))
+    want = [(j, r) for j in "01" for r in json.loads((tmp_path / j / "metrics.json").read_text())["rollouts"]]
+    assert len(rows) == len(want) == 8
+    for got, (j, r) in zip(rows, want):
+        assert got["job"] == j and got["overrides"] == f"rnn.beta={0.3 if j == '0' else 0.6}"
+        assert got["label"] == r["label"] and float(got["mse"]) == r["mse"] and got["failed"] == str(r["failed"])
+        assert json.loads(got["faults"]) == r["faults"]
+    with open(tmp_path / "report_groups.csv") as f:
+        groups = list(csv.DictReader(f))
+    # PD is the same in both jobs (one group of 2); PD+RNN one group per beta.
+    assert [(g["controller"], g["beta"], g["n"]) for g in groups] == [("pd", "", "2"), ("pd_rnn", "0.3", "3"),
+                                                                      ("pd_rnn", "0.6", "3")]
+    job0 = json.loads((tmp_path / "0" / "metrics.json").read_text())["summary"]["groups"][1]
+    assert float(groups[1]["mse_median"]) == job0["mse_median"] and float(groups[1]["mse_p90"]) == job0["mse_p90"]
+    assert _is_image(tmp_path / "report.png")

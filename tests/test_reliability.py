@@ -157,7 +157,7 @@ def test_outputs_are_written_atomically(tmp_path, monkeypatch):
 
 # --------------------------------------------------------------------------- checkpoints
 CK = ("sim.steps=740", "sim.progress=false", "experiment.plots=false", "sweep.beta=[0.5,0.8]",
-      "faults.items.1.onset=0.5", "faults.items.2.onset=1.5")
+      "faults.items.1.onset=0.5", "faults.items.2.onset=1.5", "sweep.seeds=3")
 
 
 def test_checkpoint_and_resume_reproduce_the_uninterrupted_run(compose_cfg, tmp_path):
@@ -173,6 +173,29 @@ def test_checkpoint_and_resume_reproduce_the_uninterrupted_run(compose_cfg, tmp_
     assert _same_arrays(zf, zr)
     prov = json.loads((resumed / "provenance.json").read_text())
     assert prov["resumed_from"].endswith("step_400.pt")
+
+
+@pytest.mark.parametrize("extra", [
+    ["faults.items=[{type:friction},{type:mass,onset:0.5},{type:nonlinear,onset:1.5},"
+     "{type:sensor,noise_std:0.002,onset:0.2}]"],  # measurement noise
+    ["sim.record_every=3"],  # a recording stride that does not divide the checkpoint step
+    ["sweep.beta=[0.5,1.0]"],  # beta = 1 diverges before the checkpoint
+], ids=["noise", "record_every", "diverged"])
+def test_resume_variants_reproduce_the_uninterrupted_run(compose_cfg, tmp_path, extra):
+    common = ("sim.steps=400", "sim.progress=false", "experiment.plots=false", "sweep.seeds=2",
+              "faults.items.1.onset=0.5", "faults.items.2.onset=1.5", *extra)
+    if extra[0].startswith("faults.items="):
+        common = common[:4] + tuple(extra)
+    run(compose_cfg(*common, "sim.checkpoint_every=200"), tmp_path / "full")
+    ck = tmp_path / "full" / "checkpoints" / "step_200.pt"
+    state = torch.load(ck, weights_only=True)["state"]
+    if "sweep.beta=[0.5,1.0]" in extra:
+        assert not state["loop"]["alive"].all()  # resumed with a rollout already frozen
+    n_rec = state["signals"]["theta"].shape[0]
+    assert n_rec == (200 + 2) // 3 if "sim.record_every=3" in extra else n_rec == 200  # only what was recorded
+    run(compose_cfg(*common, f"resume={ck}"), tmp_path / "resumed")
+    assert (tmp_path / "full" / "metrics.json").read_bytes() == (tmp_path / "resumed" / "metrics.json").read_bytes()
+    assert _same_arrays(_npz(tmp_path / "full" / "rollout.npz"), _npz(tmp_path / "resumed" / "rollout.npz"))
 
 
 def test_corrupt_or_mismatched_checkpoints_fail_clearly(compose_cfg, tmp_path):
