@@ -10,6 +10,8 @@ defaults:
   - sim: default
   - hydra: default
   - experiment: paper_case2
+  - override hydra/help: rnnctl
+  - override hydra/job_logging: stdout  # rnnctl prints; no empty train_sim.log per run
   - _self_
 
 seed: 0

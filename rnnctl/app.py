@@ -17,7 +17,7 @@ import torch
 from omegaconf import OmegaConf
 
 from .batch import Batch, build
-from .config import AppConfig, ConfigError
+from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
                  save_signals, write_json, write_text)
 from .metrics import batch_summary, group_summary, label_failures
@@ -46,11 +46,13 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None) -> dict:
                           ckpt_dir / f"step_{k}.pt")
 
     steps, dt = cfg.sim.steps, cfg.sim.dt
-    if job:
-        print(f"rnnctl: job {job}")
-    print(f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
+    head = (f"rnnctl: job {job}\n" if job else "")
+    print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
+    coarse = sampling_warning(cfg)
+    if coarse:
+        print(f"rnnctl: warning: {coarse}", file=sys.stderr)
     if batch.late:
         print(f"rnnctl: warning: fault(s) {', '.join(batch.late)} start after the run ends at {steps * dt:g} s "
               "and do not act (lengthen sim.steps to see them)", file=sys.stderr)
@@ -77,7 +79,7 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None) -> dict:
         from . import plots  # matplotlib only when figures are wanted
 
         plots.make_all(res, batch.specs, batch.model, out, groups=groups)
-    print_table(groups, rows)
+    print_table(groups, rows, head=f"rnnctl: job {job}" if job else None)
     pd_rnn = [x["mse"] for x in rows if x["controller"] == "pd_rnn"]
     summary["objective"] = (float(np.mean(pd_rnn)) if pd_rnn and all(v is not None for v in pd_rnn) else float("inf"))
     return summary
@@ -106,12 +108,13 @@ def _spread(med, p10, p90, n) -> str:
     return _fmt(med) if n == 1 else f"{_fmt(med)} [{_fmt(p10)}, {_fmt(p90)}]"
 
 
-def print_table(groups: list[dict], rows: list[dict]) -> None:
+def print_table(groups: list[dict], rows: list[dict], head: str | None = None) -> None:
     """The summary at the end of a run: one line per group of seeds (median [p10, p90] of the
-    MSE in rad^2 over the rollouts that did not diverge, and failures n/N)."""
+    MSE in rad^2 over the rollouts that did not diverge, and failures n/N), headed by ``head``
+    (a multirun job's overrides) and written in one piece, so parallel jobs do not interleave."""
     nseg = max(len(g["segments"]) for g in groups)
     t0s = [next((g["segments"][s]["t0"] for g in groups if s < len(g["segments"])), None) for s in range(nseg)]
-    head = ["group", "n", "mse median [p10, p90]", *[f"mse {t:g}s-" for t in t0s], "first20 median", "failed"]
+    cols = ["group", "n", "mse median [p10, p90]", *[f"mse {t:g}s-" for t in t0s], "first20 median", "failed"]
     lines = []
     for g in groups:
         n = g["n"]
@@ -120,9 +123,10 @@ def print_table(groups: list[dict], rows: list[dict]) -> None:
         kinds = ", ".join(f"{v} {k}" for k, v in g["failures"].items() if v)
         lines.append([g["label"], str(n), _spread(g["mse_median"], g["mse_p10"], g["mse_p90"], n), *segs,
                       _fmt(g["mse_first20_median"]), f"{g['n_failed']}/{n}" + (f" ({kinds})" if kinds else "")])
-    widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(head)]
-    print("  ".join(h.ljust(w) for h, w in zip(head, widths)))
-    for l in lines:
-        print("  ".join(c.ljust(w) for c, w in zip(l, widths)))
-    print(f"(MSE of the true tracking error, rad^2; per rollout: metrics.json, {len(rows)} rows)")
+    widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(cols)]
+    text = [head] if head else []
+    text.append("  ".join(h.ljust(w) for h, w in zip(cols, widths)).rstrip())
+    text += ["  ".join(c.ljust(w) for c, w in zip(l, widths)).rstrip() for l in lines]
+    text.append(f"(MSE of the true tracking error, rad^2; per rollout: metrics.json, {len(rows)} rows)")
+    sys.stdout.write("\n".join(text) + "\n")
     sys.stdout.flush()

@@ -261,6 +261,33 @@ class AppConfig:
                   f"sweep.fault={self.sweep.fault} must index faults.items (it has {n} entries)")
 
 
+def sampling_warning(cfg: "AppConfig") -> str | None:
+    """A one-line warning where Ts is far too coarse for the closed loop, else None.
+
+    The closed-loop poles z of Eq. 16 map to s = ln(z) / Ts; |ln z| = omega Ts is the loop's
+    bandwidth per sample (omega_n Ts for the critically damped default). Sampling at least
+    about 12 times faster than the loop (omega Ts <= 0.5) is the usual rule for a discrete
+    controller to behave like its continuous design; well past it the model's Euler step
+    (Eq. 10-11) and the gains stop describing the robot.
+    """
+    import cmath
+
+    dt = cfg.sim.dt
+    kp, kd = cfg.controller.gains(dt)
+    b, c = kp + kd - 2, 1 - kd
+    disc = cmath.sqrt(b * b - 4 * c)
+    poles = [(-b + sgn * disc) / 2 for sgn in (1, -1)]
+    wts = max(abs(cmath.log(z)) if abs(z) > 1e-300 else math.inf for z in poles)
+    if wts <= 0.5:
+        return None
+    if not math.isfinite(wts):
+        return (f"Ts = sim.dt = {dt:g} s is far too coarse for this controller: its poles sit at z = 0 (omega Ts "
+                "beyond 690); keep omega Ts below about 0.5 with a lower controller.omega_n or a smaller sim.dt")
+    return (f"Ts = sim.dt = {dt:g} s is far too coarse for this controller: omega Ts = {wts:.2f} (closed-loop "
+            f"bandwidth {wts / dt:.3g} rad/s); keep omega Ts below about 0.5, i.e. sim.dt <= {0.5 * dt / wts:.2g} s "
+            "or a lower controller.omega_n")
+
+
 def register_configs() -> None:
     """Store the schema as 'base_config' (configs/config.yaml lists it first in its defaults)."""
     ConfigStore.instance().store(name="base_config", node=AppConfig)
@@ -284,11 +311,32 @@ def _unknown_keys(node, schema, prefix="") -> list[str]:
     return out
 
 
+def config_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
+    """Every key of a config as a dotted path ("rnn.beta", "sim.steps", ...), lists as leaves."""
+    out = []
+    for key in cfg.keys():
+        if key == "hydra":
+            continue
+        path = f"{prefix}{key}"
+        out.append(path)
+        node = cfg[key]
+        if isinstance(node, DictConfig):
+            out += config_keys(node, path + ".")
+    return out
+
+
 def to_app_config(cfg: DictConfig) -> AppConfig:
     """Build (and so validate) the dataclasses; raises ConfigError with a field-naming message."""
+    import difflib
+
     unknown = _unknown_keys(cfg, AppConfig)
     if unknown:
-        raise ConfigError(f"unknown config key(s) {unknown}; see rnnctl/config.py for the valid keys")
+        known = [k for k in config_keys(cfg) if k not in unknown]
+        hints = []
+        for u in unknown:
+            best = difflib.get_close_matches(u, known, n=1, cutoff=0.6)
+            hints.append(f"{u} (did you mean {best[0]}?)" if best else u)
+        raise ConfigError(f"unknown config key {', '.join(hints)}; python train_sim.py --help lists the keys")
     try:
         obj = OmegaConf.to_object(cfg)
     except ConfigError:

@@ -1,0 +1,107 @@
+"""The first hour of a new user, through train_sim.py as they would type it: smoke runs, typos,
+help, labels, validation, and no clutter from refused runs."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+
+def cli(*args, cwd=ROOT, timeout=300):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, str(ROOT / "train_sim.py"), *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+def one_line(p) -> str:
+    lines = [l for l in (p.stderr + p.stdout).splitlines() if l.strip()]
+    assert len(lines) == 1, p.stderr + p.stdout
+    return lines[0]
+
+
+def test_a_short_smoke_run_works_and_names_the_faults_that_did_not_act(tmp_path):
+    p = cli("sim.steps=100", f"hydra.run.dir={tmp_path / 'run'}")
+    assert p.returncode == 0, p.stderr
+    warn = [l for l in p.stderr.splitlines() if l.strip()]
+    assert len(warn) == 1 and "mass@1.7s" in warn[0] and "nonlinear@3.6s" in warn[0] and "do not act" in warn[0]
+    rows = json.loads((tmp_path / "run" / "metrics.json").read_text())["rollouts"]
+    assert {tuple(r["faults_acted"]) for r in rows} == {("friction",)}
+    assert "(faults: paper_case2)" in p.stdout
+
+
+MISTAKES = [
+    (["rnn.betta=0.5"], ["rnn.betta", "did you mean rnn.beta?"]),
+    (["+rnn.betta=0.5"], ["rnn.betta", "did you mean rnn.beta?"]),
+    (["sim.stepz=5"], ["sim.stepz", "did you mean sim.steps?"]),
+    (["expriment=paper_case1"], ["expriment", "did you mean experiment?"]),
+    (["experiment=paper_cse2"], ["experiment=paper_cse2", "did you mean paper_case2?", "beta_sweep"]),
+    (["rnn=nlm"], ["rnn=nlm", "did you mean nlms?"]),
+    (["sim.steps=abc"], ["sim.steps", "an integer", "'abc'"]),
+    (["rnn.beta=abc"], ["rnn.beta", "a number"]),
+    (["sim.progress=maybe"], ["sim.progress", "true or false"]),
+    (["sweep.beta=0.5"], ["sweep.beta", "a list"]),
+    (["rnn.beta=1.5"], ["rnn.beta", "(0, 1]"]),
+    (["-m", "rnn.beta=0.5,1.5"], ["rnn.beta=1.5", "(0, 1]"]),
+    (["rnn.rate_scale=3"], ["rnn.rate_scale", "(0, 2]"]),
+    (["rnn.bracket_max=0.5"], ["rnn.bracket_max", ">= 1"]),
+    (["faults.items.0.coulomb=-1"], ["coulomb", ">= 0"]),
+    (["~sim.record"], ["sim.record", "cannot be deleted"]),
+    (["trajectory=file", "trajectory.path=/no/such.csv"], ["/no/such.csv", "trajectory.path"]),
+]
+
+
+@pytest.mark.parametrize("args, names", MISTAKES, ids=[" ".join(a) for a, _ in MISTAKES])
+def test_a_mistake_gets_one_line_naming_the_key_and_the_fix_and_leaves_nothing(tmp_path, args, names):
+    run_dir = tmp_path / "run"
+    p = cli(*args, f"hydra.run.dir={run_dir}", f"hydra.sweep.dir={tmp_path / 'sweep'}")
+    assert p.returncode == 2, p.stderr
+    line = one_line(p)
+    assert line.startswith("rnnctl: configuration error: ")
+    for n in names:
+        assert n in line, (n, line)
+    assert "Traceback" not in line and "append to your config" not in line
+    assert not run_dir.exists() and not (tmp_path / "sweep").exists()
+
+
+def test_a_refused_run_leaves_no_dated_folder(tmp_path):
+    """In the default layout (outputs/<date>/<time>) neither folder survives a refusal found only
+    once the run started (a missing trajectory file)."""
+    (tmp_path / "outputs").mkdir()
+    p = cli("trajectory=file", "trajectory.path=/no/such.csv", "hydra.run.dir=outputs/2026-01-01/00-00-00", cwd=tmp_path)
+    assert p.returncode == 2 and "/no/such.csv" in one_line(p)
+    assert list((tmp_path / "outputs").iterdir()) == []
+
+
+def test_hydra_syntax_still_works(tmp_path):
+    p = cli("--cfg", "job", "++rnn.beta=0.3", "+hydra.job.env_set.RNNCTL_X=1")  # --cfg prints the config
+    assert p.returncode == 0 and "beta: 0.3" in p.stdout, p.stderr
+    p = cli("-m", "hydra/launcher=basic", "rnn.beta=0.3,0.6", "sim.steps=30", "sweep.seeds=1",
+            "experiment.plots=false", "sim.progress=false", f"hydra.sweep.dir={tmp_path}")
+    assert p.returncode == 0, p.stderr
+    # Each job's table is headed by its overrides, and the tables do not interleave.
+    out = p.stdout
+    i0, i1 = out.index("rnnctl: job #0: rnn.beta=0.3"), out.index("rnnctl: job #1: rnn.beta=0.6")
+    assert i0 < out.index("pd_rnn", i0) < i1
+
+
+def test_help_lists_experiments_keys_with_units_launchers_and_outputs():
+    p = cli("--help")
+    assert p.returncode == 0, p.stderr
+    for word in ("paper_case1", "paper_case2", "beta_sweep", "rnn.beta", "rnn.rate_scale", "rad/s", "sim.steps",
+                 "sweep.seeds", "joblib", "submitit_local", "slurm", "outputs/<date>/<time>", "metrics.json"):
+        assert word in p.stdout, word
+
+
+def test_labels_name_the_fault_set_and_coarse_sampling_is_warned(tmp_path):
+    p = cli("sim.steps=100", "faults=paper_case1", "sweep.seeds=1", "experiment.plots=false",
+            f"hydra.run.dir={tmp_path / 'a'}")
+    assert p.returncode == 0 and "paper_case2 (faults: paper_case1)" in p.stdout, p.stdout
+    p = cli("sim.dt=0.5", "sim.steps=10", "sweep.seeds=1", "experiment.plots=false", f"hydra.run.dir={tmp_path / 'b'}")
+    assert p.returncode == 0, p.stderr
+    warn = [l for l in p.stderr.splitlines() if "omega Ts" in l]
+    assert len(warn) == 1 and "10.00" in warn[0] and "sim.dt <= 0.025 s" in warn[0], p.stderr
