@@ -11,36 +11,55 @@ hydra:
     max_batch_size: null
     params: null
   help:
-    app_name: ${hydra.job.name}
-    header: '${hydra.help.app_name} is powered by Hydra.
+    app_name: train_sim.py
+    header: 'train_sim.py: the biped of "Robust Recurrent Neural Network Control of
+      Biped Robot" under
+
+      computed-torque PD, with and without the RNN compensator, many rollouts in one
+      batch.
 
       '
-    footer: 'Powered by Hydra (https://hydra.cc)
+    footer: 'Outputs go to outputs/<date>/<time>/ (multirun: outputs/multirun/<date>/<time>/<job>/):
 
-      Use --hydra-help to view Hydra specific help
+      metrics.json (per rollout and per group of seeds), rollout.npz, figures, config.yaml,
 
-      '
-    template: '${hydra.help.header}
+      provenance.json, timing.json. A mistyped key or value stops with one line and
+      exit 2.
 
-      == Configuration groups ==
-
-      Compose your configuration from those groups (group=option)
-
-
-      $APP_CONFIG_GROUPS
-
-
-      == Config ==
-
-      Override anything in the config (foo.bar=value)
-
-
-      $CONFIG
-
-
-      ${hydra.help.footer}
+      Units and ranges of every key: rnnctl/config.py. Hydra''s own options: --hydra-help.
 
       '
+    template: "${hydra.help.header}\nUsage: python train_sim.py [key=value ...]  \
+      \    one job\n       python train_sim.py -m key=a,b ...       one job per value\
+      \ (Hydra multirun)\n\n== Experiments (experiment=...) ==\n  paper_case2   (default)\
+      \ friction, links 2 and 4 1.5x heavier from 1.7 s, the fault F of\n        \
+      \        Eq. 36 from 3.6 s; PD once, PD+RNN over 32 weight seeds\n  paper_case1\
+      \   friction only (Eq. 35)\n  beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32\
+      \ seeds each, in one batch\n\n== Main keys (key=default) ==\n  rnn.beta=0.8\
+      \             scaling factor of Eq. 22, in (0, 1]\n  rnn.law=conic         \
+      \   conic (Eq. 23) | nlms (no bracket) | fixed (rate rnn.lr)\n  rnn=nlms   \
+      \              the nlms group\n  rnn.rate_scale=2         the constant c of\
+      \ Eq. 23, in (0, 2]; 1: the proof's reading\n  rnn.bracket_max=null     cap\
+      \ on Eq. 23's bracket (>= 1; 1: rnnctl's robust setting)\n  rnn.hidden=50  \
+      \          hidden units; rnn.init=zero_output | paper\n  controller.omega_n=20\
+      \    closed-loop natural frequency, rad/s (with controller.zeta=1),\n      \
+      \                     or controller.kp=... controller.kd=... (discrete gains)\n\
+      \  sim.steps=1000           steps of sim.dt=0.005 s (Ts); a short run: sim.steps=100\n\
+      \  sim.dtype=float64        float64 | float32; sim.device=cpu | cuda\n  sim.failure_tol=0.3\
+      \      rad: a rollout whose max |e| passes it has failed\n  sim.threads=0  \
+      \          torch intra-op threads (0: all cores)\n  sim.checkpoint_every=0 \
+      \  steps between checkpoints; resume=<checkpoint .pt>\n  faults=paper_case2\
+      \       fault sets: paper_case1 | paper_case2 | actuator | none\n  faults.items.1.onset=1.7\
+      \ s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor, ...}\n\
+      \  trajectory=gait          gait | hold | file (trajectory.path=my.csv: time\
+      \ s + 6 angles rad)\n  seed=0                   base seed of the weights and\
+      \ the measurement noise\n\n== Sweep axes, expanded into the batch of one job\
+      \ ==\n  sweep.beta=[0.2,0.5,0.8]   sweep.seeds=32   sweep.fault=1 (which faults.items\
+      \ entry)\n  sweep.onset=[1.0,1.7]      sweep.magnitude=[1.25,1.5] (the fault's\
+      \ main parameter)\n\n== Launchers (with -m; pip install -e \".[sweep]\") ==\n\
+      \  hydra/launcher=basic (one job after another) | joblib | submitit_local |\
+      \ slurm\n  then: python -m rnnctl.report outputs/multirun/<date>/<time>\n\n\
+      == Config groups ==\n$APP_CONFIG_GROUPS\n\n${hydra.help.footer}\n"
   hydra_help:
     template: 'Hydra (${hydra.runtime.version})
 
@@ -87,21 +106,16 @@ hydra:
     version: 1
     formatters:
       simple:
-        format: '[%(asctime)s][%(name)s][%(levelname)s] - %(message)s'
+        format: '%(message)s'
     handlers:
       console:
         class: logging.StreamHandler
         formatter: simple
         stream: ext://sys.stdout
-      file:
-        class: logging.FileHandler
-        formatter: simple
-        filename: ${hydra.runtime.output_dir}/${hydra.job.name}.log
     root:
       level: INFO
       handlers:
       - console
-      - file
     disable_existing_loggers: false
   env: {}
   mode: RUN
@@ -157,10 +171,10 @@ hydra:
       robot: paper
       hydra/env: default
       hydra/callbacks: null
-      hydra/job_logging: default
+      hydra/job_logging: stdout
       hydra/hydra_logging: default
       hydra/hydra_help: default
-      hydra/help: default
+      hydra/help: rnnctl
       hydra/sweeper: basic
       hydra/launcher: basic
       hydra/output: default
