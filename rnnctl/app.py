@@ -73,12 +73,14 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None) -> dict:
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
                                      "torch_threads": torch.get_num_threads(),
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None})
-    write_json(out / "metrics.json", {"rollouts": rows, "summary": summary})
     save_signals(out / "rollout.npz", res, batch.specs)
     if cfg.experiment.plots:
         from . import plots  # matplotlib only when figures are wanted
 
         plots.make_all(res, batch.specs, batch.model, out, groups=groups)
+    # Last: a run that failed before this point holds no metrics.json, so rerunning it into the
+    # same directory is not refused.
+    write_json(out / "metrics.json", {"rollouts": rows, "summary": summary})
     print_table(groups, rows, head=f"rnnctl: job {job}" if job else None)
     pd_rnn = [x["mse"] for x in rows if x["controller"] == "pd_rnn"]
     summary["objective"] = (float(np.mean(pd_rnn)) if pd_rnn and all(v is not None for v in pd_rnn) else float("inf"))

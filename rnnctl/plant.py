@@ -34,9 +34,8 @@ def solve_spd(M: Tensor, rhs: Tensor) -> Tensor:
     """
     L, info = torch.linalg.cholesky_ex(M)
     x = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-    if bool(info.any()):
-        x = torch.where((info != 0).unsqueeze(-1), torch.full_like(x, float("nan")), x)
-    return x
+    # Branch-free (no host sync): a failed factorization turns its row into NaN.
+    return torch.where((info != 0).unsqueeze(-1), torch.nan, x)
 
 
 def plant_step(

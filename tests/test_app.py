@@ -229,3 +229,9 @@ def test_report_csv_holds_every_rollout_and_the_group_spread(compose_cfg, tmp_pa
     job0 = json.loads((tmp_path / "0" / "metrics.json").read_text())["summary"]["groups"][1]
     assert float(groups[1]["mse_median"]) == job0["mse_median"] and float(groups[1]["mse_p90"]) == job0["mse_p90"]
     assert _is_image(tmp_path / "report.png")
+
+
+def test_the_recorded_signals_default_is_one_list(compose_cfg):
+    from rnnctl.rollout import DEFAULT_RECORD
+
+    assert tuple(compose_cfg().sim.record) == DEFAULT_RECORD

@@ -486,3 +486,29 @@ def test_fig11_takes_the_first_20_steps_whatever_the_recording_stride():
         idx = first_steps(res, 20)
         assert idx == want, every
         assert [round(float(res.times[i]) / DT) for i in idx] == [i * every for i in want]
+
+
+def test_the_step_reads_nothing_back_from_its_tensors(monkeypatch):
+    """ClosedLoop.step is plain tensor operations: no bool(), .item() or .tolist() on a tensor
+    (a host sync on a GPU), whatever faults act, with the compensator and a diverging rollout."""
+    model, ctl = _model_ctl()
+    B, steps = 3, 40
+    faults = FaultSet([Friction(), MassFault(onset=0.05), NonlinearFault(onset=0.1), ActuatorLoss(onset=0.02),
+                       TorqueBias(onset=0.03), SensorFault(onset=0.04, noise_std=1e-4, bias=1e-3)], B)
+    net = RNNCompensator(6, 6, 50, batch=B, generator=[torch.Generator().manual_seed(i) for i in range(B)])
+    net.V[2] = 50.0 * (2 * torch.rand(6, 50, generator=torch.Generator().manual_seed(0)) - 1)  # diverges
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(steps, DT), B, faults, net, need_d=True)
+    state = loop.init_state()
+    net.reset(u_prev=loop.rnn_input_of(state))
+    for k in range(steps):
+        loop.phase(k)  # the per-interval terms are built outside the step's hot path (once each)
+
+    def refuse(*a, **kw):
+        raise AssertionError("a host sync inside ClosedLoop.step")
+
+    with monkeypatch.context() as mp:
+        for name in ("__bool__", "item", "tolist", "__float__", "__int__"):
+            mp.setattr(torch.Tensor, name, refuse)
+        for k in range(steps):
+            state, _ = loop.step(state, k)
+    assert not bool(state.alive[2]) and bool(state.alive[:2].all())
