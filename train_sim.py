@@ -24,6 +24,7 @@ def main(cfg: DictConfig) -> float:
 
     from rnnctl.app import run
     from rnnctl.cli import fail, remove_if_clutter
+    from rnnctl.threads import concurrent_jobs_of
 
     started = time.time()
     hc = HydraConfig.get()
@@ -31,7 +32,7 @@ def main(cfg: DictConfig) -> float:
     job = f"#{hc.job.num}: {' '.join(hc.overrides.task) or '(defaults)'}" if hc.mode.name == "MULTIRUN" else None
     try:
         app_cfg = to_app_config(cfg)
-        summary = run(app_cfg, hc.runtime.output_dir, job=job)
+        summary = run(app_cfg, hc.runtime.output_dir, job=job, concurrent_jobs=concurrent_jobs_of(hc))
     except ConfigError as err:  # found only once built (a trajectory file, a checkpoint, ...)
         remove_if_clutter(hc.runtime.output_dir, started)
         fail(str(err))

@@ -173,7 +173,10 @@ KINDS = {
 
 def _worker(what, B, steps, dtype, threads):
     el, n, *diverged = KINDS[what](B, steps, dtype, threads)
-    out = {"what": what, "batch": B, "steps": steps, "dtype": dtype, "threads": threads,
+    import torch
+
+    out = {"what": what, "batch": B, "steps": steps, "dtype": dtype,
+           "threads": torch.get_num_threads(),  # what the measurement ran with, read back
            "seconds": el, "rollout_steps_per_s": n / el, "peak_rss_mb": _peak_rss_mb()}
     if diverged:
         out["diverged"] = diverged[0]  # frozen rollouts cost the same; reported for honesty
@@ -197,6 +200,8 @@ def main(argv=None):
     ap.add_argument("--what", nargs="+", choices=list(KINDS), default=list(KINDS))
     ap.add_argument("--json", action="store_true", help="one JSON object per measurement, one per line")
     ap.add_argument("--timeout", type=float, default=900, help="seconds per measurement")
+    ap.add_argument("--busy", type=int, default=0,
+                    help="keep this many other processes spinning during each measurement (a busy machine)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._worker:
@@ -206,8 +211,20 @@ def main(argv=None):
     if any(b < 1 for b in a.batch) or a.steps < 1:
         ap.error("--batch values and --steps must be positive")
     if not a.json:
-        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}; rollout-steps/s (higher is better)")
-        print(f"{'what':<18} {'dtype':<8} {'batch':>6} {'steps':>6} {'seconds':>9} {'steps/s':>12} {'peak MB':>9}")
+        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es); "
+              "rollout-steps/s (higher is better)")
+        print(f"{'what':<18} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
+              f"{'peak MB':>9}")
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
+    try:
+        _measure_all(a)
+    finally:
+        for p in spinners:
+            p.kill()
+    return 0
+
+
+def _measure_all(a):
     for dtype in a.dtype:
         for what in a.what:
             for B in a.batch:
@@ -226,9 +243,8 @@ def main(argv=None):
                     print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6}  failed: {r['error']}", flush=True)
                 else:
                     note = f"  (timed at B={B_run})" if B_run != B else ""
-                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6} {r['seconds']:>9.3f} "
+                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6} {r['threads']:>7} {r['seconds']:>9.3f} "
                           f"{r['rollout_steps_per_s']:>12,.0f} {r['peak_rss_mb']:>9.0f}{note}", flush=True)
-    return 0
 
 
 if __name__ == "__main__":

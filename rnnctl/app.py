@@ -8,7 +8,6 @@ figures (rnnctl.io, rnnctl.plots), then prints the table of groups.
 from __future__ import annotations
 
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -21,21 +20,24 @@ from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
                  save_signals, write_json, write_text)
 from .metrics import batch_summary, group_summary, label_failures
+from .threads import choose_threads
 
 
-def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None) -> dict:
+def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_jobs: int = 1) -> dict:
     """Simulate the configured batch and write the outputs into out_dir; returns the summary.
 
     job: a line naming the job (a multirun's overrides), printed above its table.
+    concurrent_jobs: jobs running side by side on this machine (for sim.threads=auto).
     Raises ConfigError (a ValueError) for inputs that only show their problem once built
     (a trajectory file, a fault parameter); nothing is written then.
     """
     out = Path(out_dir)
     if (out / "metrics.json").exists() and not cfg.overwrite:
         raise ConfigError(f"{out} already holds the results of a run; choose another hydra.run.dir or pass overwrite=true")
-    torch.set_num_threads(cfg.sim.threads or os.cpu_count() or 1)  # per job: joblib reuses workers
-    torch.manual_seed(cfg.seed)
     batch = build(cfg)
+    # Per job (joblib reuses worker processes), from the batch size (rnnctl/threads.py).
+    torch.set_num_threads(choose_threads(cfg.sim.threads, batch.size, concurrent_jobs))
+    torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
     start_state = load_checkpoint(cfg.resume, fingerprint, batch.model.device) if cfg.resume else None
     ckpt_dir = out / "checkpoints"
@@ -48,7 +50,7 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None) -> dict:
     steps, dt = cfg.sim.steps, cfg.sim.dt
     head = (f"rnnctl: job {job}\n" if job else "")
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
-          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}); writing to {out}"
+          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {torch.get_num_threads()} thread(s)); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
     if coarse:

@@ -181,7 +181,9 @@ class SimConfig:
     dt: float = 0.005  # s, the sampling period Ts (paper: 5 ms)
     device: str = "cpu"
     dtype: str = "float64"  # float64 | float32
-    threads: int = 0  # torch intra-op threads for this job; 0: all cores
+    # torch intra-op threads for this job: auto (one below 256 rollouts, else the free cores
+    # shared among concurrent jobs; rnnctl/threads.py has the measurements), 0 (all cores) or n.
+    threads: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     angle_bound: float = 100.0  # rad; |theta| past it = diverged
@@ -207,7 +209,8 @@ class SimConfig:
             _need(torch.backends.mps.is_available(), f"sim.device={self.device}: MPS is not available; use sim.device=cpu")
         else:
             _need(dev.type == "cpu", f"sim.device must be cpu, cuda or mps, got {self.device!r}")
-        _need(isinstance(self.threads, int) and self.threads >= 0, f"sim.threads must be >= 0, got {self.threads}")
+        _need(str(self.threads) == "auto" or (str(self.threads).isdigit()),
+              f"sim.threads must be auto or an integer >= 0 (0: all cores), got {self.threads!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

@@ -3,7 +3,7 @@ steps: 1000
 dt: 0.005
 device: cpu
 dtype: float64
-threads: 0
+threads: auto  # one intra-op thread below 256 rollouts; see rnnctl/threads.py
 record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha, guard_count]
 record_every: 1
 angle_bound: 100.0

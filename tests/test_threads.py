@@ -1,0 +1,58 @@
+"""The intra-op thread policy of sim.threads=auto (the measurements are in rnnctl/threads.py)."""
+import json
+
+import pytest
+from omegaconf import OmegaConf
+
+from rnnctl.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of
+
+
+def test_small_batches_take_one_thread_and_large_ones_the_free_cores():
+    assert choose_threads("auto", 33, cores=2, load=0.0) == 1  # the default run
+    assert choose_threads("auto", MIN_BATCH_FOR_THREADS - 1, cores=16, load=0.0) == 1
+    assert choose_threads("auto", 1024, cores=2, load=0.0) == 2
+    assert choose_threads("auto", 1024, cores=2, load=1.7) == 1  # a busy machine: no collapse
+    assert choose_threads("auto", 1024, cores=16, load=4.0) == 12
+    assert choose_threads("auto", 1024, cores=8, load=0.0, concurrent_jobs=4) == 2
+    assert choose_threads("auto", 1024, cores=2, load=0.0, concurrent_jobs=2) == 1
+    assert choose_threads("auto", 1024, cores=2, load=9.0) == 1  # never below one
+
+
+def test_explicit_settings_are_kept():
+    assert choose_threads("0", 1, cores=6) == 6 and choose_threads(0, 1, cores=6) == 6
+    assert choose_threads("3", 1, cores=2) == 3
+
+
+class _Mode:
+    def __init__(self, name):
+        self.name = name
+
+
+def test_concurrent_jobs_under_each_launcher(monkeypatch):
+    monkeypatch.setattr("rnnctl.threads.usable_cores", lambda: 2)
+
+    def hc(mode, launcher):
+        cfg = OmegaConf.create({"launcher": launcher})
+        return type("HC", (), {"mode": _Mode(mode), "launcher": cfg.launcher})()
+
+    assert concurrent_jobs_of(None) == 1
+    assert concurrent_jobs_of(hc("RUN", {})) == 1
+    assert concurrent_jobs_of(hc("MULTIRUN", {"_target_": "hydra._internal.core_plugins.basic_launcher.BasicLauncher"})) == 1
+    joblib = "hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher"
+    assert concurrent_jobs_of(hc("MULTIRUN", {"_target_": joblib, "n_jobs": -1})) == 2
+    assert concurrent_jobs_of(hc("MULTIRUN", {"_target_": joblib, "n_jobs": 8})) == 2  # never above the cores
+    local = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher"
+    assert concurrent_jobs_of(hc("MULTIRUN", {"_target_": local})) == 2
+    slurm = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+    assert concurrent_jobs_of(hc("MULTIRUN", {"_target_": slurm})) == 1
+
+
+@pytest.mark.slow
+def test_a_joblib_multirun_runs_each_job_on_one_thread(tmp_path):
+    from tests.test_app import _cli
+
+    p = _cli("-m", "hydra/launcher=joblib", "rnn.beta=0.3,0.6", "sim.steps=50", "sweep.seeds=1",
+             "experiment.plots=false", "sim.progress=false", f"hydra.sweep.dir={tmp_path}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    for job in "01":
+        assert json.loads((tmp_path / job / "timing.json").read_text())["torch_threads"] == 1
