@@ -43,6 +43,24 @@ JOBS: dict[str, list[str]] = {
 }
 
 
+def time_default_run(n: int = 3) -> list[float]:
+    """Wall times (s) of n plain ``python train_sim.py`` runs, each into a fresh temporary dir."""
+    import tempfile
+
+    env = dict(os.environ, MPLBACKEND="Agg")
+    out = []
+    for _ in range(n):
+        with tempfile.TemporaryDirectory() as d:
+            t = time.perf_counter()
+            p = subprocess.run([sys.executable, "train_sim.py", f"hydra.run.dir={d}/run", "sim.progress=false"],
+                               cwd=ROOT, env=env, capture_output=True, text=True)
+            out.append(time.perf_counter() - t)
+            if p.returncode != 0:
+                sys.exit(f"the default run failed:\n{p.stderr[-3000:]}")
+    print(f"default run: {', '.join(f'{x:.1f}' for x in out)} s", flush=True)
+    return out
+
+
 def run_jobs(names: list[str]) -> dict[str, float]:
     env = dict(os.environ, MPLBACKEND="Agg")
     times = {}
@@ -177,11 +195,14 @@ def make_tables(times: dict[str, float]) -> str:
     parts.append("**The paper's initialization** (`rnn.init=paper`: V, W ~ U(-1, 1)), case 2, 200 steps:\n\n" + table(
         ["beta", "diverged", "median step of divergence"], lines))
 
-    t = times.get("paper_case2")
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, torch threads = all cores"
+    runs = sorted(times.get("default_runs") or [])
+    threads = json.loads((OUT / "paper_case2" / "timing.json").read_text()).get("torch_threads")
+    machine = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+               f"{threads} torch thread(s) by sim.threads=auto")
     parts.append(f"Measured by `scripts/make_reference.sh` on {time.strftime('%Y-%m-%d')} ({machine})"
                  + (f"; the default run (`python train_sim.py`, 33 rollouts x 1000 steps, figures included) took "
-                    f"{t:.1f} s end to end" if t else "") + ".")
+                    f"{runs[len(runs) // 2]:.1f} s end to end (median of {len(runs)}: {runs[0]:.1f}-{runs[-1]:.1f} s)"
+                    if runs else "") + ".")
     return "\n\n".join(parts) + "\n"
 
 
@@ -224,8 +245,12 @@ def main(argv=None) -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     tfile = OUT / "job_times.json"
     times = json.loads(tfile.read_text()) if tfile.is_file() else {}
+    if a.tables and "default_runs" not in times:
+        times["default_runs"] = time_default_run()
+        tfile.write_text(json.dumps(times, indent=1))
     if not a.tables:
         times.update(run_jobs(a.jobs or list(JOBS)))
+        times["default_runs"] = time_default_run()
         tfile.write_text(json.dumps(times, indent=1))
     text = make_tables(times)
     (OUT / "tables.md").write_text(text)

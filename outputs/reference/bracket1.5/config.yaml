@@ -70,7 +70,7 @@ sim:
   dt: 0.005
   device: cpu
   dtype: float64
-  threads: 0
+  threads: auto
   record:
   - theta
   - theta_d
