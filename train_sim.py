@@ -36,7 +36,7 @@ def main(cfg: DictConfig) -> float:
     except ConfigError as err:  # found only once built (a trajectory file, a checkpoint, ...)
         remove_if_clutter(hc.runtime.output_dir, started)
         fail(str(err))
-    return summary["objective"]  # mean MSE of the PD+RNN rollouts, for sweepers
+    return summary["objective"]  # median MSE of the PD+RNN rollouts (diverged: inf), for sweepers
 
 
 if __name__ == "__main__":

@@ -84,8 +84,10 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     # same directory is not refused.
     write_json(out / "metrics.json", {"rollouts": rows, "summary": summary})
     print_table(groups, rows, head=f"rnnctl: job {job}" if job else None)
-    pd_rnn = [x["mse"] for x in rows if x["controller"] == "pd_rnn"]
-    summary["objective"] = (float(np.mean(pd_rnn)) if pd_rnn and all(v is not None for v in pd_rnn) else float("inf"))
+    # For sweepers: the median whole-run MSE of the PD+RNN rollouts, a diverged one counting as
+    # inf (robust to a few bad seeds, inf once half of them diverge).
+    pd_rnn = [math.inf if x["mse"] is None else x["mse"] for x in rows if x["controller"] == "pd_rnn"]
+    summary["objective"] = float(np.median(pd_rnn)) if pd_rnn else math.inf
     return summary
 
 

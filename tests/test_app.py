@@ -45,6 +45,8 @@ def test_every_experiment_composes_and_runs(compose_cfg, tmp_path, experiment, n
     assert prov["torch"] and prov["rnnctl"] and "git_rev" in prov
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "timing.json").is_file()
     assert np.isfinite(summary["objective"]) or experiment == "beta_sweep"
+    mses = [np.inf if r["mse"] is None else r["mse"] for r in rows if r["controller"] == "pd_rnn"]
+    assert summary["objective"] == np.median(mses)  # for sweepers: robust to a few diverged seeds
     with np.load(tmp_path / "rollout.npz") as z:
         assert z["theta"].shape == (740, n_rows, 6) and z["labels"].shape == (n_rows,)
 
