@@ -34,10 +34,6 @@ def _positive(v: np.ndarray) -> np.ndarray:
     return np.where(v > 0, v, np.nan)
 
 
-def _name(spec) -> str:
-    return spec.label + ("" if "seed=" in spec.label else f" (seed {spec.seed})" if spec.controller == "pd_rnn" else "")
-
-
 def shown_rollouts(res, specs) -> list[tuple[str, int]]:
     """(controller, index) of the rollouts Figs. 6-10 show: the representative PD+RNN rollout of
     the first PD+RNN setting, and the PD rollout facing the same faults (or the first PD one)."""
@@ -59,6 +55,21 @@ def shown_rollouts(res, specs) -> list[tuple[str, int]]:
     if i_rnn is not None:
         out.append(("pd_rnn", i_rnn))
     return out
+
+
+def caption(res, specs, shown) -> str:
+    """Which rollouts a figure shows, and why those."""
+    parts = []
+    for c, i in shown:
+        sp = specs[i]
+        if c == "pd":
+            parts.append("PD" + (f" (seed {sp.seed})" if "seed=" in sp.label else ""))
+            continue
+        n = sum(1 for s in specs if s.group_key == sp.group_key)
+        what = f"PD+RNN beta={sp.beta:g}, {sp.law}" + (f", rate_scale={sp.rate_scale:g}" if sp.rate_scale != 2 else "")
+        parts.append(what + (f", seed {sp.seed} (the seed whose MSE is nearest the median of {n})" if n > 1
+                             else f", seed {sp.seed}"))
+    return "shown: " + "; ".join(parts)
 
 
 def _onset_lines(ax, specs, i, label: bool = False) -> None:
@@ -84,7 +95,7 @@ def _per_joint(res, specs, shown, out: Path, name: str, title: str, ylabel: str,
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle(title + "\n" + "; ".join(f"{c}: {_name(specs[i])}" for c, i in shown), fontsize=10)
+    fig.suptitle(title + "\n" + caption(res, specs, shown), fontsize=10)
     fig.tight_layout()
     return _save(fig, out / name)
 
@@ -134,8 +145,8 @@ def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
     for ax in (a1, a2):
         _onset_lines(ax, specs, i, label=ax is a1)
     a1.legend(fontsize=8)
-    fig.suptitle(f"Compensation and estimation error of the RNN, link {link} (cf. paper Fig. 10)\n{_name(specs[i])}",
-                 fontsize=10)
+    fig.suptitle(f"Compensation and estimation error of the RNN, link {link} (cf. paper Fig. 10)\n"
+                 + caption(res, specs, [("pd_rnn", i)]), fontsize=10)
     fig.tight_layout()
     return _save(fig, out / "fig10_compensation.png")
 
@@ -233,26 +244,28 @@ def fig_posture(res, specs, model: BipedModel, out: Path, frames: int = 9) -> Pa
     m = model.to(dtype=torch.float64, device="cpu")
     pts = host(m.joint_positions(res.signals["theta"][ks, i].double().cpu()))  # (F, 8, 2) m
     ref = host(m.joint_positions(res.signals["theta_d"][ks, i].double().cpu()))
-    fig, ax = plt.subplots(figsize=(13, 3.8))
+    fig, ax = plt.subplots(figsize=(13, 3.2))
     chains = [[7, 0, 1, 2, 3], [2, 4, 5, 6]]  # stance toe-ankle-knee-hip-trunk; hip-knee-ankle-foot
     span = 1.1
     for f, k in enumerate(ks):
         dx = f * span
-        for c_ in chains:
-            ax.plot(pts[f, c_, 0] + dx, pts[f, c_, 1], color=COLORS[c], lw=2.2, solid_capstyle="round",
+        for c_ in chains:  # the reference wide and pale behind, the actual pose thin on top
+            ax.plot(ref[f, c_, 0] + dx, ref[f, c_, 1], color="tab:orange", lw=6, alpha=0.45,
+                    solid_capstyle="round", label="reference" if f == 0 and c_ is chains[0] else None)
+            ax.plot(pts[f, c_, 0] + dx, pts[f, c_, 1], color=COLORS[c], lw=1.4, solid_capstyle="round",
                     label="actual" if f == 0 and c_ is chains[0] else None)
-            ax.plot(ref[f, c_, 0] + dx, ref[f, c_, 1], color="k", lw=0.9, ls="--",
-                    label="reference" if f == 0 and c_ is chains[0] else None)
-        ax.text(dx, -0.45, f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
+        ax.text(dx, -0.32, f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
     ax.axhline(0, color="0.4", lw=0.8)
     ax.plot([-0.5, 0.0], [0.9, 0.9], color="k", lw=2)  # scale bar
-    ax.text(-0.25, 0.93, "0.5 m", ha="center", fontsize=8)
+    ax.text(-0.25, 0.94, "0.5 m", ha="center", fontsize=8)
     ax.set_aspect("equal")
-    ax.set_ylim(-0.55, 1.05)
+    ax.set_ylim(-0.4, 1.05)
     ax.axis("off")
     ax.legend(loc="upper right", fontsize=8, ncols=2)
-    ax.set_title(f"Posture over time, {_name(specs[i])}. Angles absolute from the upward vertical (MODEL.md); "
-                 "the single-support model has no ground contact, so the swing ankle may pass below the line",
+    dev = float(np.abs(pts - ref).max())
+    ax.set_title(f"Posture over time, {caption(res, specs, [(c, i)])[7:]}\n(largest joint-position gap to the reference in these "
+                 f"frames: {dev * 100:.1f} cm)\nangles absolute from the upward vertical (MODEL.md); the "
+                 "single-support model has no ground contact, so the swing ankle may pass below the line",
                  fontsize=9)
     fig.tight_layout()
     return _save(fig, out / "posture_filmstrip.png")
