@@ -12,7 +12,6 @@ a :class:`RolloutSpec`. Nothing here writes files (that is rnnctl.app).
 from __future__ import annotations
 
 import itertools
-import json
 from dataclasses import dataclass, field
 
 import torch
@@ -23,6 +22,7 @@ from .compensator import RNNCompensator
 from .config import MAGNITUDE_PARAM, AppConfig, ConfigError
 from .controller import ComputedTorquePD
 from .faults import FAULT_TYPES, FaultSet, make_fault
+from .metrics import fault_key, group_key
 from .rollout import RolloutResult, simulate
 from .trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
 
@@ -46,12 +46,12 @@ class RolloutSpec:
     @property
     def fault_key(self) -> str:
         """The fault setting as a canonical string: rollouts with equal keys face the same faults."""
-        return json.dumps(self.faults, sort_keys=True)
+        return fault_key(self.faults)
 
     @property
     def group_key(self) -> tuple:
         """(controller, beta, law, rate_scale, fault setting): rollouts that differ only by seed."""
-        return (self.controller, self.beta, self.law, self.rate_scale, self.fault_key)
+        return group_key(self)
 
 
 def _seed_dependent_pd(items: list[dict], cfg: AppConfig) -> bool:

@@ -216,8 +216,7 @@ class RNNCompensator(nn.Module):
         for name in ("y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms"):
             setattr(self, name, torch.zeros_like(getattr(self, name)))
         self._P_spare = torch.zeros_like(self._P_spare)
-        self._pending = False
-        self.pending = torch.zeros_like(self.pending)
+        self._set_pending(False)
         if u_prev is None:
             self.u_last = torch.zeros_like(self.u_last)
         else:
@@ -235,6 +234,11 @@ class RNNCompensator(nn.Module):
             raise ValueError(f"{name} is {t.dtype} on {t.device}; this network is {self.V.dtype} on {self.V.device}: "
                              f"pass {name}.to(dtype={self.V.dtype}, device='{self.V.device}')")
         return (t.unsqueeze(0) if unbatched else t), unbatched
+
+    def _set_pending(self, pending: bool) -> None:
+        """Whether a forward awaits its adapt: the flag the checks read, and its buffer copy."""
+        self._pending = pending
+        self.pending.fill_(pending)
 
     @staticmethod
     def _after_load(module: "RNNCompensator", incompatible) -> None:
@@ -263,8 +267,7 @@ class RNNCompensator(nn.Module):
         # Histories are detached copies: no graph grows across steps, and nothing the caller
         # does to the returned y can rewrite them.
         self.u_last, self.y_last2, self.y_last = u.detach().clone(), self.y_last, y.detach().clone()
-        self._pending = True
-        self.pending.fill_(True)
+        self._set_pending(True)
         return y.squeeze(0) if unbatched else y
 
     def _sensitivity(self, h: Tensor) -> Tensor:
@@ -298,8 +301,7 @@ class RNNCompensator(nn.Module):
     def refresh_rate_terms(self) -> None:
         """Recompute ``q_terms`` from dy_dV and h_last, after writing them by hand; the state
         then stands for a forward, so one ``adapt`` may follow."""
-        self._pending = True
-        self.pending.fill_(True)
+        self._set_pending(True)
         Q = self.dy_dV.clone()
         torch.diagonal(Q, dim1=1, dim2=2).sub_(self.h_last.unsqueeze(-1))
         self.q_terms[:, 0] = Q.square().sum((1, 2, 3))
@@ -353,28 +355,32 @@ class RNNCompensator(nn.Module):
         c = self.rate_scale
         if self.truncate:
             return c / den, torch.zeros_like(den, dtype=torch.bool)
-        s, SS = self.q_terms[:, 1], self.q_terms[:, 2]  # sum_n A_n J_n h; ||A sum_n J_n||_F^2
+        s = self.q_terms[:, 1]  # sum_n A_n J_n h
         exact_nlms = qq == 0
-        small = (s.abs() <= self.guard_tol * qq.sqrt() * hh.sqrt()) & ~exact_nlms
-        use = ~(exact_nlms | small)
-        corr = torch.where(use, SS / torch.where(use, s, torch.ones_like(s)), torch.zeros_like(s))
+        corr = self._correction()
+        small = torch.zeros_like(exact_nlms)
+        if self.guard:  # the correction only where s is safely away from zero
+            small = (s.abs() <= self.guard_tol * qq.sqrt() * hh.sqrt()) & ~exact_nlms
+            corr = torch.where(small, torch.zeros_like(corr), corr)
         bracket = 1 + corr
         if self.bracket_max is not None:
             bracket = bracket.clamp(max=self.bracket_max)
         rate = c * bracket / den
-        if not self.guard:  # the literal law: SS / s wherever Q != 0, whatever s is
-            lit = 1 + SS / torch.where(exact_nlms, torch.ones_like(s), s)
-            if self.bracket_max is not None:
-                lit = lit.clamp(max=self.bracket_max)
-            return torch.where(exact_nlms, c / den, c * lit / den), torch.zeros_like(den, dtype=torch.bool)
+        if not self.guard:  # the literal law, whatever the rate comes to
+            return rate, small
         bad = small | ~torch.isfinite(rate) | (rate <= 0)
         return torch.where(bad, c / den, rate), bad
+
+    def _correction(self) -> Tensor:
+        """||S||_F^2 / s of Eq. 23 for the last forward (B,), 0 where Q = 0 (its own limit)."""
+        qq, s, SS = self.q_terms.unbind(-1)  # ||Q||^2, sum_n A_n J_n h, ||A sum_n J_n||_F^2
+        exact_nlms = qq == 0
+        return torch.where(exact_nlms, torch.zeros_like(s), SS / torch.where(exact_nlms, torch.ones_like(s), s))
 
     def bracket(self) -> Tensor:
         """Eq. 23's bracket 1 + ||S||^2 / s of the last forward, unguarded and unbounded (B,)
         (1 where Q = 0); for diagnostics."""
-        s, SS = self.q_terms[:, 1], self.q_terms[:, 2]
-        return torch.where(self.q_terms[:, 0] == 0, torch.ones_like(s), 1 + SS / s)
+        return 1 + self._correction()
 
     def conic_rate(self) -> Tensor:
         """alpha(k) of Eq. 23 (guarded) for the last forward, (B,)."""
@@ -420,8 +426,7 @@ class RNNCompensator(nn.Module):
             self.W = self.W + self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2)
         self.V = self.V + step[:, None, None] * self._r_dot_p(r0)  # V - step * df/dV
         self.guard_count += (fell_back & ok).to(torch.int64)
-        self._pending = False
-        self.pending.fill_(False)
+        self._set_pending(False)
         return alpha.squeeze(0) if unbatched else alpha
 
     def select(self, index: Tensor | Sequence[int]) -> "RNNCompensator":

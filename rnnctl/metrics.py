@@ -20,6 +20,7 @@ of the run before it blew up, and must not pass for a good result.
 """
 from __future__ import annotations
 
+import json
 import math
 import re
 
@@ -187,6 +188,19 @@ def cvar(values: Tensor, level: float = 0.9) -> float:
 
 
 FAILURES = ("diverged", "tracking", "worse_than_pd")
+GROUP_KEYS = ("controller", "beta", "law", "rate_scale")
+
+
+def fault_key(faults: list[dict]) -> str:
+    """A fault setting as a canonical string: rollouts with equal keys face the same faults."""
+    return json.dumps(faults, sort_keys=True)
+
+
+def group_key(row) -> tuple:
+    """(controller, beta, law, rate_scale, fault setting) of a metrics row, a group entry or
+    anything with those fields: equal keys differ only by seed."""
+    get = row.get if isinstance(row, dict) else lambda k: getattr(row, k)
+    return tuple(get(k) for k in GROUP_KEYS) + (fault_key(get("faults")),)
 
 
 def label_failures(rows: list[dict], failure_tol: float) -> None:
@@ -197,14 +211,12 @@ def label_failures(rows: list[dict], failure_tol: float) -> None:
     then worse_than_pd (MSE above that of a PD rollout with the same faults in ``rows``; with
     several such PD rollouts, as under measurement noise, above their median).
     """
-    import json
-
     pd_mse: dict[str, list[float]] = {}
     for r in rows:
         if r["controller"] == "pd" and r["mse"] is not None:
-            pd_mse.setdefault(json.dumps(r["faults"], sort_keys=True), []).append(r["mse"])
+            pd_mse.setdefault(fault_key(r["faults"]), []).append(r["mse"])
     for r in rows:
-        twin = pd_mse.get(json.dumps(r["faults"], sort_keys=True))
+        twin = pd_mse.get(fault_key(r["faults"]))
         if r["diverged"]:
             label = "diverged"
         elif r["max_abs_error"] is not None and r["max_abs_error"] > failure_tol:
@@ -224,9 +236,6 @@ def _quantiles(values: list[float], qs=(0.1, 0.5, 0.9)) -> list[float | None]:
     return [float(torch.quantile(v, q)) for q in qs]
 
 
-GROUP_KEYS = ("controller", "beta", "law", "rate_scale")
-
-
 def group_summary(rows: list[dict], level: float = 0.9) -> list[dict]:
     """One entry per group of rows with equal (controller, beta, law, rate_scale, faults),
     in order of first appearance.
@@ -234,12 +243,9 @@ def group_summary(rows: list[dict], level: float = 0.9) -> list[dict]:
     MSE statistics are over the group's rollouts that did not diverge (a diverged rollout has
     no MSE); n_diverged and n_failed count beside them, so read them together.
     """
-    import json
-
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        key = tuple(r.get(k) for k in GROUP_KEYS) + (json.dumps(r["faults"], sort_keys=True),)
-        groups.setdefault(key, []).append(r)
+        groups.setdefault(group_key(r), []).append(r)
     out = []
     for key, rs in groups.items():
         mses = [r["mse"] for r in rs if r["mse"] is not None]

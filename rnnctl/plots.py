@@ -18,6 +18,7 @@ import torch  # noqa: E402
 
 from .biped import LINK_NAMES, BipedModel  # noqa: E402
 from .io import atomic_path  # noqa: E402
+from .metrics import group_key  # noqa: E402
 
 COLORS = {"pd": "tab:red", "pd_rnn": "tab:blue", "ref": "k"}
 ONSET_STYLE = dict(color="0.55", ls=":", lw=0.9)
@@ -157,12 +158,6 @@ def first_steps(res, n: int) -> list[int]:
     return [i for i, t in enumerate(host(res.times)) if 0 < t <= n * res.dt + 1e-12]
 
 
-def _key(g: dict) -> tuple:
-    import json
-
-    return (g["controller"], g["beta"], g["law"], g["rate_scale"], json.dumps(g["faults"], sort_keys=True))
-
-
 def beta_curves(groups: list[dict]) -> dict[float, dict]:
     """Per beta of the PD+RNN groups (first fault setting): first-20-step MSE median and
     p10/p90 over seeds, and the failures."""
@@ -209,7 +204,7 @@ def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 2
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.4))
     cmap = plt.get_cmap("viridis")
     for k, (b, g) in enumerate(curves.items()):
-        idx = [i for i, s in enumerate(specs) if s.controller == "pd_rnn" and s.group_key == _key(g)
+        idx = [i for i, s in enumerate(specs) if s.controller == "pd_rnn" and s.group_key == group_key(g)
                and not bool(res.diverged[i])]
         if idx:
             a1.plot(t, _positive(np.median(e2[:, idx], axis=1)), color=cmap(k / max(len(curves) - 1, 1)),

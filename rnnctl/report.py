@@ -17,7 +17,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from .metrics import group_summary
+from .metrics import fault_key, group_summary
 
 FIELDS = ["job", "overrides", "label", "controller", "beta", "law", "rate_scale", "seed", "diverged",
           "diverged_step", "failed", "failure", "mse", "mse_first20", "max_abs_error", "guard_count",
@@ -80,7 +80,7 @@ def plot(groups: list[dict], path: Path, n_rollouts: int) -> None:
 
     by_faults = defaultdict(list)
     for g in groups:
-        by_faults[json.dumps(g["faults"], sort_keys=True)].append(g)
+        by_faults[fault_key(g["faults"])].append(g)
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     for gi, (faults, gs) in enumerate(sorted(by_faults.items())):
         name = ", ".join(f"{f['type']}" + (f"@{f['onset']:g}s" if "onset" in f else "") for f in json.loads(faults)) \
