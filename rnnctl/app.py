@@ -20,6 +20,7 @@ from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
                  save_signals, write_json, write_text)
 from .metrics import batch_summary, group_summary, label_failures
+from .compiled import choose_compile
 from .threads import choose_threads
 
 
@@ -48,9 +49,11 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
                           ckpt_dir / f"step_{k}.pt")
 
     steps, dt = cfg.sim.steps, cfg.sim.dt
+    compiling = choose_compile(cfg.sim.compile, batch.size, steps, batch.model.device.type)[0]
     head = (f"rnnctl: job {job}\n" if job else "")
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
-          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {torch.get_num_threads()} thread(s)); writing to {out}"
+          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {torch.get_num_threads()} thread(s), "
+          f"{'compiled' if compiling else 'eager'} step); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
     if coarse:
@@ -73,7 +76,8 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     write_json(out / "provenance.json", {**provenance(), "resumed_from": cfg.resume,
                                          "torch_threads": torch.get_num_threads()})
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
-                                     "torch_threads": torch.get_num_threads(),
+                                     "torch_threads": torch.get_num_threads(), "compiled": res.compiled,
+                                     "compile_s": res.compile_s,
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None})
     save_signals(out / "rollout.npz", res, batch.specs)
     if cfg.experiment.plots:

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from . import ops
+
 N_JOINTS = 6
 GRAVITY = 9.81  # m/s^2
 
@@ -278,6 +280,5 @@ def dynamics_terms(c: Tensor, h: Tensor, theta: Tensor, theta_dot: Tensor,
     """
     cos_d, sin_d, s = angle_terms(theta) if trig is None else trig
     M = c * cos_d
-    Cthd = torch.bmm(c * sin_d, (theta_dot * theta_dot).unsqueeze(-1)).squeeze(-1) if theta.ndim == 2 \
-        else ((c * sin_d) @ (theta_dot * theta_dot)[..., None]).squeeze(-1)
+    Cthd = ops.matvec(c * sin_d, theta_dot * theta_dot)
     return M, Cthd, -h * s

@@ -51,6 +51,8 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from . import ops
+
 LAWS = ("conic", "nlms", "fixed")
 INITS = ("paper", "zero_output")
 
@@ -255,8 +257,8 @@ class RNNCompensator(nn.Module):
         """
         u, unbatched = self._check_input("u", u, self.n_u)
         x = torch.cat((u, self.u_last, self.y_last, self.y_last2), dim=-1)  # (B, X)     Eq. 7
-        h = torch.sigmoid(self.lam * torch.bmm(self.W, x.unsqueeze(-1)).squeeze(-1))  # (B, H)
-        y = torch.bmm(self.V, h.unsqueeze(-1)).squeeze(-1)  # (B, Y)                     Eq. 6
+        h = torch.sigmoid(self.lam * ops.matvec(self.W, x))  # (B, H)
+        y = ops.matvec(self.V, h)  # (B, Y)                                               Eq. 6
         with torch.no_grad():
             hd = h.detach().clone()  # own storage: nothing done to the state touches the graph
             P = self._sensitivity(hd)
@@ -276,17 +278,16 @@ class RNNCompensator(nn.Module):
         Fills ``q_terms`` with ||Q||^2, s = sum_n Q[n, n, :] . h and ||S||^2 on the way.
         """
         B, Y, H, U = self.batch, self.n_y, self.n_hidden, self.n_u
+        if ops.tracing():
+            return self._sensitivity_fused(h)
         out = self._P_spare.view(B, Y, Y * H)  # holds P(k-2), which is no longer needed after this
         terms = self.q_terms
         if self.truncate:
             out.zero_()
             terms.zero_()
         else:
-            hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
-            A_r = torch.bmm(self.V * hp.unsqueeze(-2), self.W[:, :, 2 * U:])  # recurrent columns of A, (B, Y, 2Y)
+            A_r = self._recurrent_columns(h)  # (B, Y, 2Y)
             A1, A2 = A_r[:, :, :Y], A_r[:, :, Y:]
-            # (Processing the batch in cache-sized chunks was measured and is not faster here:
-            # these small batched products are bound by per-matrix dispatch, not memory.)
             torch.bmm(A1, self.dy_dV.view(B, Y, Y * H), out=out)
             out.baddbmm_(A2, self.dy_dV_prev.view(B, Y, Y * H))  # = Q(k)
             q = out.view(B, 1, Y * Y * H)
@@ -297,6 +298,28 @@ class RNNCompensator(nn.Module):
             self.S_hist = torch.cat((S + h.unsqueeze(1), self.S_hist[:, :Y]), dim=1)  # sum_i P(k), P(k-1)
         torch.diagonal(out.view(B, Y, Y, H), dim1=1, dim2=2).add_(h.unsqueeze(-1))  # + delta_ni h_j
         return self._P_spare
+
+    def _recurrent_columns(self, h: Tensor) -> Tensor:
+        """The columns of A = V diag(H'(W x)) W that multiply yhat(k-1), yhat(k-2): (B, Y, 2Y)."""
+        hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
+        return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, 2 * self.n_u:])
+
+    def _sensitivity_fused(self, h: Tensor) -> Tensor:
+        """The same recursion as ``_sensitivity``, out of place, as products that
+        torch.compile fuses (rnnctl.ops); it sets ``q_terms`` and ``S_hist`` and returns P(k)."""
+        B, Y, H = self.batch, self.n_y, self.n_hidden
+        delta_h = torch.eye(Y, dtype=h.dtype, device=h.device)[None, :, :, None] * h[:, None, None, :]
+        if self.truncate:
+            self.q_terms = torch.zeros_like(self.q_terms)
+            return delta_h
+        A_r = self._recurrent_columns(h)
+        Q = ops.matmul(A_r[:, :, :Y], self.dy_dV.view(B, Y, Y * H)) + \
+            ops.matmul(A_r[:, :, Y:], self.dy_dV_prev.view(B, Y, Y * H))  # (B, Y, Y H)
+        S = ops.matmul(A_r, self.S_hist)  # (B, Y, H)
+        s = (torch.diagonal(Q.view(B, Y, Y, H), dim1=1, dim2=2).sum(-1) * h).sum(-1)
+        self.q_terms = torch.stack((Q.square().sum((1, 2)), s, S.square().sum((1, 2))), dim=-1)
+        self.S_hist = torch.cat((S + h.unsqueeze(1), self.S_hist[:, :Y]), dim=1)
+        return Q.view(B, Y, Y, H) + delta_h
 
     def refresh_rate_terms(self) -> None:
         """Recompute ``q_terms`` from dy_dV and h_last, after writing them by hand; the state
@@ -340,12 +363,12 @@ class RNNCompensator(nn.Module):
         B, Y, H = self.batch, self.n_y, self.n_hidden
         if self.truncate:  # P = delta h
             return r.unsqueeze(-1) * self.h_last.unsqueeze(-2)
-        return torch.bmm(r.unsqueeze(1), self.dy_dV.view(B, Y, Y * H)).view(B, Y, H)
+        return ops.matmul(r.unsqueeze(1), self.dy_dV.view(B, Y, Y * H)).view(B, Y, H)
 
     def _rate_terms(self) -> tuple[Tensor, Tensor]:
         """||h||^2 and sum_i ||A J_i||_F^2 = ||Q||^2, each (B,)."""
         h = self.h_last
-        hh = torch.bmm(h.unsqueeze(1), h.unsqueeze(-1)).view(-1)
+        hh = ops.dot(h, h)
         return hh, (torch.zeros_like(hh) if self.truncate else self.q_terms[:, 0])
 
     def _conic(self) -> tuple[Tensor, Tensor]:
@@ -422,7 +445,7 @@ class RNNCompensator(nn.Module):
             # df/dW = -(V^T r * H') x^T at the V of the last forward, x held constant (no
             # recurrent sensitivity for W).
             hp = self.lam * self.h_last * (1 - self.h_last)
-            g = (self.V.transpose(1, 2) @ r0.unsqueeze(-1)).squeeze(-1) * hp  # (B, H)
+            g = ops.matvec(self.V.transpose(1, 2), r0) * hp  # (B, H)
             self.W = self.W + self.lr_w * g.unsqueeze(-1) * self.x_last.unsqueeze(-2)
         self.V = self.V + step[:, None, None] * self._r_dot_p(r0)  # V - step * df/dV
         self.guard_count += (fell_back & ok).to(torch.int64)

@@ -184,6 +184,9 @@ class SimConfig:
     # torch intra-op threads for this job: auto (one below 256 rollouts, else the free cores
     # shared among concurrent jobs; rnnctl/threads.py has the measurements), 0 (all cores) or n.
     threads: str = "auto"
+    # torch.compile the closed-loop step: auto (only where it pays: long runs of small
+    # batches; rnnctl/compiled.py has the measurements), true or false.
+    compile: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     angle_bound: float = 100.0  # rad; |theta| past it = diverged
@@ -211,6 +214,11 @@ class SimConfig:
             _need(dev.type == "cpu", f"sim.device must be cpu, cuda or mps, got {self.device!r}")
         _need(str(self.threads) == "auto" or (str(self.threads).isdigit()),
               f"sim.threads must be auto or an integer >= 0 (0: all cores), got {self.threads!r}")
+        if isinstance(self.compile, bool):
+            self.compile = "true" if self.compile else "false"
+        _need(str(self.compile).lower() in ("auto", "true", "false"),
+              f"sim.compile must be auto, true or false, got {self.compile!r}")
+        self.compile = str(self.compile).lower()
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

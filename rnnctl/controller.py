@@ -23,6 +23,7 @@ import math
 import torch
 from torch import Tensor
 
+from . import ops
 from .biped import BipedModel, dynamics_terms
 from .plant import backward_velocity
 
@@ -149,9 +150,9 @@ class ComputedTorquePD:
         incr = theta_d_next - 2 * theta_d + theta_d_prev + kp * e + kd * (e - e_prev)  # rad per step
         if y_hat is not None:
             incr = torch.stack((incr, y_hat.expand_as(incr)), dim=-1)  # one product with Mn for both
-            both = (Mn @ incr) / (self.dt * self.dt)
+            both = ops.matmul(Mn, incr) / (self.dt * self.dt)
             return both[..., 0] + Cn + Gn, both[..., 1]
-        tau0 = (Mn @ incr.unsqueeze(-1)).squeeze(-1) / (self.dt * self.dt) + Cn + Gn
+        tau0 = ops.matvec(Mn, incr) / (self.dt * self.dt) + Cn + Gn
         return tau0, torch.zeros_like(tau0)
 
     def nominal_terms(self, theta: Tensor, theta_prev: Tensor, trig=None) -> tuple[Tensor, Tensor, Tensor]:

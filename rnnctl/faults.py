@@ -92,11 +92,15 @@ class Fault:
         on = self._onset <= t + 1e-9
         return on if self.end is None else on & (t + 1e-9 < self.end)
 
-    def phase(self, t: float) -> str:
+    def phase(self, t: float | Tensor) -> str:
         """"off" (for every rollout), "on" (for every rollout) or "mixed" at time t.
 
-        Lets the hooks skip the per-rollout masks in the common cases.
+        Lets the hooks skip the per-rollout masks in the common cases. A tensor t (the
+        compiled loop, whose step must not branch on time) is always "mixed": the hooks then
+        gate by ``active(t)``, which gives the same values (a gate of 1 or 0 is exact).
         """
+        if isinstance(t, Tensor):
+            return "mixed"
         if (self.end is not None and t + 1e-9 >= self.end) or t + 1e-9 < self._on_min:
             return "off"
         return "on" if t + 1e-9 >= self._on_max else "mixed"
@@ -413,14 +417,15 @@ def id_salt(obj) -> int:
     return sum(ord(c) * (i + 1) for i, c in enumerate(type(obj).__name__)) & 0xFFFF
 
 
-def counter_normal(seeds: Tensor, step: int, n: int, salt: int = 0) -> Tensor:
+def counter_normal(seeds: Tensor, step: int | Tensor, n: int, salt: int = 0) -> Tensor:
     """Standard normal draws (B, n) that are a pure function of (seed, step, index, salt).
 
-    Box-Muller on two hashed 32-bit uniforms; float64.
+    Box-Muller on two hashed 32-bit uniforms; float64. step: an int or a 0-d int64 tensor
+    (the compiled loop's), with the same draws.
     """
     s = seeds.to(torch.int64)[:, None] & _M32
     j = torch.arange(n, dtype=torch.int64, device=seeds.device)[None, :]
-    base = _hash32(s ^ _hash32(torch.full_like(j, (step * 0x9E37 + salt) & _M32) + j * 0x3C6EF))
+    base = _hash32(s ^ _hash32(((step * 0x9E37 + salt) & _M32) + j * 0x3C6EF))
     u1 = (_hash32(base ^ 0x68E31DA4).double() + 0.5) / 2.0**32
     u2 = (_hash32(base ^ 0x1B56C4E9).double() + 0.5) / 2.0**32
     return torch.sqrt(-2 * torch.log(u1)) * torch.cos(2 * math.pi * u2)

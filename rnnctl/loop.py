@@ -196,6 +196,7 @@ class ClosedLoop:
         self._change_times = faults.change_times("model")
         self._phases: dict[int, _Phase] = {}
         self._zeros = torch.zeros(B, 6, **fk)
+        self._row_offsets = torch.arange(3, device=model.device)
 
     # ------------------------------------------------------------------ state
     def init_state(self, theta0: Tensor | None = None) -> LoopState:
@@ -215,8 +216,8 @@ class ClosedLoop:
         """u(k) of the compensator at this state (B, 6)."""
         return state.theta_m if self.rnn_input == "theta" else state.e
 
-    def _measure(self, k: int, theta: Tensor) -> Tensor:
-        return self.faults.measure(k * self.dt, k, theta, self.seeds) if self.sensed else theta
+    def _measure(self, k: int | Tensor, theta: Tensor) -> Tensor:
+        return self.faults.measure(self.time_of(k), k, theta, self.seeds) if self.sensed else theta
 
     def phase(self, k: int) -> _Phase:
         """The true robot and actuator gains at step k: constant between the change times of
@@ -225,21 +226,41 @@ class ClosedLoop:
         i = bisect.bisect_right(self._change_times, t + 1e-9)  # change times passed by t
         ph = self._phases.get(i)
         if ph is None:
-            scale = self.faults.mass_scale(t)
-            if scale is None:
-                ph = _Phase(self.base.c, self.base.h, self.faults.actuator_gain(t), self.plant_is_nominal)
-            else:
-                ph = _Phase(torch.einsum("bk,...kij->bij", scale, self._C_k),
-                            torch.einsum("bk,...ki->bi", scale, self._h_k), self.faults.actuator_gain(t), False)
-            self._phases[i] = ph
+            ph = self._phases[i] = self.phase_at(t)
         return ph
+
+    def phase_at(self, t: float | Tensor) -> _Phase:
+        """The true robot and actuator gains at time t (s). A 0-d tensor t gives the gated
+        form of every term (no branch on time; the compiled loop's, see rnnctl.compiled)."""
+        scale = self.faults.mass_scale(t)
+        if scale is None:
+            return _Phase(self.base.c, self.base.h, self.faults.actuator_gain(t), self.plant_is_nominal)
+        return _Phase(torch.einsum("bk,...kij->bij", scale, self._C_k), torch.einsum("bk,...ki->bi", scale, self._h_k),
+                      self.faults.actuator_gain(t), False)
+
+    def reference_rows(self, k: int | Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """theta_d(k-1), theta_d(k), theta_d(k+1) (6,) each: rows k..k+2 of the table (which
+        starts at k = -1); a tensor k gathers them (no host read of k)."""
+        if isinstance(k, int):
+            return self.ref[k], self.ref[k + 1], self.ref[k + 2]
+        return self.ref.index_select(0, k + self._row_offsets).unbind(0)
+
+    def time_of(self, k: int | Tensor) -> float | Tensor:
+        """t = k Ts (s): a float for an int k, a float64 0-d tensor for a tensor k (the same
+        double either way)."""
+        return k * self.dt if isinstance(k, int) else k.to(torch.float64) * self.dt
 
     # ------------------------------------------------------------------- step
     def step(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
         """Advance the B rollouts from step k to k + 1 (the module docstring's Steps 4, 5, 1-3)."""
-        dt, ref, ctl, comp = self.dt, self.ref, self.controller, self.compensator
-        t = k * dt
-        ph = self.phase(k)
+        return self.advance(s, k, self.phase(k))
+
+    def advance(self, s: LoopState, k: int | Tensor, ph: _Phase) -> tuple[LoopState, StepSignals]:
+        """The step's body, given the phase of step k. k is an int (eager) or a 0-d int64
+        tensor (compiled: then nothing here depends on its value but tensors)."""
+        dt, ctl, comp = self.dt, self.controller, self.compensator
+        t = self.time_of(k)
+        ref_prev, ref_now, ref_next = self.reference_rows(k)  # theta_d(k-1), theta_d(k), theta_d(k+1)
         # ---- Step 4: the RNN's output and the computed torque (Eq. 6, 13, 14)
         if comp is not None:
             y_hat = comp(self.rnn_input_of(s))
@@ -249,7 +270,7 @@ class ClosedLoop:
         thd = backward_velocity(s.theta, s.theta_prev, dt)
         trig = angle_terms(s.theta)
         nominal = ctl.nominal_terms(s.theta_m, s.theta_m_prev, None if self.sensed else trig)
-        tau0, tauc = ctl.torques(s.theta_m, s.theta_m_prev, ref[k + 2], ref[k + 1], ref[k], s.e, s.e_prev,
+        tau0, tauc = ctl.torques(s.theta_m, s.theta_m_prev, ref_next, ref_now, ref_prev, s.e, s.e_prev,
                                  y_used if comp is not None else None, terms=nominal)
         tau = tau0 + tauc if ph.gain is None else ph.gain * (tau0 + tauc)
         # ---- Step 5: the true plant (Eq. 11) with the faults active now
@@ -265,16 +286,16 @@ class ClosedLoop:
         # Divergence: non-finite (NaN fails every comparison) or past the bounds; such rollouts
         # freeze at theta(k).
         ok = ((theta_next.abs() <= self.angle_bound) & ((theta_next - s.theta).abs() <= self.dtheta_max)).all(-1)
-        div_step = torch.where(s.alive & ~ok, torch.full_like(s.div_step, k), s.div_step)
+        div_step = torch.where(s.alive & ~ok, k, s.div_step)
         alive = s.alive & ok
         theta_next = torch.where(alive[:, None], theta_next, s.theta)
         theta_m_next = self._measure(k + 1, theta_next)
-        e_next = ref[k + 2] - theta_m_next
-        e_true_next = ref[k + 2] - theta_next if self.sensed else e_next
+        e_next = ref_next - theta_m_next
+        e_true_next = ref_next - theta_next if self.sensed else e_next
         # ---- Steps 1-3: r(k) from Eq. 15, then Eq. 22 on the rollouts that use the RNN
         r = ctl.filtered_error(e_next, s.e, s.e_prev)
         alpha = comp.adapt(r, active=self.rnn_on & alive) if comp is not None else None
         d = y_hat + ctl.filtered_error(e_true_next, s.e_true, s.e_true_prev) if self.need_d else None
         new = LoopState(theta_next, s.theta, theta_m_next, s.theta_m, e_next, s.e, e_true_next, s.e_true,
                         alive, div_step, k + 1)
-        return new, StepSignals(s.theta, ref[k + 1], s.e_true, s.theta_m, tau0, tauc, y_hat, r, d, alpha, e_true_next)
+        return new, StepSignals(s.theta, ref_now, s.e_true, s.theta_m, tau0, tauc, y_hat, r, d, alpha, e_true_next)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import ops
 from .biped import BipedModel, dynamics_terms
 
 
@@ -27,15 +28,13 @@ def backward_velocity(theta: Tensor, theta_prev: Tensor, dt: float) -> Tensor:
 
 
 def solve_spd(M: Tensor, rhs: Tensor) -> Tensor:
-    """x = M^-1 rhs for symmetric positive definite M (B, 6, 6), rhs (B, 6).
+    """x = M^-1 rhs for symmetric positive definite M (B, 6, 6), rhs (B, 6), by Cholesky.
 
     A rollout whose M is not positive definite (only possible with non-finite angles) gets
-    NaN in its row alone, so the rollout's divergence check catches it.
+    NaN in its row alone, so the rollout's divergence check catches it. (LAPACK eager, an
+    unrolled factorization under torch.compile: rnnctl.ops.)
     """
-    L, info = torch.linalg.cholesky_ex(M)
-    x = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-    # Branch-free (no host sync): a failed factorization turns its row into NaN.
-    return torch.where((info != 0).unsqueeze(-1), torch.nan, x)
+    return ops.solve_spd(M, rhs)
 
 
 def plant_step(

@@ -22,6 +22,7 @@ from torch import Tensor
 
 from .biped import BipedModel
 from .compensator import RNNCompensator
+from .compiled import CompiledStep, choose_compile, compiler_problem, warn
 from .controller import ComputedTorquePD
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -45,6 +46,8 @@ class RolloutResult:
     wall_time: s spent in the loop.
     final_state: the LoopState after the last step (theta(steps), ...).
     dt: Ts (s); record_every: the recording stride (samples are k = 0, every, 2 every, ...).
+    compiled: whether the step ran compiled (sim.compile); compile_s: s the first, compiling
+        step took (part of wall_time; 0 eager).
     """
 
     times: Tensor
@@ -57,6 +60,8 @@ class RolloutResult:
     final_state: LoopState
     dt: float = 0.005
     record_every: int = 1
+    compiled: bool = False
+    compile_s: float = 0.0
 
 
 class _Recorder:
@@ -129,6 +134,7 @@ def simulate(
     checkpoint_every: int = 0,
     on_checkpoint: Callable[[int, dict], None] | None = None,
     start_state: dict | None = None,
+    compile: str | bool = "auto",
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
 
@@ -158,6 +164,10 @@ def simulate(
             ``torch.save`` / ``torch.load(weights_only=True)`` round-trip it).
         start_state: such a state: continue from it (same arguments otherwise) to ``steps``;
             the result equals the uninterrupted run's bit for bit.
+        compile: "auto" (default), "true"/True or "false"/False: run the step compiled by
+            torch.compile (rnnctl.compiled; "auto" only where that is estimated to pay, see
+            choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
+            ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
     """
     dt = controller.dt
     if not isinstance(steps, int) or steps < 1:
@@ -193,9 +203,10 @@ def simulate(
                 if compensator is not None else {}}
 
     bar = _progress_bar(steps, k0, progress)
+    step = _step_function(loop, compile, B, steps - k0, model.device.type, verbose=not bar.disable)
     t_start = time.perf_counter()
     for k in range(k0, steps):
-        state, sig = loop.step(state, k)
+        state, sig = step(state, k)
         rec(k, sig, compensator)
         metrics.update((k + 1) * dt, sig.e_next)  # diverged rollouts: frozen, finite, reported as None
         if not bar.disable:
@@ -216,7 +227,48 @@ def simulate(
         m["diverged_step"] = int(step_cpu[b]) if m["diverged"] else None
         m["guard_count"] = int(guard_cpu[b])
     times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
-    return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every)
+    compiled = isinstance(step, _FallbackStep) and step.compiled is not None
+    return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
+                         compiled, step.compiled.compile_s if compiled else 0.0)
+
+
+class _FallbackStep:
+    """The compiled step; on a failure of its first (compiling) call, a one-line warning and
+    the eager step from then on (nothing has run yet then: the state is unchanged)."""
+
+    def __init__(self, loop: ClosedLoop, compiled: CompiledStep):
+        self.loop, self.compiled, self.first = loop, compiled, True
+
+    def __call__(self, state: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        if self.compiled is None:
+            return self.loop.step(state, k)
+        if not self.first:
+            return self.compiled(state, k)
+        self.first = False
+        try:
+            return self.compiled(state, k)
+        except Exception as exc:  # torch.compile's failures are many and version-dependent
+            warn(f"torch.compile failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ''}); "
+                 "running eagerly (sim.compile=false skips the attempt)")
+            self.compiled = None
+            return self.loop.step(state, k)
+
+
+def _step_function(loop: ClosedLoop, setting: str | bool, batch: int, steps: int, device: str, verbose: bool):
+    """loop.step, or the compiled step where ``setting`` asks for it and it can work."""
+    on, why = choose_compile(setting, batch, steps, device)
+    if not on:
+        return loop.step
+    problem = compiler_problem() if device == "cpu" else None
+    if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
+        problem = "check_autograd reads the sensitivity back every step"
+    if problem is not None:
+        warn(f"sim.compile: {problem}; running eagerly")
+        return loop.step
+    if verbose:
+        print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 15 s with a cold "
+              "inductor cache, a few s with a warm one)", file=sys.stderr, flush=True)
+    return _FallbackStep(loop, CompiledStep(loop))
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

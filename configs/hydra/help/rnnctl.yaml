@@ -31,7 +31,8 @@ template: |
     sim.steps=1000           steps of sim.dt=0.005 s (Ts); a short run: sim.steps=100
     sim.dtype=float64        float64 | float32; sim.device=cpu | cuda
     sim.failure_tol=0.3      rad: a rollout whose max |e| passes it has failed
-    sim.threads=0            torch intra-op threads (0: all cores)
+    sim.threads=auto         torch intra-op threads: auto (1 below 256 rollouts) | 0 (all cores) | n
+    sim.compile=auto         torch.compile the step: auto (where it pays) | true | false
     sim.checkpoint_every=0   steps between checkpoints; resume=<checkpoint .pt>
     faults=paper_case2       fault sets: paper_case1 | paper_case2 | actuator | none
     faults.items.1.onset=1.7 s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor, ...}

@@ -1,0 +1,186 @@
+"""The closed-loop step compiled by ``torch.compile`` (``sim.compile``), and when to use it.
+
+:class:`CompiledStep` wraps a :class:`~rnnctl.loop.ClosedLoop` and runs the same code,
+``ClosedLoop.advance``, traced once into one graph by dynamo and compiled by inductor's CPU
+backend (C++). Nothing in the step depends on a Python number but the static configuration:
+
+* the step k enters as a 0-d int64 tensor, so the reference rows are gathered
+  (``ClosedLoop.reference_rows``), the time t = k Ts is a float64 tensor, and every fault is
+  applied in its gated form (``Fault.phase`` is "mixed" for a tensor t; a gate of 1 or 0 is
+  exact, so this is the eager loop's arithmetic);
+* the small matrix products, the 6 x 6 Cholesky solve and the RTRL recursion switch to the
+  fusable forms of :mod:`rnnctl.ops` while being traced.
+
+The compiled loop's theta equals the eager loop's to about 1e-15 rad over 200 steps with the
+case-2 faults (tests/test_compiled.py asserts 1e-12); summation order differs by a few ulps,
+which a chaotic setting (beta = 0.8, c = 2) amplifies like any other rounding.
+
+What it costs and gains, measured on this project's 2-core VM (``benchmarks/bench_rollout.py
+--what closed_loop closed_loop_compiled``, float64, one thread, paper case 2; the README's
+speed section has the current table): compiling takes about 15 s with a cold inductor cache
+and about 4 s with a warm one (the trace itself; inductor's on-disk cache skips the C++ build).
+The compiled step is about 5 times faster at B = 1, 2-3 times at B = 16, and no faster from
+B of about 128, where the step is bound by the arithmetic of the sensitivity recursion either
+way. So ``sim.compile=auto`` compiles only where the time saved over the run exceeds a cold
+compile by a margin (:func:`choose_compile`): long runs of small batches. Every standard run
+of this project (33 to 448 rollouts of 1000 steps) stays eager under ``auto``.
+"""
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+import types
+import warnings
+from dataclasses import fields
+
+import torch
+
+from .loop import ClosedLoop, LoopState, StepSignals
+
+COMPILE_SETTINGS = ("auto", "true", "false")
+
+# Measured (module docstring), float64, 1 thread: eager and compiled seconds per step as
+# a + b B (rollouts), and the cold compile time. Used only by choose_compile's estimate.
+EAGER_STEP_S = (6.5e-4, 1.7e-5)
+COMPILED_STEP_S = (1.0e-4, 1.4e-5)
+COLD_COMPILE_S = 20.0
+
+
+def compiler_problem() -> str | None:
+    """Why torch.compile cannot build CPU kernels here (no C++ compiler), or None."""
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        get_cpp_compiler()
+    except Exception as exc:  # inductor raises its own InvalidCxxCompiler; any failure means no
+        return f"no usable C++ compiler ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+    return None
+
+
+def normalize_setting(setting: str | bool) -> str:
+    """"auto", "true" or "false" from a config value (YAML may give a bool)."""
+    if isinstance(setting, bool):
+        return "true" if setting else "false"
+    s = str(setting).lower()
+    if s not in COMPILE_SETTINGS:
+        raise ValueError(f"compile must be one of {COMPILE_SETTINGS} (or a bool), got {setting!r}")
+    return s
+
+
+def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:
+    """Whether to compile a run of ``batch`` rollouts x ``steps`` steps, and why (one phrase).
+
+    "true"/"false" are obeyed (``true`` still falls back to eager where compiling cannot
+    work, see :func:`simulate`'s ``compile``); "auto" compiles on the CPU only where the
+    estimated time saved is more than twice a cold compile.
+    """
+    s = normalize_setting(setting)
+    if s != "auto":
+        return s == "true", f"sim.compile={s}"
+    if str(device).split(":")[0] != "cpu":
+        return False, "auto: compiled loop measured on the CPU only"
+    eager = steps * (EAGER_STEP_S[0] + EAGER_STEP_S[1] * batch)
+    compiled = steps * (COMPILED_STEP_S[0] + COMPILED_STEP_S[1] * batch)
+    saved = eager - compiled
+    if saved > 2 * COLD_COMPILE_S:
+        return True, f"auto: saves about {saved:.0f} s of {eager:.0f} s"
+    return False, f"auto: a compile (~{COLD_COMPILE_S:.0f} s cold) would not pay for {batch} x {steps} steps"
+
+
+def _fresh_function(fn):
+    """A copy of fn with its own code object, so that dynamo keeps this loop's compiled
+    graphs in their own cache (released with it) instead of piling up entries under one
+    code object across loops until its recompile limit."""
+    return types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+
+
+class CompiledStep:
+    """``ClosedLoop.step`` compiled: ``state, sig = CompiledStep(loop)(state, k)``.
+
+    The first call traces and compiles (seconds, see the module docstring; ``compile_s``
+    holds how long). Raises whatever torch.compile raises; :func:`rnnctl.rollout.simulate`
+    catches it and goes on eagerly.
+    """
+
+    def __init__(self, loop: ClosedLoop):
+        self.loop = loop
+        self.compile_s = 0.0
+        self._k = torch.arange(loop.steps + 1, device=loop.model.device)
+        # Without sensor faults theta_m is theta and e_true is e: pass each tensor once
+        # (dynamo guards on aliasing between inputs).
+        self._names = [f.name for f in fields(LoopState) if f.name != "k"]
+        if not loop.sensed:
+            self._names = [n for n in self._names if n not in ("theta_m", "theta_m_prev", "e_true", "e_true_prev")]
+
+        sig_names = [f.name for f in fields(StepSignals)]
+
+        def body(tensors, k_t):
+            loop_ = self.loop
+            s = self._unpack(tensors)
+            new, sig = loop_.advance(s, k_t, loop_.phase_at(loop_.time_of(k_t)))
+            return tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in sig_names)
+
+        # cpp_wrapper: one C++ call per step instead of a Python wrapper around the kernels.
+        self._fn = torch.compile(_fresh_function(body), fullgraph=True, dynamic=False,
+                                 options={"cpp_wrapper": True})
+        self._warm, self._skip = False, True
+
+    def _unpack(self, tensors) -> LoopState:
+        d = dict(zip(self._names, tensors))
+        if not self.loop.sensed:
+            d.update(theta_m=d["theta"], theta_m_prev=d["theta_prev"], e_true=d["e"], e_true_prev=d["e_prev"])
+        return LoopState(**d, k=0)
+
+    def _pack(self, s: LoopState) -> tuple:
+        # The eager initial state may alias (theta_m is theta before a sensor fault acts);
+        # the compiled outputs never do. Copy aliases so that every call sees one layout.
+        out, seen = [], set()
+        for n in self._names:
+            t = getattr(s, n)
+            if id(t) in seen:
+                t = t.clone()
+            seen.add(id(t))
+            out.append(t)
+        return tuple(out)
+
+    def __call__(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        if not self._warm:
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():  # torch's own deprecation notices while compiling
+                warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
+                warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.")
+                out = self._fn(self._pack(s), self._k[k])
+            self.compile_s, self._warm = time.perf_counter() - t0, True
+        elif self._skip:
+            try:
+                with _skip_guards():
+                    out = self._fn(self._pack(s), self._k[k])
+            except RuntimeError as exc:  # a recompile was due after all: raised before running
+                if "skip_guard_eval_unsafe" not in str(exc):
+                    raise
+                self._skip = False
+                out = self._fn(self._pack(s), self._k[k])
+        else:
+            out = self._fn(self._pack(s), self._k[k])
+        tensors, sig = out
+        new = self._unpack(tensors)
+        new.k = k + 1
+        return new, StepSignals(*sig)
+
+
+def _skip_guards():
+    """Skip dynamo's guard checks after the first call (torch >= 2.6): between two steps of
+    one loop nothing a guard tests can change (same tensors' shapes, dtypes, devices)."""
+    stance = getattr(torch.compiler, "set_stance", None)
+    if stance is None:
+        return contextlib.nullcontext()
+    try:
+        return stance(skip_guard_eval_unsafe=True)
+    except TypeError:  # a torch without that option
+        return contextlib.nullcontext()
+
+
+def warn(message: str) -> None:
+    """One line on stderr, as the rest of rnnctl's run-time warnings."""
+    print(f"rnnctl: warning: {message}", file=sys.stderr, flush=True)

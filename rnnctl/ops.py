@@ -1,0 +1,88 @@
+"""Small batched linear algebra in two forms: library calls when eager, fusable loops when compiled.
+
+The closed loop multiplies many tiny matrices (6 x 6, 6 x 50, 6 x 300) per rollout. Eager,
+one batched BLAS or LAPACK call per product is the fastest thing torch has. Under
+``torch.compile`` those calls stay opaque: inductor runs them as external kernels, one small
+matrix at a time, and cannot fuse them with the elementwise work around them. So while
+tracing, each function here is written instead as broadcasts and sums (and the 6 x 6
+Cholesky factorization unrolled), which inductor turns into a few loops vectorized over the
+batch. The two forms compute the same sums (the order of the additions may differ by a few
+ulps); tests/test_compiled.py checks the compiled loop against the eager one.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def tracing() -> bool:
+    """Whether torch.compile is tracing the caller (choose the fusable form)."""
+    return torch.compiler.is_compiling()
+
+
+def matmul(A: Tensor, B: Tensor) -> Tensor:
+    """A @ B for (..., m, k) and (..., k, n) (batched BLAS eager)."""
+    if tracing():
+        return (A.unsqueeze(-1) * B.unsqueeze(-3)).sum(-2)
+    return torch.bmm(A, B) if A.ndim == 3 and B.ndim == 3 else A @ B
+
+
+def matvec(A: Tensor, x: Tensor) -> Tensor:
+    """A x for A (..., m, k) and x (..., k): (..., m)."""
+    if tracing():
+        return (A * x.unsqueeze(-2)).sum(-1)
+    if A.ndim == 3 and x.ndim == 2:
+        return torch.bmm(A, x.unsqueeze(-1)).squeeze(-1)
+    return (A @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def dot(a: Tensor, b: Tensor) -> Tensor:
+    """sum_i a_i b_i over the last axis, (B, n) -> (B,) (a batched product eager)."""
+    if tracing():
+        return (a * b).sum(-1)
+    return torch.bmm(a.unsqueeze(1), b.unsqueeze(-1)).view(-1)
+
+
+def solve_spd(M: Tensor, rhs: Tensor) -> Tensor:
+    """x = M^-1 rhs for symmetric positive definite M (B, n, n), rhs (B, n).
+
+    A rollout whose M is not positive definite (only possible with non-finite angles) gets
+    NaN (or inf) in its row alone, so the rollout's divergence check catches it.
+    """
+    if tracing():
+        return _cholesky_solve_unrolled(M, rhs)
+    L, info = torch.linalg.cholesky_ex(M)
+    x = torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    # Branch-free (no host sync): a failed factorization turns its row into NaN.
+    return torch.where((info != 0).unsqueeze(-1), torch.nan, x)
+
+
+def _cholesky_solve_unrolled(M: Tensor, rhs: Tensor) -> Tensor:
+    """M = L L^T by the Cholesky-Banachiewicz recurrence, then L y = rhs and L^T x = y, entry
+    by entry: n(n+1)/2 + 2n elementwise expressions over the batch. A non-positive pivot
+    gives sqrt(< 0) = NaN or a division by zero, so the row becomes non-finite."""
+    n = M.shape[-1]
+    L: list[list[Tensor | None]] = [[None] * n for _ in range(n)]
+    for j in range(n):
+        acc = M[..., j, j]
+        for k in range(j):
+            acc = acc - L[j][k] * L[j][k]
+        L[j][j] = torch.sqrt(acc)
+        for i in range(j + 1, n):
+            acc = M[..., i, j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]
+            L[i][j] = acc / L[j][j]
+    y: list[Tensor] = []
+    for i in range(n):
+        acc = rhs[..., i]
+        for k in range(i):
+            acc = acc - L[i][k] * y[k]
+        y.append(acc / L[i][i])
+    x: list[Tensor | None] = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - L[k][i] * x[k]
+        x[i] = acc / L[i][i]
+    return torch.stack(x, dim=-1)

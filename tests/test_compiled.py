@@ -1,0 +1,170 @@
+"""sim.compile: the compiled step against the eager one, the choice of auto, the fallbacks."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+import rnnctl.rollout as rollout
+from rnnctl import ops
+from rnnctl.biped import BipedModel
+from rnnctl.compensator import RNNCompensator
+from rnnctl.compiled import choose_compile, compiler_problem, normalize_setting
+from rnnctl.config import ConfigError, SimConfig
+from rnnctl.controller import ComputedTorquePD, gains_from_frequency
+from rnnctl.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
+                           TorqueBias)
+from rnnctl.rollout import simulate
+from rnnctl.trajectory import GaitTrajectory
+
+DT = 0.005
+KP, KD = gains_from_frequency(20.0, 1.0, DT)
+HAVE_COMPILER = compiler_problem() is None
+needs_compiler = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor here")
+
+
+def run(B, faults, compile, steps=200, beta=0.5, use_rnn=True, **comp_kw):
+    model = BipedModel.paper()
+    ctl = ComputedTorquePD(model, DT, KP, KD)
+    comp = RNNCompensator(6, 6, 50, batch=B, beta=beta, generator=[torch.Generator().manual_seed(s) for s in range(B)],
+                          **comp_kw)
+    res = simulate(model, ctl, GaitTrajectory(), steps, B, FaultSet(faults, B), comp, use_rnn=use_rnn,
+                   record=("theta", "tauc", "alpha", "r"), compile=compile)
+    return res, comp
+
+
+def case2_early(B):
+    """The three case-2 faults, all inside 200 steps (1 s), with per-rollout onsets."""
+    return [Friction(), MassFault(onset=torch.linspace(0.2, 0.4, B)), NonlinearFault(onset=torch.linspace(0.5, 0.7, B))]
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_compiled_equals_eager_case2():
+    """float64 theta of the compiled loop equals the eager loop's to 1e-12 rad over 200 steps
+    with friction, the mass fault and F all acting (onsets per rollout), PD-only rollouts
+    sharing the batch."""
+    B = 4
+    use = torch.tensor([True, True, True, False])
+    eager, comp_e = run(B, case2_early(B), False, use_rnn=use)
+    comp, comp_c = run(B, case2_early(B), True, use_rnn=use)
+    assert comp.compiled and not eager.compiled and comp.compile_s > 0
+    th_e, th_c = eager.signals["theta"], comp.signals["theta"]
+    assert (th_e - th_c).abs().max() <= 1e-12
+    assert (eager.final_state.theta - comp.final_state.theta).abs().max() <= 1e-12
+    # Everything else the run produced, at the same tolerance scaled to its size.
+    for name in ("tauc", "alpha", "r"):
+        a, b = eager.signals[name], comp.signals[name]
+        assert (a - b).abs().max() <= 1e-10 * max(1.0, float(a.abs().max())), name
+    assert torch.allclose(comp_e.V, comp_c.V, rtol=0, atol=1e-10)
+    assert torch.equal(comp_e.guard_count, comp_c.guard_count)
+    for me, mc in zip(eager.metrics, comp.metrics):
+        assert mc["mse"] == pytest.approx(me["mse"], rel=1e-9, abs=0)
+    # The faults acted: the mass fault moved the PD rollout's error (it is not a no-op run).
+    assert float(th_e[-1, 3].sub(th_e[0, 3]).abs().max()) > 0
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_compiled_equals_eager_sensor_actuator_bias_and_divergence():
+    """The other fault hooks (noisy sensor, actuator loss, torque bias) in gated form, and a
+    rollout that diverges mid-run (frozen at the same step compiled and eager)."""
+    B = 3
+    faults = [Friction(), SensorFault(onset=0.1, bias=0.002, noise_std=1e-4), ActuatorLoss(onset=0.3),
+              TorqueBias(onset=torch.tensor([0.2, 0.4, 0.05]), bias=torch.tensor([1.0, 2.0, 5e4]))]
+    eager, _ = run(B, faults, False, steps=120)
+    comp, _ = run(B, faults, True, steps=120)
+    assert comp.compiled
+    assert torch.equal(eager.diverged, comp.diverged) and bool(eager.diverged[2]) and not bool(eager.diverged[0])
+    assert torch.equal(eager.diverged_step, comp.diverged_step)
+    assert (eager.signals["theta"] - comp.signals["theta"]).abs().max() <= 1e-12
+
+
+def test_ops_fusable_forms_match_the_library_calls():
+    """The traced forms of rnnctl.ops (what torch.compile sees) against BLAS/LAPACK, run eagerly."""
+    g = torch.Generator().manual_seed(0)
+    A, Bm = torch.randn(5, 6, 7, generator=g), torch.randn(5, 7, 3, generator=g)
+    x = torch.randn(5, 7, generator=g)
+    R = torch.randn(5, 6, 6, generator=g)
+    M = R @ R.transpose(1, 2) + 6 * torch.eye(6)
+    rhs = torch.randn(5, 6, generator=g)
+    eager = (ops.matmul(A, Bm), ops.matvec(A, x), ops.dot(x, x), ops.solve_spd(M, rhs))
+    orig = ops.tracing
+    try:
+        ops.tracing = lambda: True
+        fused = (ops.matmul(A, Bm), ops.matvec(A, x), ops.dot(x, x), ops.solve_spd(M, rhs))
+        bad = M.clone()
+        bad[1, 2, 2] = -1.0  # not positive definite: its row alone is non-finite
+        x_bad = ops.solve_spd(bad, rhs)
+    finally:
+        ops.tracing = orig
+    for a, b in zip(eager, fused):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-13)
+    assert torch.allclose(M @ fused[3].unsqueeze(-1), rhs.unsqueeze(-1), rtol=0, atol=1e-12)
+    assert not bool(torch.isfinite(x_bad[1]).all()) and bool(torch.isfinite(x_bad[[0, 2, 3, 4]]).all())
+
+
+def test_auto_never_compiles_the_projects_runs():
+    # The default run, the sweeps and a large batch: a compile would not pay (rnnctl/compiled.py).
+    for B, steps in ((33, 1000), (224, 1000), (448, 1000), (4096, 1000), (1, 1000)):
+        assert choose_compile("auto", B, steps)[0] is False
+    on, why = choose_compile("auto", 1, 200_000)
+    assert on and "saves" in why
+    assert choose_compile("auto", 1, 200_000, device="cuda")[0] is False
+    assert choose_compile(True, 33, 10)[0] and not choose_compile("false", 1, 10**7)[0]
+    with pytest.raises(ValueError, match="auto"):
+        normalize_setting("maybe")
+
+
+def test_config_key():
+    assert SimConfig().compile == "auto" and SimConfig(compile=True).compile == "true"
+    with pytest.raises(ConfigError, match="sim.compile must be auto, true or false"):
+        SimConfig(compile="fast")
+
+
+def test_no_compiler_falls_back_with_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(rollout, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    faults = [Friction()]
+    res, _ = run(2, faults, True, steps=30)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["rnnctl: warning: sim.compile: no usable C++ compiler (g++ not found); running eagerly"]
+    eager, _ = run(2, faults, False, steps=30)
+    assert not res.compiled and torch.equal(res.signals["theta"], eager.signals["theta"])
+
+
+def test_failing_compile_falls_back_with_one_line(monkeypatch, capsys):
+    def broken(self, s, k):
+        raise RuntimeError("inductor: C++ compile failed\nlong log ...")
+
+    monkeypatch.setattr(rollout, "compiler_problem", lambda: None)
+    monkeypatch.setattr(rollout.CompiledStep, "__call__", broken)
+    res, _ = run(2, [Friction()], True, steps=30)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rnnctl: warning: torch.compile failed (RuntimeError: inductor: C++ "
+                                               "compile failed); running eagerly")
+    eager, _ = run(2, [Friction()], False, steps=30)
+    assert not res.compiled and torch.equal(res.signals["theta"], eager.signals["theta"])
+
+
+@pytest.mark.slow
+def test_a_machine_without_a_compiler(tmp_path):
+    """In a process whose PATH holds no C++ compiler, compile=True warns once and runs eagerly."""
+    code = textwrap.dedent("""
+        import torch
+        from rnnctl import BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, gains_from_frequency, simulate
+        from rnnctl.compiled import compiler_problem
+        assert compiler_problem() is not None
+        m = BipedModel.paper()
+        res = simulate(m, ComputedTorquePD(m, 0.005, *gains_from_frequency(20.0, 1.0, 0.005)), GaitTrajectory(), 20,
+                       1, FaultSet.paper_case(1, 1), None, record=(), compile=True)
+        print("compiled", res.compiled)
+    """)
+    env = {k: v for k, v in os.environ.items() if k not in ("CXX", "CC")}
+    env["PATH"] = str(tmp_path)  # an empty directory: no g++, no c++, no clang++
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "compiled False"
+    warnings = [line for line in p.stderr.splitlines() if line.startswith("rnnctl:")]
+    assert len(warnings) == 1 and "no usable C++ compiler" in warnings[0] and "running eagerly" in warnings[0]
