@@ -8,7 +8,11 @@ peak resident memory. What is measured:
 
 * closed_loop: rnnctl.simulate, paper case 2 (friction, mass fault, F), PD+RNN on every
   rollout (RNN with its recursive sensitivity and the conic rate, beta = 0.5 so that no seed
-  diverges), metrics only (nothing recorded).
+  diverges), metrics only (nothing recorded), eager (compile=False).
+* closed_loop_compiled: the same with compile=True (rnnctl/compiled.py). ``compile_s`` is the
+  first step's time (tracing and compiling); the rate is over the other steps. ``--cold``
+  gives each measurement an empty inductor cache (what a first run on a machine pays);
+  otherwise the user's cache serves what an earlier run compiled.
 * plant: Eq. 11 alone (rnnctl.plant.plant_step), zero torque.
 * numpy_baseline: the same closed loop written as a per-rollout NumPy loop, the way a
   straightforward reproduction would (full P tensor, np.linalg.solve, one rollout at a time).
@@ -27,6 +31,7 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 
 STEPS_DEFAULT = 1000
@@ -59,9 +64,22 @@ def bench_closed_loop(B, steps, dtype_name, threads):
     from rnnctl import simulate
 
     t = time.perf_counter()
-    res = simulate(model, ctl, traj, steps, B, faults, comp, record=())
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False)
     el = time.perf_counter() - t
-    return el, B * steps, int(res.diverged.sum())
+    return el, B * steps, {"diverged": int(res.diverged.sum())}
+
+
+def bench_closed_loop_compiled(B, steps, dtype_name, threads):
+    torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
+    from rnnctl import simulate
+
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=True)
+    if not res.compiled:
+        raise RuntimeError("the compiled loop fell back to eager (see the warning above)")
+    # The rate over the steps after the first; compile_s: the rest (inductor's import, the
+    # compiler check, the first step, which traces and compiles).
+    return res.wall_time - res.compile_s, B * (steps - 1), {"diverged": int(res.diverged.sum()),
+                                                           "compile_s": res.compile_s}
 
 
 def bench_plant(B, steps, dtype_name, threads):
@@ -76,7 +94,7 @@ def bench_plant(B, steps, dtype_name, threads):
     for _ in range(steps):
         prev, theta = theta, plant_step(c, h, theta, prev, tau, 0.005)
     el = time.perf_counter() - t
-    return el, B * steps
+    return el, B * steps, {}
 
 
 def bench_numpy(B, steps, dtype_name, threads):
@@ -146,7 +164,7 @@ def bench_numpy(B, steps, dtype_name, threads):
             th_prev, th = th, th_next
             e_prev, e = e, e_next
     el = time.perf_counter() - t0
-    return el, B * steps
+    return el, B * steps, {}
 
 
 def bench_autograd(B, steps, dtype_name, threads):
@@ -159,12 +177,13 @@ def bench_autograd(B, steps, dtype_name, threads):
 
     comp.check_autograd = True
     t = time.perf_counter()
-    simulate(model, ctl, traj, steps, B, faults, comp, record=())
-    return time.perf_counter() - t, B * steps
+    simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False)
+    return time.perf_counter() - t, B * steps, {}
 
 
 KINDS = {
     "closed_loop": bench_closed_loop,
+    "closed_loop_compiled": bench_closed_loop_compiled,
     "plant": bench_plant,
     "numpy_baseline": bench_numpy,
     "autograd_baseline": bench_autograd,
@@ -172,20 +191,23 @@ KINDS = {
 
 
 def _worker(what, B, steps, dtype, threads):
-    el, n, *diverged = KINDS[what](B, steps, dtype, threads)
+    el, n, extras = KINDS[what](B, steps, dtype, threads)
     import torch
 
     out = {"what": what, "batch": B, "steps": steps, "dtype": dtype,
            "threads": torch.get_num_threads(),  # what the measurement ran with, read back
            "seconds": el, "rollout_steps_per_s": n / el, "peak_rss_mb": _peak_rss_mb()}
-    if diverged:
-        out["diverged"] = diverged[0]  # frozen rollouts cost the same; reported for honesty
+    out.update(extras)  # diverged (frozen rollouts cost the same; reported for honesty), compile_s
     return out
 
 
-def _run_isolated(what, B, steps, dtype, threads, timeout):
+def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False):
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    env = dict(os.environ)
+    with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
+        if cold:
+            env["TORCHINDUCTOR_CACHE_DIR"] = cache
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if p.returncode != 0:
         return {"what": what, "batch": B, "steps": steps, "dtype": dtype, "error": p.stderr.strip().splitlines()[-1:]}
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -202,6 +224,8 @@ def main(argv=None):
     ap.add_argument("--timeout", type=float, default=900, help="seconds per measurement")
     ap.add_argument("--busy", type=int, default=0,
                     help="keep this many other processes spinning during each measurement (a busy machine)")
+    ap.add_argument("--cold", action="store_true",
+                    help="compiled rows: an empty inductor cache for each measurement (a first run)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._worker:
@@ -211,10 +235,10 @@ def main(argv=None):
     if any(b < 1 for b in a.batch) or a.steps < 1:
         ap.error("--batch values and --steps must be positive")
     if not a.json:
-        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es); "
-              "rollout-steps/s (higher is better)")
-        print(f"{'what':<18} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
-              f"{'peak MB':>9}")
+        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es), "
+              f"{'cold' if a.cold else 'warm'} inductor cache; rollout-steps/s (higher is better)")
+        print(f"{'what':<20} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
+              f"{'peak MB':>9} {'compile s':>9}")
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
     try:
         _measure_all(a)
@@ -235,16 +259,17 @@ def _measure_all(a):
                     B_run, steps = min(B, 256), min(a.steps, 100)
                 else:
                     B_run = B
-                r = _run_isolated(what, B_run, steps, dtype, a.threads, a.timeout)
+                r = _run_isolated(what, B_run, steps, dtype, a.threads, a.timeout, a.cold)
                 r["batch_requested"] = B
                 if a.json:
                     print(json.dumps(r), flush=True)
                 elif "error" in r:
-                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6}  failed: {r['error']}", flush=True)
+                    print(f"{what:<20} {dtype:<8} {B:>6} {steps:>6}  failed: {r['error']}", flush=True)
                 else:
                     note = f"  (timed at B={B_run})" if B_run != B else ""
-                    print(f"{what:<18} {dtype:<8} {B:>6} {steps:>6} {r['threads']:>7} {r['seconds']:>9.3f} "
-                          f"{r['rollout_steps_per_s']:>12,.0f} {r['peak_rss_mb']:>9.0f}{note}", flush=True)
+                    comp = f"{r['compile_s']:>9.1f}" if "compile_s" in r else f"{'':>9}"
+                    print(f"{what:<20} {dtype:<8} {B:>6} {steps:>6} {r['threads']:>7} {r['seconds']:>9.3f} "
+                          f"{r['rollout_steps_per_s']:>12,.0f} {r['peak_rss_mb']:>9.0f} {comp}{note}", flush=True)
 
 
 if __name__ == "__main__":

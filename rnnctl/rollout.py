@@ -46,8 +46,9 @@ class RolloutResult:
     wall_time: s spent in the loop.
     final_state: the LoopState after the last step (theta(steps), ...).
     dt: Ts (s); record_every: the recording stride (samples are k = 0, every, 2 every, ...).
-    compiled: whether the step ran compiled (sim.compile); compile_s: s the first, compiling
-        step took (part of wall_time; 0 eager).
+    compiled: whether the step ran compiled (sim.compile); compile_s: s spent on compiling
+        (importing inductor, finding a C++ compiler, and the first step, which traces and
+        compiles; part of wall_time; 0 eager).
     """
 
     times: Tensor
@@ -203,8 +204,9 @@ def simulate(
                 if compensator is not None else {}}
 
     bar = _progress_bar(steps, k0, progress)
-    step = _step_function(loop, compile, B, steps - k0, model.device.type, verbose=not bar.disable)
     t_start = time.perf_counter()
+    step = _step_function(loop, compile, B, steps - k0, model.device.type, verbose=not bar.disable)
+    setup_s = time.perf_counter() - t_start  # importing inductor and finding a compiler, when compiling
     for k in range(k0, steps):
         state, sig = step(state, k)
         rec(k, sig, compensator)
@@ -229,7 +231,7 @@ def simulate(
     times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
     compiled = isinstance(step, _FallbackStep) and step.compiled is not None
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
-                         compiled, step.compiled.compile_s if compiled else 0.0)
+                         compiled, setup_s + step.compiled.compile_s if compiled else 0.0)
 
 
 class _FallbackStep:
