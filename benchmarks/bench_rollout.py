@@ -201,12 +201,14 @@ def _worker(what, B, steps, dtype, threads):
     return out
 
 
-def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False):
+def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir=None):
+    """One measurement in a fresh process. cold: an empty inductor cache; cache_dir: this
+    inductor cache (to measure a second run against the first's); else the user's."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads)]
     env = dict(os.environ)
-    with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
-        if cold:
-            env["TORCHINDUCTOR_CACHE_DIR"] = cache
+    with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
+        if cold or cache_dir:
+            env["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir or empty)
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if p.returncode != 0:
         return {"what": what, "batch": B, "steps": steps, "dtype": dtype, "error": p.stderr.strip().splitlines()[-1:]}

@@ -15,15 +15,17 @@ The compiled loop's theta equals the eager loop's to about 1e-15 rad over 200 st
 case-2 faults (tests/test_compiled.py asserts 1e-12); summation order differs by a few ulps,
 which a chaotic setting (beta = 0.8, c = 2) amplifies like any other rounding.
 
-What it costs and gains, measured on this project's 2-core VM (``benchmarks/bench_rollout.py
---what closed_loop closed_loop_compiled``, float64, one thread, paper case 2; the README's
-speed section has the current table): compiling takes about 15 s with a cold inductor cache
-and about 4 s with a warm one (the trace itself; inductor's on-disk cache skips the C++ build).
-The compiled step is about 5 times faster at B = 1, 2-3 times at B = 16, and no faster from
-B of about 128, where the step is bound by the arithmetic of the sensitivity recursion either
-way. So ``sim.compile=auto`` compiles only where the time saved over the run exceeds a cold
-compile by a margin (:func:`choose_compile`): long runs of small batches. Every standard run
-of this project (33 to 448 rollouts of 1000 steps) stays eager under ``auto``.
+What it costs and gains, measured on this project's 2-core VM (``benchmarks/speed_table.py``,
+paper case 2, one thread; the README's speed section has the table): a compile takes 22-25 s
+with an empty inductor cache and about 5 s once the cache holds it (the graph does not depend
+on the run's length, so any later run of the same batch size and configuration hits it). In
+float64 the compiled step is 4.2 times as fast as the eager one at B = 1 (5,919 against 1,405
+rollout-steps/s) and 2.2 times at B = 16, but from B = 256 two eager threads beat it and at
+B = 4096 it is slower than one eager thread: from about 64 rollouts it is bound by its own
+kernel's arithmetic. So ``sim.compile=auto`` compiles only where the estimated time saved is
+more than twice a cold compile, at most 64 rollouts (:func:`choose_compile`): long runs of
+small batches. Every standard run of this project (33 to 448 rollouts of 1000 steps) stays
+eager under ``auto``, the default ``python train_sim.py`` included.
 """
 from __future__ import annotations
 
@@ -41,10 +43,12 @@ from .loop import ClosedLoop, LoopState, StepSignals
 COMPILE_SETTINGS = ("auto", "true", "false")
 
 # Measured (module docstring), float64, 1 thread: eager and compiled seconds per step as
-# a + b B (rollouts), and the cold compile time. Used only by choose_compile's estimate.
-EAGER_STEP_S = (6.5e-4, 1.7e-5)
-COMPILED_STEP_S = (1.0e-4, 1.4e-5)
-COLD_COMPILE_S = 20.0
+# a + b B (rollouts) up to AUTO_MAX_BATCH, past which the compiled step is no faster; and
+# the cold compile time. Used only by choose_compile's estimate.
+EAGER_STEP_S = (6.5e-4, 1.6e-5)
+COMPILED_STEP_S = (1.5e-4, 1.4e-5)
+AUTO_MAX_BATCH = 64
+COLD_COMPILE_S = 22.0
 
 
 def compiler_problem() -> str | None:
@@ -80,6 +84,8 @@ def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "c
         return s == "true", f"sim.compile={s}"
     if str(device).split(":")[0] != "cpu":
         return False, "auto: compiled loop measured on the CPU only"
+    if batch > AUTO_MAX_BATCH:
+        return False, f"auto: the compiled step is no faster above about {AUTO_MAX_BATCH} rollouts"
     eager = steps * (EAGER_STEP_S[0] + EAGER_STEP_S[1] * batch)
     compiled = steps * (COMPILED_STEP_S[0] + COMPILED_STEP_S[1] * batch)
     saved = eager - compiled
@@ -115,10 +121,13 @@ class CompiledStep:
 
         sig_names = [f.name for f in fields(StepSignals)]
 
-        def body(tensors, k_t):
+        # The reference rows come in as a (3, 6) slice rather than gathered from the whole
+        # table, so the graph does not depend on the run's length: inductor's on-disk cache
+        # then serves any later run of the same batch size and configuration.
+        def body(tensors, k_t, rows):
             loop_ = self.loop
             s = self._unpack(tensors)
-            new, sig = loop_.advance(s, k_t, loop_.phase_at(loop_.time_of(k_t)))
+            new, sig = loop_.advance(s, k_t, loop_.phase_at(loop_.time_of(k_t)), rows)
             return tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in sig_names)
 
         # cpp_wrapper: one C++ call per step instead of a Python wrapper around the kernels.
@@ -145,24 +154,25 @@ class CompiledStep:
         return tuple(out)
 
     def __call__(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        args = (self._pack(s), self._k[k], self.loop.ref[k:k + 3])
         if not self._warm:
             t0 = time.perf_counter()
             with warnings.catch_warnings():  # torch's own deprecation notices while compiling
                 warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
                 warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.")
-                out = self._fn(self._pack(s), self._k[k])
+                out = self._fn(*args)
             self.compile_s, self._warm = time.perf_counter() - t0, True
         elif self._skip:
             try:
                 with _skip_guards():
-                    out = self._fn(self._pack(s), self._k[k])
+                    out = self._fn(*args)
             except RuntimeError as exc:  # a recompile was due after all: raised before running
                 if "skip_guard_eval_unsafe" not in str(exc):
                     raise
                 self._skip = False
-                out = self._fn(self._pack(s), self._k[k])
+                out = self._fn(*args)
         else:
-            out = self._fn(self._pack(s), self._k[k])
+            out = self._fn(*args)
         tensors, sig = out
         new = self._unpack(tensors)
         new.k = k + 1

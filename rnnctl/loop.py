@@ -255,12 +255,15 @@ class ClosedLoop:
         """Advance the B rollouts from step k to k + 1 (the module docstring's Steps 4, 5, 1-3)."""
         return self.advance(s, k, self.phase(k))
 
-    def advance(self, s: LoopState, k: int | Tensor, ph: _Phase) -> tuple[LoopState, StepSignals]:
+    def advance(self, s: LoopState, k: int | Tensor, ph: _Phase,
+                rows: Tensor | None = None) -> tuple[LoopState, StepSignals]:
         """The step's body, given the phase of step k. k is an int (eager) or a 0-d int64
-        tensor (compiled: then nothing here depends on its value but tensors)."""
+        tensor (compiled: then nothing here depends on its value but tensors). rows: the
+        (3, 6) reference rows theta_d(k-1..k+1) if the caller has them (None: from the table)."""
         dt, ctl, comp = self.dt, self.controller, self.compensator
         t = self.time_of(k)
-        ref_prev, ref_now, ref_next = self.reference_rows(k)  # theta_d(k-1), theta_d(k), theta_d(k+1)
+        # theta_d(k-1), theta_d(k), theta_d(k+1)
+        ref_prev, ref_now, ref_next = self.reference_rows(k) if rows is None else rows.unbind(0)
         # ---- Step 4: the RNN's output and the computed torque (Eq. 6, 13, 14)
         if comp is not None:
             y_hat = comp(self.rnn_input_of(s))

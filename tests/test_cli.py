@@ -34,6 +34,25 @@ def test_a_short_smoke_run_works_and_names_the_faults_that_did_not_act(tmp_path)
     assert "(faults: paper_case2)" in p.stdout
 
 
+def test_a_compiled_run_says_so_and_matches_the_eager_one(tmp_path):
+    from rnnctl.compiled import compiler_problem
+
+    if compiler_problem() is not None:
+        pytest.skip("no C++ compiler for inductor here")
+    runs = {}
+    for mode in ("true", "false"):
+        p = cli("sim.steps=40", "experiment.plots=false", "sweep.seeds=2", f"sim.compile={mode}",
+                f"hydra.run.dir={tmp_path / mode}")
+        assert p.returncode == 0, p.stderr
+        assert ("compiled step" if mode == "true" else "eager step") in p.stdout.splitlines()[0]
+        timing = json.loads((tmp_path / mode / "timing.json").read_text())
+        assert timing["compiled"] is (mode == "true") and (timing["compile_s"] > 0) is (mode == "true")
+        runs[mode] = json.loads((tmp_path / mode / "metrics.json").read_text())["rollouts"]
+    assert len(runs["true"]) == len(runs["false"]) == 3  # PD and two PD+RNN seeds
+    for a, b in zip(runs["true"], runs["false"]):
+        assert a["mse"] == pytest.approx(b["mse"], rel=1e-9)
+
+
 MISTAKES = [
     (["rnn.betta=0.5"], ["rnn.betta", "did you mean rnn.beta?"]),
     (["+rnn.betta=0.5"], ["rnn.betta", "did you mean rnn.beta?"]),
@@ -44,6 +63,7 @@ MISTAKES = [
     (["sim.steps=abc"], ["sim.steps", "an integer", "'abc'"]),
     (["rnn.beta=abc"], ["rnn.beta", "a number"]),
     (["sim.progress=maybe"], ["sim.progress", "true or false"]),
+    (["sim.compile=maybe"], ["sim.compile", "auto, true or false"]),
     (["sweep.beta=0.5"], ["sweep.beta", "a list"]),
     (["rnn.beta=1.5"], ["rnn.beta", "(0, 1]"]),
     (["-m", "rnn.beta=0.5,1.5"], ["rnn.beta=1.5", "(0, 1]"]),

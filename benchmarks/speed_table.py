@@ -1,0 +1,154 @@
+"""The README's speed tables, measured by bench_rollout.py and pasted between its markers.
+
+    python benchmarks/speed_table.py            # measure (about 15 minutes on 2 cores) and paste
+    python benchmarks/speed_table.py --print    # measure and print, README untouched
+    python benchmarks/speed_table.py --paste    # paste the last measurement (outputs/reference/speed.md)
+
+Measures, each in its own process (bench_rollout's workers): the closed loop eager with 1 and
+2 intra-op threads and compiled with 1 thread, float64 and float32, B = 1..4096 x 1000
+steps; the compile time with an empty inductor cache (a first run) and with the cache that
+run left (a second run); and the same loop while two other processes keep both cores busy.
+Keep the machine otherwise idle while it runs.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_rollout import _run_isolated  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BATCHES = (1, 16, 256, 1024, 4096)
+STEPS = 1000
+BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
+# An independent JAX/XLA implementation of the same loop on the same machine (issue #12):
+# rollout-steps/s, compile time (6-9 s) excluded.
+ANCHOR = {"float64": {1: 45_000, 16: 171_000, 256: 264_000, 1024: 277_000, 4096: 261_000},
+          "float32": {1: 54_000, 16: 236_000, 256: 506_000, 1024: 469_000}}
+
+
+def measure(what, B, steps, dtype, threads, cold=False, cache_dir=None):
+    r = _run_isolated(what, B, steps, dtype, threads, 1800, cold, cache_dir)
+    if "error" in r:
+        raise SystemExit(f"{what} B={B} {dtype} {threads} thread(s) failed: {r['error']}")
+    print(f"  {what:<20} {dtype} B={B:<5} threads={r['threads']} {r['rollout_steps_per_s']:>10,.0f}/s"
+          + (f" compile {r['compile_s']:.1f} s" if "compile_s" in r else ""), file=sys.stderr, flush=True)
+    return r
+
+
+def fmt(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--print", action="store_true", help="print the tables instead of pasting them")
+    ap.add_argument("--paste", action="store_true", help="paste the last measurement without measuring")
+    ap.add_argument("--batch", type=int, nargs="+", default=list(BATCHES))
+    a = ap.parse_args(argv)
+    out = ROOT / "outputs" / "reference" / "speed.md"
+    if a.paste:
+        if not out.exists():
+            raise SystemExit(f"{out.relative_to(ROOT)} does not exist yet: run without --paste to measure")
+        return paste(out.read_text(), out)
+
+    lines = []
+    # --- compile times: a first run (empty cache) and a second one (the cache it left)
+    cache_rows = []
+    for B in (1, 1024):
+        with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
+            first = measure("closed_loop_compiled", B, 100, "float64", 1, cache_dir=cache)
+            second = measure("closed_loop_compiled", B, 300, "float64", 1, cache_dir=cache)  # another length
+        cache_rows.append((B, first["compile_s"], second["compile_s"]))
+    # --- the main table
+    res: dict = {}
+    for dtype in ("float64", "float32"):
+        for B in a.batch:
+            for threads in (1, 2):
+                res[dtype, B, "eager", threads] = measure("closed_loop", B, STEPS, dtype, threads)
+            res[dtype, B, "compiled", 1] = measure("closed_loop_compiled", B, STEPS, dtype, 1)
+    # --- a busy machine: two other processes spinning on the two cores
+    busy: dict = {}
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        for B in (1, 16, 256, 1024):
+            busy[B, "eager", 1] = measure("closed_loop", B, 300, "float64", 1)
+            busy[B, "eager", 2] = measure("closed_loop", B, 100, "float64", 2)
+            busy[B, "compiled", 1] = measure("closed_loop_compiled", B, 300, "float64", 1)
+    finally:
+        for p in spinners:
+            p.kill()
+
+    def rate(r):
+        return r["rollout_steps_per_s"]
+
+    today = datetime.date.today().isoformat()
+    lines.append(f"Measured by `python benchmarks/speed_table.py` on {today}: {platform.machine()}, "
+                 f"{os.cpu_count()} cores, torch {_torch_version()}; rollout-steps per second over "
+                 f"{STEPS} steps (compiled: over the steps after the first), each in its own process.")
+    lines.append("")
+    for dtype in ("float64", "float32"):
+        lines.append(f"**{dtype}**")
+        lines.append("")
+        lines.append("| B | eager, 1 thread | eager, 2 threads | compiled, 1 thread | compile s | best | "
+                     "s per 1000 steps (best) | peak MB (best) | XLA anchor |")
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for B in a.batch:
+            e1, e2, c1 = res[dtype, B, "eager", 1], res[dtype, B, "eager", 2], res[dtype, B, "compiled", 1]
+            best_name, best = max((("eager 1", e1), ("eager 2", e2), ("compiled", c1)), key=lambda t: rate(t[1]))
+            anchor = ANCHOR[dtype].get(B)
+            lines.append(f"| {B} | {fmt(rate(e1))} | {fmt(rate(e2))} | {fmt(rate(c1))} | {c1['compile_s']:.1f} | "
+                         f"{fmt(rate(best))} ({best_name}) | {B * 1000 / rate(best):.3g} | {best['peak_rss_mb']:.0f} | "
+                         f"{fmt(anchor) if anchor else '-'} |")
+        lines.append("")
+    lines.append("Compile time (float64, 1 thread, `compile_s`: importing inductor, finding the compiler, "
+                 "tracing and building the step):")
+    lines.append("")
+    lines.append("| B | first run (100 steps, empty inductor cache) | second run (300 steps, the cache the first left) |")
+    lines.append("|---|---|---|")
+    for B, cold, warm in cache_rows:
+        lines.append(f"| {B} | {cold:.1f} s | {warm:.1f} s |")
+    lines.append("")
+    lines.append("While two other processes keep both cores busy (float64; eager 2 threads over 100 steps, the "
+                 "others over 300):")
+    lines.append("")
+    lines.append("| B | eager, 1 thread | eager, 2 threads | compiled, 1 thread |")
+    lines.append("|---|---|---|---|")
+    for B in (1, 16, 256, 1024):
+        lines.append(f"| {B} | {fmt(rate(busy[B, 'eager', 1]))} | {fmt(rate(busy[B, 'eager', 2]))} | "
+                     f"{fmt(rate(busy[B, 'compiled', 1]))} |")
+    text = "\n".join(lines) + "\n"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    if a.print:
+        print(text)
+        return 0
+    return paste(text, out)
+
+
+def paste(text: str, out: Path) -> int:
+    readme = ROOT / "README.md"
+    s = readme.read_text()
+    if BEGIN not in s or END not in s:
+        raise SystemExit("README.md lacks the speed:begin / speed:end markers")
+    head, rest = s.split(BEGIN, 1)
+    readme.write_text(head + BEGIN + "\n" + text + END + rest.split(END, 1)[1])
+    print(f"pasted into README.md (and {out.relative_to(ROOT)})")
+    return 0
+
+
+def _torch_version() -> str:
+    import torch
+
+    return torch.__version__
+
+
+if __name__ == "__main__":
+    sys.exit(main())
