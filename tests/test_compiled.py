@@ -168,3 +168,30 @@ def test_a_machine_without_a_compiler(tmp_path):
     assert p.stdout.strip() == "compiled False"
     warnings = [line for line in p.stderr.splitlines() if line.startswith("rnnctl:")]
     assert len(warnings) == 1 and "no usable C++ compiler" in warnings[0] and "running eagerly" in warnings[0]
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
+    """A compiled run stopped at a checkpoint and resumed (compiled again) ends where the
+    uninterrupted compiled run ends: the compensator's state crosses the compiled boundary."""
+    B, steps = 4, 80
+    use = torch.tensor([True, True, True, False])
+    model = BipedModel.paper()
+    ctl = ComputedTorquePD(model, DT, KP, KD)
+
+    def go(**kw):
+        comp = RNNCompensator(6, 6, 50, batch=B, beta=0.5,
+                              generator=[torch.Generator().manual_seed(s) for s in range(B)])
+        res = simulate(model, ctl, GaitTrajectory(), steps, B, FaultSet(case2_early(B), B), comp, use_rnn=use,
+                       record=("theta", "tauc", "alpha", "r"), compile=True, **kw)
+        return res, comp
+
+    saved = {}
+    full, comp_full = go(checkpoint_every=30, on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    assert sorted(saved) == [30, 60]
+    resumed, comp_res = go(start_state=saved[30])
+    assert full.compiled and resumed.compiled
+    assert torch.equal(full.final_state.theta, resumed.final_state.theta)
+    assert torch.equal(full.signals["theta"], resumed.signals["theta"])
+    assert torch.equal(comp_full.V, comp_res.V)
