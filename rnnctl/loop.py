@@ -16,7 +16,8 @@ at the end of step k, as soon as e(k+1) is measured, which is the same sequence)
 
 The step is plain tensor operations: no ``.item()`` or ``bool()`` on a tensor, no Python branch
 on data. What changes with time alone (which faults act, the true robot after a mass fault)
-is looked up from k, the only Python number the step reads. Divergence is a tensor too: a
+is looked up from k, the only Python number the step reads; ``ClosedLoop.advance`` also takes
+k as a 0-d tensor, with every fault in its gated form, which is what rnnctl.compiled traces. Divergence is a tensor too: a
 rollout whose theta(k+1) is non-finite or past the bounds is frozen at theta(k) and its step
 kept in ``div_step``; the driver (:func:`rnnctl.rollout.simulate`) reads it when it likes.
 The compensator, an ``nn.Module``, carries its own state (histories, sensitivities, weights)
