@@ -10,11 +10,14 @@ The pieces, in the order data flows through them:
     trajectory  reference trajectories theta_d(t)
     loop        ClosedLoop.step: one step of the batched closed loop (Steps 1-6), LoopState
     rollout     simulate(): the driver (recording, metrics, checkpoints, progress)
+    compiled    CompiledStep: the same step compiled by torch.compile (sim.compile); ops:
+                its small matrix products, eager and fusable
     metrics     MSE per segment, first-20-step MSE, recovery time, failure labels, groups
     batch       build(cfg): a config's batch of rollouts as objects (compose() gives the cfg)
     app, io     the train_sim.py run and its files; plots, report: figures and sweep reports
 """
 from .biped import BipedModel
+from .compiled import CompiledStep
 from .compensator import RNNCompensator
 from .controller import ComputedTorquePD, check_jury, filtered_error, gains_from_frequency
 from .faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault, TorqueBias,
@@ -41,7 +44,7 @@ def compose(*overrides: str, config_dir: str | None = None):
 
 
 __all__ = [
-    "ActuatorLoss", "BipedModel", "BipedPlant", "ClosedLoop", "ComputedTorquePD", "FaultSet", "FileTrajectory",
+    "ActuatorLoss", "BipedModel", "BipedPlant", "ClosedLoop", "CompiledStep", "ComputedTorquePD", "FaultSet", "FileTrajectory",
     "Friction", "GaitTrajectory", "HoldTrajectory", "LoopState", "MassFault", "NonlinearFault", "RNNCompensator",
     "RolloutResult", "SensorFault", "StepSignals", "TorqueBias", "Trajectory", "build", "check_jury", "compose",
     "filtered_error", "gains_from_frequency", "make_fault", "plant_step", "simulate",
