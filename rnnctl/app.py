@@ -16,11 +16,11 @@ import torch
 from omegaconf import OmegaConf
 
 from .batch import Batch, build
+from .compiled import choose_compile
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
                  save_signals, write_json, write_text)
 from .metrics import batch_summary, group_summary, label_failures
-from .compiled import choose_compile
 from .threads import choose_threads
 
 

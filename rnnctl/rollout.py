@@ -43,7 +43,7 @@ class RolloutResult:
     diverged: (B,) bool; diverged_step: (B,) int64, the step k whose theta(k+1) broke (-1: none).
     metrics: one dict per rollout (see rnnctl.metrics), diverged and diverged_step included.
     guard_count: (B,) Eq. 23 guard fallbacks per rollout.
-    wall_time: s spent in the loop.
+    wall_time: s spent in the loop (with compile_s when compiled).
     final_state: the LoopState after the last step (theta(steps), ...).
     dt: Ts (s); record_every: the recording stride (samples are k = 0, every, 2 every, ...).
     compiled: whether the step ran compiled (sim.compile); compile_s: s spent on compiling
@@ -250,8 +250,9 @@ class _FallbackStep:
         try:
             return self.compiled(state, k)
         except Exception as exc:  # torch.compile's failures are many and version-dependent
-            warn(f"torch.compile failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ''}); "
-                 "running eagerly (sim.compile=false skips the attempt)")
+            first_line = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            warn(f"torch.compile failed ({type(exc).__name__}: {first_line}); running eagerly "
+                 "(sim.compile=false skips the attempt)")
             self.compiled = None
             return self.loop.step(state, k)
 
