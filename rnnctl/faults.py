@@ -62,6 +62,8 @@ class Fault:
         if self.end is not None and not (self.end > float(self._onset.max())):
             raise ValueError(f"{self.kind}: end ({self.end} s) must come after the onset")
         self._on_min, self._on_max = float(self._onset.min()), float(self._onset.max())
+        # The onsets as phase() sees them (Python floats are doubles); MPS has no float64.
+        self._onset_f64 = self._onset if self._onset.device.type == "mps" else self._onset.double()
 
     def _per_rollout(self, name: str, v: Num | None = None, lo: float | None = None,
                      hi: float | None = None) -> Tensor:
@@ -89,7 +91,9 @@ class Fault:
     def active(self, t: float) -> Tensor:
         """(B,) bool: is the fault acting at time t (s)?"""
         # t = k Ts carries rounding (340 * 0.005 = 1.7000000000000002); 1e-9 s absorbs it.
-        on = self._onset <= t + 1e-9
+        # Compared in float64 whatever the model's dtype, as phase() compares: a float32
+        # onset of 1.7 s is 1.70000005 s, after the step at t = 1.7 s, for both.
+        on = self._onset_f64 <= t + 1e-9
         return on if self.end is None else on & (t + 1e-9 < self.end)
 
     def phase(self, t: float | Tensor) -> str:

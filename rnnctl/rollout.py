@@ -22,7 +22,7 @@ from torch import Tensor
 
 from .biped import BipedModel
 from .compensator import RNNCompensator
-from .compiled import CompiledStep, choose_compile, compiler_problem, warn
+from .compiled import CompiledStep, choose_compile, compiler_problem, normalize_setting, warn
 from .controller import ComputedTorquePD
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -175,6 +175,7 @@ def simulate(
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(record_every, int) or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every!r}")
+    normalize_setting(compile)  # a bad value fails here, before any work
     record = tuple(record)
     unknown = set(record) - set(SIGNALS)
     if unknown:

@@ -195,3 +195,33 @@ def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
     assert torch.equal(full.final_state.theta, resumed.final_state.theta)
     assert torch.equal(full.signals["theta"], resumed.signals["theta"])
     assert torch.equal(comp_full.V, comp_res.V)
+
+
+def test_float32_onsets_switch_at_the_same_step_in_every_path():
+    """A float32 onset of 1.7 s is 1.70000005 s: the step at t = 340 Ts = 1.7 s is before it.
+    The all-rollouts shortcut (phase), the per-rollout mask (active) and the tensor time of
+    the compiled loop must all agree on that, or a compiled float32 run switches a step early."""
+    for onset in (1.7, torch.tensor([1.7, 2.0])):
+        fs = FaultSet([MassFault(onset=onset)], 2, dtype=torch.float32)
+        f = fs.faults[0]
+        for k, on0 in ((339, False), (340, False), (341, True)):
+            t = k * DT
+            assert bool(f.active(t)[0]) is on0
+            assert bool(f.active(torch.tensor(k).to(torch.float64) * DT)[0]) is on0
+            scale = fs.mass_scale(t)
+            assert (scale is not None and float(scale[0, 1]) == 1.5) is on0
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_compiled_float32_follows_the_eager_loop_across_the_mass_onset():
+    model = BipedModel.paper(dtype=torch.float32)
+    ctl = ComputedTorquePD(model, DT, KP, KD)
+    out = {}
+    for c in (False, True):
+        comp = RNNCompensator(6, 6, 50, batch=2, beta=0.5, dtype=torch.float32,
+                              generator=[torch.Generator().manual_seed(s) for s in range(2)])
+        out[c] = simulate(model, ctl, GaitTrajectory(), 360, 2, FaultSet.paper_case(2, 2, dtype=torch.float32),
+                          comp, record=("theta",), compile=c)
+    assert out[True].compiled
+    assert (out[False].signals["theta"] - out[True].signals["theta"]).abs().max() <= 1e-5
