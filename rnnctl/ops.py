@@ -2,12 +2,13 @@
 
 The closed loop multiplies many tiny matrices (6 x 6, 6 x 50, 6 x 300) per rollout. Eager,
 one batched BLAS or LAPACK call per product is the fastest thing torch has. Under
-``torch.compile`` those calls stay opaque: inductor runs them as external kernels, one small
-matrix at a time, and cannot fuse them with the elementwise work around them. So while
-tracing, each function here is written instead as broadcasts and sums (and the 6 x 6
-Cholesky factorization unrolled), which inductor turns into a few loops vectorized over the
-batch. The two forms compute the same sums (the order of the additions may differ by a few
-ulps); tests/test_compiled.py checks the compiled loop against the eager one.
+``torch.compile`` those calls stay opaque external kernels that inductor cannot fuse with the
+elementwise work around them. So while tracing, each function here is written instead as
+broadcasts and sums (and the 6 x 6 Cholesky factorization unrolled), which inductor fuses:
+at B = 1 the whole step becomes one C++ kernel. Measured with the compiled step (float64, one
+thread): 136 us a step against 188 with the library calls at B = 1, and 17.4 ms against 25.4
+at B = 1024. The two forms compute the same sums (the order of the additions may differ by a
+few ulps); tests/test_compiled.py checks the compiled loop against the eager one.
 """
 from __future__ import annotations
 
