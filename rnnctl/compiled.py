@@ -4,15 +4,15 @@
 ``ClosedLoop.advance``, traced once into one graph by dynamo and compiled by inductor's CPU
 backend (C++). Nothing in the step depends on a Python number but the static configuration:
 
-* the step k enters as a 0-d int64 tensor, so the reference rows are gathered
-  (``ClosedLoop.reference_rows``), the time t = k Ts is a float64 tensor, and every fault is
-  applied in its gated form (``Fault.phase`` is "mixed" for a tensor t; a gate of 1 or 0 is
-  exact, so this is the eager loop's arithmetic);
+* the step k enters as a 0-d int64 tensor and the reference rows theta_d(k-1..k+1) as a
+  (3, 6) slice; the time t = k Ts is a float64 tensor, and every fault is applied in its
+  gated form (``Fault.phase`` is "mixed" for a tensor t; a gate of 1 or 0 is exact, so this
+  is the eager loop's arithmetic);
 * the small matrix products, the 6 x 6 Cholesky solve and the RTRL recursion switch to the
   fusable forms of :mod:`rnnctl.ops` while being traced.
 
-The compiled loop's theta equals the eager loop's to about 1e-15 rad over 200 steps with the
-case-2 faults (tests/test_compiled.py asserts 1e-12); summation order differs by a few ulps,
+The compiled loop's theta equals the eager loop's to 9e-16 rad over 200 steps with the
+case-2 faults (tests/test_compiled.py asserts 1e-12), and to 5e-7 rad in float32; summation order differs by a few ulps,
 which a chaotic setting (beta = 0.8, c = 2) amplifies like any other rounding.
 
 What it costs and gains, measured on this project's 2-core VM (``benchmarks/speed_table.py``,
@@ -106,7 +106,9 @@ class CompiledStep:
 
     The first call traces and compiles (seconds, see the module docstring; ``compile_s``
     holds how long). Raises whatever torch.compile raises; :func:`rnnctl.rollout.simulate`
-    catches it and goes on eagerly.
+    catches it and goes on eagerly. Pass it the states of this loop only (``init_state`` and
+    what it returns): after the first call it skips dynamo's guards, which would otherwise
+    check every call that the inputs still have the shapes it was compiled for.
     """
 
     def __init__(self, loop: ClosedLoop):
@@ -154,6 +156,10 @@ class CompiledStep:
         return tuple(out)
 
     def __call__(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        B, dtype, steps = self.loop.batch, self.loop.fk["dtype"], self.loop.steps
+        if s.theta.shape != (B, 6) or s.theta.dtype != dtype or not 0 <= k < steps:
+            raise ValueError(f"CompiledStep: a state of this loop ({B} rollouts, {dtype}) and 0 <= k < {steps} "
+                             f"are needed; got theta {tuple(s.theta.shape)} {s.theta.dtype} at k = {k}")
         args = (self._pack(s), self._k[k], self.loop.ref[k:k + 3])
         if not self._warm:
             t0 = time.perf_counter()

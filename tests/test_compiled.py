@@ -225,3 +225,17 @@ def test_compiled_float32_follows_the_eager_loop_across_the_mass_onset():
                           comp, record=("theta",), compile=c)
     assert out[True].compiled
     assert (out[False].signals["theta"] - out[True].signals["theta"]).abs().max() <= 1e-5
+
+
+def test_compiled_step_refuses_a_foreign_state_before_compiling():
+    from rnnctl import ClosedLoop, CompiledStep
+
+    model = BipedModel.paper()
+    ctl = ComputedTorquePD(model, DT, KP, KD)
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 2)
+    other = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 3)
+    step = CompiledStep(loop)
+    with pytest.raises(ValueError, match="a state of this loop"):
+        step(other.init_state(), 0)
+    with pytest.raises(ValueError, match="0 <= k < 10"):
+        step(loop.init_state(), 10)
