@@ -62,8 +62,9 @@ def test_compiled_equals_eager_case2():
     assert torch.equal(comp_e.guard_count, comp_c.guard_count)
     for me, mc in zip(eager.metrics, comp.metrics):
         assert mc["mse"] == pytest.approx(me["mse"], rel=1e-9, abs=0)
-    # The faults acted: the mass fault moved the PD rollout's error (it is not a no-op run).
-    assert float(th_e[-1, 3].sub(th_e[0, 3]).abs().max()) > 0
+    # The mass fault and F acted inside the 200 steps: without them the PD rollout ends elsewhere.
+    friction_only, _ = run(B, [Friction()], False, use_rnn=use)
+    assert float((friction_only.signals["theta"][-1, 3] - th_e[-1, 3]).abs().max()) > 1e-4
 
 
 @pytest.mark.slow
