@@ -197,7 +197,6 @@ class ClosedLoop:
         self._change_times = faults.change_times("model")
         self._phases: dict[int, _Phase] = {}
         self._zeros = torch.zeros(B, 6, **fk)
-        self._row_offsets = torch.arange(3, device=model.device)
 
     # ------------------------------------------------------------------ state
     def init_state(self, theta0: Tensor | None = None) -> LoopState:
@@ -239,12 +238,10 @@ class ClosedLoop:
         return _Phase(torch.einsum("bk,...kij->bij", scale, self._C_k), torch.einsum("bk,...ki->bi", scale, self._h_k),
                       self.faults.actuator_gain(t), False)
 
-    def reference_rows(self, k: int | Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def reference_rows(self, k: int) -> tuple[Tensor, Tensor, Tensor]:
         """theta_d(k-1), theta_d(k), theta_d(k+1) (6,) each: rows k..k+2 of the table (which
-        starts at k = -1); a tensor k gathers them (no host read of k)."""
-        if isinstance(k, int):
-            return self.ref[k], self.ref[k + 1], self.ref[k + 2]
-        return self.ref.index_select(0, k + self._row_offsets).unbind(0)
+        starts at k = -1)."""
+        return self.ref[k], self.ref[k + 1], self.ref[k + 2]
 
     def time_of(self, k: int | Tensor) -> float | Tensor:
         """t = k Ts (s): a float for an int k, a float64 0-d tensor for a tensor k (the same
@@ -259,8 +256,8 @@ class ClosedLoop:
     def advance(self, s: LoopState, k: int | Tensor, ph: _Phase,
                 rows: Tensor | None = None) -> tuple[LoopState, StepSignals]:
         """The step's body, given the phase of step k. k is an int (eager) or a 0-d int64
-        tensor (compiled: then nothing here depends on its value but tensors). rows: the
-        (3, 6) reference rows theta_d(k-1..k+1) if the caller has them (None: from the table)."""
+        tensor (compiled: then nothing here depends on its value but tensors, and ``rows``,
+        the (3, 6) reference rows theta_d(k-1..k+1), must be given; None: from the table)."""
         dt, ctl, comp = self.dt, self.controller, self.compensator
         t = self.time_of(k)
         # theta_d(k-1), theta_d(k), theta_d(k+1)
