@@ -94,6 +94,10 @@ def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "c
     return False, f"auto: a compile (~{COLD_COMPILE_S:.0f} s cold) would not pay for {batch} x {steps} steps"
 
 
+# LoopState fields that are the same tensor as another when no sensor fault acts.
+_UNSENSED_ALIASES = {"theta_m": "theta", "theta_m_prev": "theta_prev", "e_true": "e", "e_true_prev": "e_prev"}
+
+
 def _fresh_function(fn):
     """A copy of fn with its own code object, so that dynamo keeps this loop's compiled
     graphs in their own cache (released with it) instead of piling up entries under one
@@ -104,9 +108,9 @@ def _fresh_function(fn):
 class CompiledStep:
     """``ClosedLoop.step`` compiled: ``state, sig = CompiledStep(loop)(state, k)``.
 
-    The first call traces and compiles (seconds, see the module docstring; ``compile_s``
-    holds how long). Raises whatever torch.compile raises; :func:`rnnctl.rollout.simulate`
-    catches it and goes on eagerly. Pass it the states of this loop only (``init_state`` and
+    The first call traces and compiles (seconds, see the module docstring; ``warm`` says it
+    has, ``compile_s`` holds how long). Raises whatever torch.compile raises; :class:`Stepper`,
+    what simulate steps with, catches it and goes on eagerly. Pass it the states of this loop only (``init_state`` and
     what it returns): after the first call it skips dynamo's guards, which would otherwise
     check every call that the inputs still have the shapes it was compiled for.
     """
@@ -117,9 +121,8 @@ class CompiledStep:
         self._k = torch.arange(loop.steps + 1, device=loop.model.device)
         # Without sensor faults theta_m is theta and e_true is e: pass each tensor once
         # (dynamo guards on aliasing between inputs).
-        self._names = [f.name for f in fields(LoopState) if f.name != "k"]
-        if not loop.sensed:
-            self._names = [n for n in self._names if n not in ("theta_m", "theta_m_prev", "e_true", "e_true_prev")]
+        self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
+        self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
 
         sig_names = [f.name for f in fields(StepSignals)]
 
@@ -135,12 +138,11 @@ class CompiledStep:
         # cpp_wrapper: one C++ call per step instead of a Python wrapper around the kernels.
         self._fn = torch.compile(_fresh_function(body), fullgraph=True, dynamic=False,
                                  options={"cpp_wrapper": True})
-        self._warm, self._skip = False, True
+        self.warm, self._skip = False, True
 
     def _unpack(self, tensors) -> LoopState:
         d = dict(zip(self._names, tensors))
-        if not self.loop.sensed:
-            d.update(theta_m=d["theta"], theta_m_prev=d["theta_prev"], e_true=d["e"], e_true_prev=d["e_prev"])
+        d.update({alias: d[name] for alias, name in self._aliases.items()})
         return LoopState(**d, k=0)
 
     def _pack(self, s: LoopState) -> tuple:
@@ -161,13 +163,13 @@ class CompiledStep:
             raise ValueError(f"CompiledStep: a state of this loop ({B} rollouts, {dtype}) and 0 <= k < {steps} "
                              f"are needed; got theta {tuple(s.theta.shape)} {s.theta.dtype} at k = {k}")
         args = (self._pack(s), self._k[k], self.loop.ref[k:k + 3])
-        if not self._warm:
+        if not self.warm:
             t0 = time.perf_counter()
             with warnings.catch_warnings():  # torch's own deprecation notices while compiling
                 warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
                 warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.")
                 out = self._fn(*args)
-            self.compile_s, self._warm = time.perf_counter() - t0, True
+            self.compile_s, self.warm = time.perf_counter() - t0, True
         elif self._skip:
             try:
                 with _skip_guards():
@@ -183,6 +185,59 @@ class CompiledStep:
         new = self._unpack(tensors)
         new.k = k + 1
         return new, StepSignals(*sig)
+
+
+class Stepper:
+    """The step :func:`rnnctl.rollout.simulate` calls: ``loop.step``, or the compiled step
+    where ``setting`` asks for it (:func:`choose_compile`) and it can work. Where it cannot
+    (no C++ compiler, ``check_autograd``, or a first, compiling call that raises: nothing has
+    run then, the state is unchanged) one line on stderr says so and the run goes on eagerly.
+
+    compiled: whether the steps ran compiled; compile_s: s spent on it (importing inductor,
+    finding a compiler, the first call), 0 eager.
+    """
+
+    def __init__(self, loop: ClosedLoop, setting: str | bool, steps: int, verbose: bool = False):
+        t0 = time.perf_counter()
+        self.loop, self._compiled, self._setup_s = loop, None, 0.0
+        device = loop.model.device.type
+        on, why = choose_compile(setting, loop.batch, steps, device)
+        if not on:
+            return
+        problem = compiler_problem() if device == "cpu" else None
+        if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
+            problem = "check_autograd reads the sensitivity back every step"
+        if problem is not None:
+            warn(f"sim.compile: {problem}; running eagerly")
+            return
+        if verbose:
+            print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 20 s with a cold "
+                  "inductor cache, a few s with a warm one)", file=sys.stderr, flush=True)
+        self._compiled = CompiledStep(loop)
+        self._setup_s = time.perf_counter() - t0
+
+    @property
+    def compiled(self) -> bool:
+        return self._compiled is not None
+
+    @property
+    def compile_s(self) -> float:
+        return self._setup_s + self._compiled.compile_s if self._compiled is not None else 0.0
+
+    def __call__(self, state: LoopState, k: int) -> tuple[LoopState, StepSignals]:
+        step = self._compiled
+        if step is None:
+            return self.loop.step(state, k)
+        if step.warm:  # compiled already
+            return step(state, k)
+        try:
+            return step(state, k)
+        except Exception as exc:  # torch.compile's failures are many and version-dependent
+            first_line = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            warn(f"torch.compile failed ({type(exc).__name__}: {first_line}); running eagerly "
+                 "(sim.compile=false skips the attempt)")
+            self._compiled = None
+            return self.loop.step(state, k)
 
 
 def _skip_guards():

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from .biped import BipedModel
 from .compensator import RNNCompensator
-from .compiled import CompiledStep, choose_compile, compiler_problem, normalize_setting, warn
+from .compiled import Stepper, normalize_setting
 from .controller import ComputedTorquePD
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -206,8 +206,7 @@ def simulate(
 
     bar = _progress_bar(steps, k0, progress)
     t_start = time.perf_counter()
-    step = _step_function(loop, compile, B, steps - k0, model.device.type, verbose=not bar.disable)
-    setup_s = time.perf_counter() - t_start  # importing inductor and finding a compiler, when compiling
+    step = Stepper(loop, compile, steps - k0, verbose=not bar.disable)
     for k in range(k0, steps):
         state, sig = step(state, k)
         rec(k, sig, compensator)
@@ -230,49 +229,8 @@ def simulate(
         m["diverged_step"] = int(step_cpu[b]) if m["diverged"] else None
         m["guard_count"] = int(guard_cpu[b])
     times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
-    compiled = isinstance(step, _FallbackStep) and step.compiled is not None
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
-                         compiled, setup_s + step.compiled.compile_s if compiled else 0.0)
-
-
-class _FallbackStep:
-    """The compiled step; on a failure of its first (compiling) call, a one-line warning and
-    the eager step from then on (nothing has run yet then: the state is unchanged)."""
-
-    def __init__(self, loop: ClosedLoop, compiled: CompiledStep):
-        self.loop, self.compiled, self.first = loop, compiled, True
-
-    def __call__(self, state: LoopState, k: int) -> tuple[LoopState, StepSignals]:
-        if self.compiled is None:
-            return self.loop.step(state, k)
-        if not self.first:
-            return self.compiled(state, k)
-        self.first = False
-        try:
-            return self.compiled(state, k)
-        except Exception as exc:  # torch.compile's failures are many and version-dependent
-            first_line = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-            warn(f"torch.compile failed ({type(exc).__name__}: {first_line}); running eagerly "
-                 "(sim.compile=false skips the attempt)")
-            self.compiled = None
-            return self.loop.step(state, k)
-
-
-def _step_function(loop: ClosedLoop, setting: str | bool, batch: int, steps: int, device: str, verbose: bool):
-    """loop.step, or the compiled step where ``setting`` asks for it and it can work."""
-    on, why = choose_compile(setting, batch, steps, device)
-    if not on:
-        return loop.step
-    problem = compiler_problem() if device == "cpu" else None
-    if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
-        problem = "check_autograd reads the sensitivity back every step"
-    if problem is not None:
-        warn(f"sim.compile: {problem}; running eagerly")
-        return loop.step
-    if verbose:
-        print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 15 s with a cold "
-              "inductor cache, a few s with a warm one)", file=sys.stderr, flush=True)
-    return _FallbackStep(loop, CompiledStep(loop))
+                         step.compiled, step.compile_s)
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

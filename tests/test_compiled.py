@@ -7,7 +7,7 @@ import textwrap
 import pytest
 import torch
 
-import rnnctl.rollout as rollout
+import rnnctl.compiled as compiled
 from rnnctl import ops
 from rnnctl.biped import BipedModel
 from rnnctl.compensator import RNNCompensator
@@ -126,7 +126,7 @@ def test_config_key():
 
 
 def test_no_compiler_falls_back_with_one_line(monkeypatch, capsys):
-    monkeypatch.setattr(rollout, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
     faults = [Friction()]
     res, _ = run(2, faults, True, steps=30)
     err = capsys.readouterr().err.strip().splitlines()
@@ -139,8 +139,8 @@ def test_failing_compile_falls_back_with_one_line(monkeypatch, capsys):
     def broken(self, s, k):
         raise RuntimeError("inductor: C++ compile failed\nlong log ...")
 
-    monkeypatch.setattr(rollout, "compiler_problem", lambda: None)
-    monkeypatch.setattr(rollout.CompiledStep, "__call__", broken)
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: None)
+    monkeypatch.setattr(compiled.CompiledStep, "__call__", broken)
     res, _ = run(2, [Friction()], True, steps=30)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("rnnctl: warning: torch.compile failed (RuntimeError: inductor: C++ "
