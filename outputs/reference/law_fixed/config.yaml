@@ -73,6 +73,7 @@ sim:
   device: cpu
   dtype: float64
   threads: auto
+  compile: auto
   record:
   - theta
   - theta_d

@@ -71,6 +71,7 @@ sim:
   device: cpu
   dtype: float32
   threads: auto
+  compile: auto
   record:
   - theta
   - theta_d
