@@ -5,7 +5,7 @@
     python train_sim.py -m rnn.beta=0.2,0.5,0.8         # one job per beta (Hydra multirun)
     python train_sim.py --help                          # experiments, keys with units, launchers
 
-Settings and their units: rnnctl/config.py; groups: configs/.
+Settings and their units: rnnctl/experiments/config.py; groups: configs/.
 """
 import sys
 import time
@@ -13,7 +13,7 @@ import time
 import hydra
 from omegaconf import DictConfig
 
-from rnnctl.config import ConfigError, register_configs, to_app_config
+from rnnctl.experiments.config import ConfigError, register_configs, to_app_config
 
 register_configs()
 
@@ -22,9 +22,9 @@ register_configs()
 def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
-    from rnnctl.app import run
-    from rnnctl.cli import fail, remove_if_clutter
-    from rnnctl.threads import concurrent_jobs_of
+    from rnnctl.experiments.app import run
+    from rnnctl.experiments.cli import fail, remove_if_clutter
+    from rnnctl.sim.threads import concurrent_jobs_of
 
     started = time.time()
     hc = HydraConfig.get()
@@ -40,7 +40,7 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    from rnnctl.cli import fail, precheck
+    from rnnctl.experiments.cli import fail, precheck
 
     problem = precheck(sys.argv[1:])  # before Hydra makes a run directory
     if problem:

@@ -2,18 +2,21 @@
 
     python benchmarks/bench_rollout.py                        # the full table
     python benchmarks/bench_rollout.py --batch 1 1024 --steps 200 --dtype float32 --json
+    python benchmarks/bench_rollout.py --robot panda --what closed_loop --dtype float64
 
 Each measurement runs in a fresh subprocess, so ``peak_rss_mb`` is that measurement's own
 peak resident memory. What is measured:
 
 * closed_loop: rnnctl.simulate, paper case 2 (friction, mass fault, F), PD+RNN on every
   rollout (RNN with its recursive sensitivity and the conic rate, beta = 0.5 so that no seed
-  diverges), metrics only (nothing recorded), eager (compile=False).
-* closed_loop_compiled: the same with compile=True (rnnctl/compiled.py). ``compile_s`` is the
+  diverges), metrics only (nothing recorded), eager (compile=False). ``--robot`` picks the
+  robot (default the biped in closed form; e.g. panda: the rigid-body model, with the case-2
+  faults carried over as in faults/arm_case2.yaml, around its home posture).
+* closed_loop_compiled: the same with compile=True (rnnctl/sim/compiled.py). ``compile_s`` is the
   first step's time (tracing and compiling); the rate is over the other steps. ``--cold``
   gives each measurement an empty inductor cache (what a first run on a machine pays);
   otherwise the user's cache serves what an earlier run compiled.
-* plant: Eq. 11 alone (rnnctl.plant.plant_step), zero torque.
+* plant: Eq. 11 alone (rnnctl.control.plant.plant_step), zero torque.
 * numpy_baseline: the same closed loop written as a per-rollout NumPy loop, the way a
   straightforward reproduction would (full P tensor, np.linalg.solve, one rollout at a time).
 * autograd_baseline: the closed loop with the sensitivity computed by torch.func (vmap of
@@ -42,21 +45,32 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
+ROBOT = "biped"  # set by --robot (passed on to each worker)
+
+
 def _setup(B, dtype_name, threads):
     import torch
 
     torch.set_num_threads(threads)
     dtype = getattr(torch, dtype_name)
-    from rnnctl import (BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, RNNCompensator,
-                        gains_from_frequency)
+    from rnnctl import (ComputedTorquePD, FaultSet, Friction, GaitTrajectory, MassFault, NonlinearFault,
+                        RNNCompensator, gains_from_frequency)
+    from rnnctl.robots import make_robot
 
-    model = BipedModel.paper(dtype=dtype)
+    model = make_robot(ROBOT, dtype=dtype)
     kp, kd = gains_from_frequency(20.0, 1.0, 0.005)
     ctl = ComputedTorquePD(model, 0.005, kp, kd)
-    faults = FaultSet.paper_case(2, B, dtype=dtype)
-    comp = RNNCompensator(6, 6, 50, batch=B, beta=0.5, dtype=dtype,
+    n = model.n
+    if ROBOT in ("biped", "paper"):
+        faults, traj = FaultSet.paper_case(2, B, dtype=dtype), GaitTrajectory()
+    else:
+        joints = (4, 6) if n >= 6 else (n - 1, n) if n >= 2 else None
+        items = [Friction(), MassFault(links=(-1,), factor=2.0)] + ([NonlinearFault(joints=joints)] if joints else [])
+        faults = FaultSet(items, B, dtype=dtype, robot=model)
+        traj = GaitTrajectory(tuple(model.home().tolist()), (0.3,) * n)
+    comp = RNNCompensator(n, n, 50, batch=B, beta=0.5, dtype=dtype,
                           generator=[torch.Generator().manual_seed(i) for i in range(B)])
-    return torch, model, ctl, faults, comp, GaitTrajectory()
+    return torch, model, ctl, faults, comp, traj
 
 
 def bench_closed_loop(B, steps, dtype_name, threads):
@@ -84,15 +98,14 @@ def bench_closed_loop_compiled(B, steps, dtype_name, threads):
 
 def bench_plant(B, steps, dtype_name, threads):
     torch, model, *_ = _setup(1, dtype_name, threads)
-    from rnnctl.plant import plant_step
+    from rnnctl.control.plant import plant_step
 
-    theta = torch.tensor([0.37, -1.0, 0.75, -0.15, 0.56, 3.85], dtype=model.dtype).expand(B, 6).clone()
+    theta = model.home().expand(B, model.n).clone()
     prev = theta.clone()
-    tau = torch.zeros(B, 6, dtype=model.dtype)
-    c, h = model.c, model.h
+    tau = torch.zeros(B, model.n, dtype=model.dtype)
     t = time.perf_counter()
     for _ in range(steps):
-        prev, theta = theta, plant_step(c, h, theta, prev, tau, 0.005)
+        prev, theta = theta, plant_step(model, theta, prev, tau, 0.005)
     el = time.perf_counter() - t
     return el, B * steps, {}
 
@@ -101,6 +114,8 @@ def bench_numpy(B, steps, dtype_name, threads):
     """A per-rollout NumPy reproduction of the same loop (straightforward, not optimized)."""
     import numpy as np
 
+    if ROBOT not in ("biped", "paper"):
+        raise ValueError("numpy_baseline is written for the biped only (--robot biped)")
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     torch, model, ctl, faults, comp, traj = _setup(1, dtype_name, threads)
     dt_ = np.float64 if dtype_name == "float64" else np.float32
@@ -194,7 +209,7 @@ def _worker(what, B, steps, dtype, threads):
     el, n, extras = KINDS[what](B, steps, dtype, threads)
     import torch
 
-    out = {"what": what, "batch": B, "steps": steps, "dtype": dtype,
+    out = {"what": what, "robot": ROBOT, "batch": B, "steps": steps, "dtype": dtype,
            "threads": torch.get_num_threads(),  # what the measurement ran with, read back
            "seconds": el, "rollout_steps_per_s": n / el, "peak_rss_mb": _peak_rss_mb()}
     out.update(extras)  # diverged (frozen rollouts cost the same; reported for honesty), compile_s
@@ -204,14 +219,16 @@ def _worker(what, B, steps, dtype, threads):
 def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir=None):
     """One measurement in a fresh process. cold: an empty inductor cache; cache_dir: this
     inductor cache (to measure a second run against the first's); else the user's."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads)]
+    cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
+           "--robot", ROBOT]
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
             env["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir or empty)
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if p.returncode != 0:
-        return {"what": what, "batch": B, "steps": steps, "dtype": dtype, "error": p.stderr.strip().splitlines()[-1:]}
+        return {"what": what, "robot": ROBOT, "batch": B, "steps": steps, "dtype": dtype,
+                "error": p.stderr.strip().splitlines()[-1:]}
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -228,8 +245,12 @@ def main(argv=None):
                     help="keep this many other processes spinning during each measurement (a busy machine)")
     ap.add_argument("--cold", action="store_true",
                     help="compiled rows: an empty inductor cache for each measurement (a first run)")
+    ap.add_argument("--robot", default="biped",
+                    help="robot: biped (default, closed form), two_link, panda, iiwa14, biped_mjcf (rigid-body models)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    global ROBOT
+    ROBOT = a.robot
     if a._worker:
         what, B, steps, dtype, threads = a._worker
         print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))
@@ -237,7 +258,7 @@ def main(argv=None):
     if any(b < 1 for b in a.batch) or a.steps < 1:
         ap.error("--batch values and --steps must be positive")
     if not a.json:
-        print(f"# {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es), "
+        print(f"# robot {a.robot}; {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es), "
               f"{'cold' if a.cold else 'warm'} inductor cache; rollout-steps/s (higher is better)")
         print(f"{'what':<20} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
               f"{'peak MB':>9} {'compile s':>9}")

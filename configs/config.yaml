@@ -1,7 +1,7 @@
-# Primary config of train_sim.py. The schema (types, ranges, units) is rnnctl/config.py.
+# Primary config of train_sim.py. The schema (types, ranges, units) is rnnctl/experiments/config.py.
 defaults:
   - base_config
-  - robot: paper
+  - robot: biped
   - controller: pd
   - rnn: conic
   - trajectory: gait

@@ -1,52 +1,50 @@
-"""rnnctl: robust recurrent-neural-network compensation for biped trajectory control.
+"""rnnctl: robust recurrent-neural-network compensation for robot trajectory control.
 
-The pieces, in the order data flows through them:
+The pieces, in the order data flows through them (one subpackage each):
 
-    biped       BipedModel: Table 1 robot, M, C thd, G in closed form          (Eq. 1)
-    plant       the discrete plant                                             (Eq. 10-11)
-    controller  computed-torque PD and the error filter r(k)                   (Eq. 12-16)
-    compensator RNNCompensator: RTRL sensitivities, conic-sector training law  (Eq. 6-8, 20-23)
-    faults      friction, mass and nonlinear faults and more, as data          (Eq. 35-36)
-    trajectory  reference trajectories theta_d(t)
-    loop        ClosedLoop.step: one step of the batched closed loop (Steps 1-6), LoopState
-    rollout     simulate(): the driver (recording, metrics, checkpoints, progress)
-    compiled    CompiledStep: the same step compiled by torch.compile (sim.compile); ops:
-                its small matrix products, eager and fusable
-    metrics     MSE per segment, first-20-step MSE, recovery time, failure labels, groups
-    batch       build(cfg): a config's batch of rollouts as objects (compose() gives the cfg)
-    app, io     the train_sim.py run and its files; plots, report: figures and sweep reports
+    robots       the robot: the RobotModel protocol, BipedModel (the paper's biped in closed
+                 form, Eq. 1), RigidBodyModel (any tree of hinges and slides; load_mjcf)
+    control      plant (Eq. 10-11), computed-torque PD and r(k) (Eq. 12-16), the
+                 RNNCompensator and its conic-sector training law (Eq. 6-8, 20-23)
+    sim          faults (Eq. 35-36), trajectories, ClosedLoop.step (Steps 1-6), simulate()
+                 (the driver), CompiledStep (sim.compile), metrics, the thread policy
+    experiments  the train_sim.py app: configs, build(cfg), run, files, figures, report
+                 (the only part that imports Hydra, OmegaConf and matplotlib)
+    ops          small batched linear algebra, eager and fusable (shared by all)
 """
-from .biped import BipedModel
-from .compiled import CompiledStep
-from .compensator import RNNCompensator
-from .controller import ComputedTorquePD, check_jury, filtered_error, gains_from_frequency
-from .faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault, TorqueBias,
+from .robots import RigidBodyModel, RobotModel, load_mjcf, make_robot
+from .robots.biped import BipedModel
+from .sim.compiled import CompiledStep
+from .control.compensator import RNNCompensator
+from .control.controller import ComputedTorquePD, check_jury, filtered_error, gains_from_frequency
+from .sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault, TorqueBias,
                      make_fault)
-from .loop import ClosedLoop, LoopState, StepSignals
-from .plant import BipedPlant, plant_step
-from .rollout import RolloutResult, simulate
-from .trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
+from .sim.loop import ClosedLoop, LoopState, StepSignals
+from .control.plant import BipedPlant, Plant, plant_step
+from .sim.rollout import RolloutResult, simulate
+from .sim.trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
 
 
 
 def build(cfg):
-    """The batch of rollouts of a config (see rnnctl.batch.build); imports Hydra only when used."""
-    from .batch import build as _build
+    """The batch of rollouts of a config (see rnnctl.experiments.batch.build); imports Hydra only when used."""
+    from .experiments.batch import build as _build
 
     return _build(cfg)
 
 
 def compose(*overrides: str, config_dir: str | None = None):
-    """The validated config of train_sim.py with these overrides (see rnnctl.config.compose)."""
-    from .config import compose as _compose
+    """The validated config of train_sim.py with these overrides (see rnnctl.experiments.config.compose)."""
+    from .experiments.config import compose as _compose
 
     return _compose(*overrides, config_dir=config_dir)
 
 
 __all__ = [
     "ActuatorLoss", "BipedModel", "BipedPlant", "ClosedLoop", "CompiledStep", "ComputedTorquePD", "FaultSet", "FileTrajectory",
-    "Friction", "GaitTrajectory", "HoldTrajectory", "LoopState", "MassFault", "NonlinearFault", "RNNCompensator",
-    "RolloutResult", "SensorFault", "StepSignals", "TorqueBias", "Trajectory", "build", "check_jury", "compose",
-    "filtered_error", "gains_from_frequency", "make_fault", "plant_step", "simulate",
+    "Friction", "GaitTrajectory", "HoldTrajectory", "LoopState", "MassFault", "NonlinearFault", "Plant", "RNNCompensator",
+    "RigidBodyModel", "RobotModel", "RolloutResult", "SensorFault", "StepSignals", "TorqueBias", "Trajectory", "build",
+    "check_jury", "compose", "filtered_error", "gains_from_frequency", "load_mjcf", "make_fault", "make_robot",
+    "plant_step", "simulate",
 ]
 __version__ = "0.1.0"

@@ -40,6 +40,8 @@ JOBS: dict[str, list[str]] = {
     **{f"bracket{b}": [f"rnn.bracket_max={b}", *NOPLOT] for b in ("1.0", "1.2", "1.5", "2.0")},
     "float32": ["sim.dtype=float32", *NOPLOT],
     "paper_init": ["experiment=beta_sweep", "rnn.init=paper", "sim.steps=200", *NOPLOT],
+    "arm_case2": ["experiment=arm_case2"],  # the Franka Panda (robots beyond the paper)
+    "arm_case2_nlms": ["experiment=arm_case2", "rnn=nlms", *NOPLOT],
 }
 
 
@@ -195,6 +197,20 @@ def make_tables(times: dict[str, float]) -> str:
     parts.append("**The paper's initialization** (`rnn.init=paper`: V, W ~ U(-1, 1)), case 2, 200 steps:\n\n" + table(
         ["beta", "diverged", "median step of divergence"], lines))
 
+    arm, arm_nlms = groups("arm_case2"), groups("arm_case2_nlms")
+    lines = [["PD", "1", mse(pick(arm, "pd")), *seg_cells(pick(arm, "pd")), fails(pick(arm, "pd"))]]
+    for label, g in (("PD+RNN, conic, beta = 0.8", pick(arm, "pd_rnn", 0.8)),
+                     ("PD+RNN, conic, beta = 0.5", pick(arm, "pd_rnn", 0.5)),
+                     ("PD+RNN, nlms, beta = 0.8", pick(arm_nlms, "pd_rnn", 0.8)),
+                     ("PD+RNN, nlms, beta = 0.5", pick(arm_nlms, "pd_rnn", 0.5))):
+        lines.append([label, str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    t_arm = times.get("arm_case2")
+    parts.append("**A 7-joint arm** (`experiment=arm_case2`: the Franka Panda, friction on every joint, its last link "
+                 "twice as heavy from 1.7 s, F of Eq. 36 on joints 4 and 6 from 3.6 s; nlms: `rnn=nlms`). MSE of the "
+                 "true tracking error (rad^2)" + (f"; the conic job ran in {t_arm:.0f} s" if t_arm else "") + ":\n\n"
+                 + table(["rollouts", "n", "whole run", "0-1.7 s", "1.7-3.6 s (mass fault)", "3.6-5 s (+ F)", "failed"],
+                         lines))
+
     runs = sorted(times.get("default_runs") or [])
     threads = json.loads((OUT / "paper_case2" / "timing.json").read_text()).get("torch_threads")
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
@@ -213,7 +229,7 @@ def fig11_readings(path: Path) -> None:
     import matplotlib.pyplot as plt
 
     sys.path.insert(0, str(ROOT))
-    from rnnctl.plots import beta_curves, draw_beta_panel
+    from rnnctl.experiments.plots import beta_curves, draw_beta_panel
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, color, label in (("beta_sweep", "tab:blue", "c = 2 (printed)"), ("beta_sweep_c1", "tab:orange",

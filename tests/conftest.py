@@ -25,7 +25,7 @@ def compose_cfg():
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from rnnctl.config import register_configs, to_app_config
+    from rnnctl.experiments.config import register_configs, to_app_config
 
     register_configs()
 

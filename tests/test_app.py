@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from rnnctl.app import run
-from rnnctl.batch import expand_sweep
-from rnnctl.config import ConfigError
+from rnnctl.experiments.app import run
+from rnnctl.experiments.batch import expand_sweep
+from rnnctl.experiments.config import ConfigError
 from tests.conftest import ROOT
 
 # Tiny budget: 740 steps = 3.7 s covers both case 2 onsets (1.7 s, 3.6 s); no figures.
@@ -207,7 +207,7 @@ def test_shipped_slurm_launcher_config_composes():
 def test_report_csv_holds_every_rollout_and_the_group_spread(compose_cfg, tmp_path):
     import csv
 
-    from rnnctl import report
+    from rnnctl.experiments import report
 
     for job, beta in (("0", 0.3), ("1", 0.6)):
         run(compose_cfg(f"rnn.beta={beta}", "sim.steps=60", "sweep.seeds=3", "experiment.plots=false",
@@ -234,6 +234,6 @@ def test_report_csv_holds_every_rollout_and_the_group_spread(compose_cfg, tmp_pa
 
 
 def test_the_recorded_signals_default_is_one_list(compose_cfg):
-    from rnnctl.rollout import DEFAULT_RECORD
+    from rnnctl.sim.rollout import DEFAULT_RECORD
 
     assert tuple(compose_cfg().sim.record) == DEFAULT_RECORD

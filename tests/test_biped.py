@@ -5,12 +5,12 @@ import pytest
 import torch
 from torch.func import hessian, jacrev, jvp
 
-from rnnctl.biped import BipedModel
-from rnnctl.plant import BipedPlant, plant_step
+from rnnctl.robots.biped import BipedModel
+from rnnctl.control.plant import Plant, plant_step
 
 THETA0 = torch.tensor([0.37, -1.0, 0.75, -0.15, 0.56, 3.85], dtype=torch.float64)
 
-# MODEL.md §2 test vectors, given to 6 decimals.
+# docs/model.md §2 test vectors, given to 6 decimals.
 C_REF = torch.tensor([
     [7.537358, 6.61892, 0.159005, -3.548622, -1.695694, -0.44198],
     [6.61892, 6.59016, 0.170156, -3.797486, -1.814613, -0.472976],
@@ -38,7 +38,7 @@ def test_constants_match_model_md(model):
     # The reference is rounded to 6 decimals, hence 5e-7.
     assert (model.c - C_REF).abs().max() < 5e-7
     assert (model.h - H_REF).abs().max() < 5e-7
-    # The appendix's c46 = m6 l5 b is a typo; the right entry is m6 l4 b (MODEL.md §2).
+    # The appendix's c46 = m6 l5 b is a typo; the right entry is m6 l4 b (docs/model.md §2).
     assert model.c[3, 5].item() == pytest.approx(8.2 * 0.412 * 0.140, abs=1e-15)
 
 
@@ -115,7 +115,7 @@ def test_energy_matches_lagrangian_terms(model):
 
 
 def _energy_drift(model, dt, horizon=0.3):
-    plant = BipedPlant(model, dt)
+    plant = Plant(model, dt)
     th_prev = THETA0.clone()
     th = THETA0.clone()
     e0 = model.energy(THETA0, torch.zeros(6))
@@ -149,14 +149,17 @@ def test_batch_equals_loop_of_singles(model, B):
     scale = 1 + torch.rand(B, 6, generator=g)
     true = model.with_mass_scale(scale)
     dt = 0.005
-    batched = plant_step(true.c, true.h, theta, theta - dt * thd, tau, dt, ext)
+    batched = plant_step(true, theta, theta - dt * thd, tau, dt, ext)
+    # The loop's form: the nominal model with the link scales of a mass fault.
+    scaled = plant_step(model, theta, theta - dt * thd, tau, dt, ext, link_scale=scale)
+    assert torch.allclose(scaled, batched, rtol=0, atol=1e-13), (scaled - batched).abs().max()
     Mb, Cb, Gb = true.mass_matrix(theta), true.coriolis(theta, thd), true.gravity(theta)
     for b in range(B):
         single = model.with_mass_scale(scale[b])
         assert torch.allclose(single.mass_matrix(theta[b]), Mb[b], rtol=0, atol=1e-13)
         assert torch.allclose(single.coriolis(theta[b], thd[b]), Cb[b], rtol=0, atol=1e-12)
         assert torch.allclose(single.gravity(theta[b]), Gb[b], rtol=0, atol=1e-12)
-        one = BipedPlant(single, dt).step(theta[b], theta[b] - dt * thd[b], tau[b], ext[b])
+        one = Plant(single, dt).step(theta[b], theta[b] - dt * thd[b], tau[b], ext[b])
         assert torch.allclose(one, batched[b], rtol=0, atol=1e-13), (one - batched[b]).abs().max()
 
 
@@ -204,8 +207,8 @@ def test_float32_and_unbatched_shapes():
         (lambda m: BipedModel(m.length, -m.mass, m.com, m.inertia), "mass must be positive"),
         (lambda m: BipedModel(0 * m.length, m.mass, 0 * m.com, m.inertia), "length must be positive"),
         (lambda m: BipedModel(m.length, m.mass, m.com, 0 * m.inertia), "inertia must be positive"),
-        (lambda m: BipedPlant(m, dt=0.0), "positive"),
-        (lambda m: BipedPlant(m, 0.005).step(torch.zeros(6), torch.zeros(6), torch.zeros(7)), "tau"),
+        (lambda m: Plant(m, dt=0.0), "positive"),
+        (lambda m: Plant(m, 0.005).step(torch.zeros(6), torch.zeros(6), torch.zeros(7)), "tau"),
     ],
 )
 def test_bad_input_raises_value_error(model, call, match):

@@ -35,7 +35,7 @@ def test_a_short_smoke_run_works_and_names_the_faults_that_did_not_act(tmp_path)
 
 
 def test_a_compiled_run_says_so_and_matches_the_eager_one(tmp_path):
-    from rnnctl.compiled import compiler_problem
+    from rnnctl.sim.compiled import compiler_problem
 
     if compiler_problem() is not None:
         pytest.skip("no C++ compiler for inductor here")

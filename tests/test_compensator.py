@@ -6,7 +6,7 @@ import torch
 from torch.autograd.functional import jacobian
 from torch.func import functional_call
 
-from rnnctl.compensator import RNNCompensator
+from rnnctl.control.compensator import RNNCompensator
 
 SIZES = [  # (n_u, n_y, n_hidden, batch)
     (6, 6, 50, 1),

@@ -7,17 +7,17 @@ import textwrap
 import pytest
 import torch
 
-import rnnctl.compiled as compiled
+import rnnctl.sim.compiled as compiled
 from rnnctl import ops
-from rnnctl.biped import BipedModel
-from rnnctl.compensator import RNNCompensator
-from rnnctl.compiled import choose_compile, compiler_problem, normalize_setting
-from rnnctl.config import ConfigError, SimConfig
-from rnnctl.controller import ComputedTorquePD, gains_from_frequency
-from rnnctl.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
+from rnnctl.robots.biped import BipedModel
+from rnnctl.control.compensator import RNNCompensator
+from rnnctl.sim.compiled import choose_compile, compiler_problem, normalize_setting
+from rnnctl.experiments.config import ConfigError, SimConfig
+from rnnctl.control.controller import ComputedTorquePD, gains_from_frequency
+from rnnctl.sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
                            TorqueBias)
-from rnnctl.rollout import simulate
-from rnnctl.trajectory import GaitTrajectory
+from rnnctl.sim.rollout import simulate
+from rnnctl.sim.trajectory import GaitTrajectory
 
 DT = 0.005
 KP, KD = gains_from_frequency(20.0, 1.0, DT)
@@ -108,7 +108,7 @@ def test_ops_fusable_forms_match_the_library_calls():
 
 
 def test_auto_never_compiles_the_projects_runs():
-    # The default run, the sweeps and a large batch: a compile would not pay (rnnctl/compiled.py).
+    # The default run, the sweeps and a large batch: a compile would not pay (rnnctl/sim/compiled.py).
     for B, steps in ((33, 1000), (224, 1000), (448, 1000), (4096, 1000), (1, 1000)):
         assert choose_compile("auto", B, steps)[0] is False
     on, why = choose_compile("auto", 1, 200_000)
@@ -155,7 +155,7 @@ def test_a_machine_without_a_compiler(tmp_path):
     code = textwrap.dedent("""
         import torch
         from rnnctl import BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, gains_from_frequency, simulate
-        from rnnctl.compiled import compiler_problem
+        from rnnctl.sim.compiled import compiler_problem
         assert compiler_problem() is not None
         m = BipedModel.paper()
         res = simulate(m, ComputedTorquePD(m, 0.005, *gains_from_frequency(20.0, 1.0, 0.005)), GaitTrajectory(), 20,

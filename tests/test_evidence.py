@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from rnnctl.biped import BipedModel
-from rnnctl.compensator import RNNCompensator
-from rnnctl.controller import ComputedTorquePD, gains_from_frequency
-from rnnctl.faults import FaultSet, Friction, MassFault, NonlinearFault
-from rnnctl.metrics import group_summary, label_failures
-from rnnctl.rollout import simulate
-from rnnctl.trajectory import GaitTrajectory
+from rnnctl.robots.biped import BipedModel
+from rnnctl.control.compensator import RNNCompensator
+from rnnctl.control.controller import ComputedTorquePD, gains_from_frequency
+from rnnctl.sim.faults import FaultSet, Friction, MassFault, NonlinearFault
+from rnnctl.sim.metrics import group_summary, label_failures
+from rnnctl.sim.rollout import simulate
+from rnnctl.sim.trajectory import GaitTrajectory
 
 DT = 0.005
 KP, KD = gains_from_frequency(20.0, 1.0, DT)

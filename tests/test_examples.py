@@ -17,3 +17,16 @@ def test_pendulum_example_compensates_unknown_friction():
                        timeout=300)
     assert p.returncode == 0, p.stderr
     assert f"PD {pd:.3e} rad^2, PD+RNN {rnn:.3e} rad^2" in p.stdout, (p.stdout, pd, rnn)
+
+
+def test_own_robot_example_runs_an_mjcf_arm_through_the_library_loop():
+    import pytest
+
+    pytest.importorskip("mujoco")
+    p = subprocess.run([sys.executable, str(ROOT / "examples" / "own_robot.py")], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    import re
+
+    pd, rnn = (float(x) for x in re.search(r"PD (\S+) rad\^2, PD\+RNN (\S+) rad\^2", p.stdout).groups())
+    assert rnn * 100 < pd, p.stdout

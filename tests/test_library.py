@@ -13,7 +13,7 @@ import rnnctl
 from rnnctl import (ActuatorLoss, BipedModel, ClosedLoop, ComputedTorquePD, FaultSet, FileTrajectory, Friction,
                     GaitTrajectory, LoopState, MassFault, NonlinearFault, RNNCompensator, SensorFault, TorqueBias,
                     filtered_error, gains_from_frequency, simulate)
-from rnnctl.faults import counter_normal, id_salt
+from rnnctl.sim.faults import counter_normal, id_salt
 
 DT = 0.005
 KP, KD = gains_from_frequency(20.0, 1.0, DT)
@@ -388,7 +388,7 @@ def test_fault_end_inside_simulate():
 
 
 def test_recovery_times_against_a_hand_computation():
-    from rnnctl.metrics import TrackingMetrics
+    from rnnctl.sim.metrics import TrackingMetrics
 
     dt = 0.01
     onsets = torch.tensor([[0.05, 0.12], [0.05, math.inf]])
@@ -478,7 +478,7 @@ def test_the_loop_feeds_the_network_its_input_and_r(kw):
 
 
 def test_fig11_takes_the_first_20_steps_whatever_the_recording_stride():
-    from rnnctl.plots import first_steps
+    from rnnctl.experiments.plots import first_steps
 
     model, ctl = _model_ctl()
     for every, want in ((1, list(range(1, 21))), (3, [1, 2, 3, 4, 5, 6])):  # samples k = 3, 6, ..., 18

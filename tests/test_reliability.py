@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from rnnctl.app import run
-from rnnctl.config import ConfigError
+from rnnctl.experiments.app import run
+from rnnctl.experiments.config import ConfigError
 from tests.conftest import ROOT
 
 TINY = ("sim.steps=740", "experiment.plots=false", "sim.progress=false")
@@ -41,7 +41,7 @@ def _good_csv(T=6.0, dt=0.01):
 
 BAD_FILES = {
     "missing": (None, "does not exist"),
-    "columns": ("t,a,b\n0,1,2\n1,2,3\n", "7 columns"),
+    "columns": ("t,a,b\n0,1,2\n1,2,3\n", r"2 angle column\(s\); the robot has 6 joints"),
     "nonfinite": ("0,1,1,1,1,1,1\n0.5,1,1,nan,1,1,1\n10,1,1,1,1,1,1\n", "non-finite"),
     "time": ("0,1,1,1,1,1,1\n2,1,1,1,1,1,1\n1,1,1,1,1,1,1\n10,1,1,1,1,1,1\n", "increase strictly"),
     "short": ("0,1,1,1,1,1,1\n1,1,1,1,1,1,1\n", "covers up to t = 1"),
@@ -146,7 +146,7 @@ def test_rerun_into_existing_dir_is_refused_unless_overwrite(compose_cfg, tmp_pa
 
 
 def test_outputs_are_written_atomically(tmp_path, monkeypatch):
-    from rnnctl import io as app
+    from rnnctl.experiments import io as app
 
     app.write_json(tmp_path / "m.json", {"a": 1})
     with pytest.raises(ValueError):

@@ -4,13 +4,13 @@ import math
 import pytest
 import torch
 
-from rnnctl.biped import BipedModel
-from rnnctl.compensator import RNNCompensator
-from rnnctl.controller import ComputedTorquePD, check_jury, gains_from_frequency
-from rnnctl.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
+from rnnctl.robots.biped import BipedModel
+from rnnctl.control.compensator import RNNCompensator
+from rnnctl.control.controller import ComputedTorquePD, check_jury, gains_from_frequency
+from rnnctl.sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
                            TorqueBias, counter_normal, make_fault)
-from rnnctl.rollout import simulate
-from rnnctl.trajectory import GaitTrajectory, HoldTrajectory
+from rnnctl.sim.rollout import simulate
+from rnnctl.sim.trajectory import GaitTrajectory, HoldTrajectory
 
 DT = 0.005
 KP, KD = gains_from_frequency(20.0, 1.0, DT)
@@ -294,7 +294,7 @@ def test_first20_mse_falls_as_beta_rises_to_one_half(beta_study):
 def test_finding_first20_mse_rises_again_past_one_half(beta_study):
     """Documented finding: the paper's Fig. 11 has the first-20-step MSE falling all the way to
     beta = 0.8. Under the printed constant c = 2 of Eq. 23 the median over seeds is smallest
-    near beta = 0.5 (normalized LMS is deadbeat there, MODEL.md §4) and rises again: at
+    near beta = 0.5 (normalized LMS is deadbeat there, docs/model.md §4) and rises again: at
     beta = 0.8 it is several times the beta = 0.5 value (11 times in the 32-seed reference)."""
     assert beta_study[0.8] > 3 * beta_study[0.5], beta_study
 
@@ -324,7 +324,7 @@ def test_finding_paper_init_diverges(model, ctl):
 
 
 def test_batch_summary_failure_rate_and_cvar():
-    from rnnctl.metrics import batch_summary, cvar
+    from rnnctl.sim.metrics import batch_summary, cvar
 
     v = torch.arange(1.0, 11.0)  # 1..10
     assert cvar(v, 0.9) == 10.0 and cvar(v, 0.8) == 9.5 and cvar(v, 0.0) == 5.5

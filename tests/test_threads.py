@@ -1,10 +1,10 @@
-"""The intra-op thread policy of sim.threads=auto (the measurements are in rnnctl/threads.py)."""
+"""The intra-op thread policy of sim.threads=auto (the measurements are in rnnctl/sim/threads.py)."""
 import json
 
 import pytest
 from omegaconf import OmegaConf
 
-from rnnctl.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of
+from rnnctl.sim.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of
 
 
 def test_small_batches_take_one_thread_and_large_ones_the_free_cores():
@@ -29,7 +29,7 @@ class _Mode:
 
 
 def test_concurrent_jobs_under_each_launcher(monkeypatch):
-    monkeypatch.setattr("rnnctl.threads.usable_cores", lambda: 2)
+    monkeypatch.setattr("rnnctl.sim.threads.usable_cores", lambda: 2)
 
     def hc(mode, launcher):
         cfg = OmegaConf.create({"launcher": launcher})

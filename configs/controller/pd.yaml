@@ -2,5 +2,5 @@
 # The paper gives no gains; omega_n = 20 rad/s, zeta = 1 gives KP = 0.00906, KD = 0.181.
 kp: null
 kd: null
-omega_n: 20.0
+omega_n: ${robot.omega_n}  # rad/s, the robot's default (configs/robot/*.yaml)
 zeta: 1.0

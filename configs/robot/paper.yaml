@@ -1,3 +1,5 @@
-# Table 1 of the paper; the true plant equals the nominal model at t = 0.
+# robot=paper: the name of the biped before rnnctl knew other robots (same as robot=biped).
+defaults:
+  - biped
+  - _self_
 name: paper
-mass_scale: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]

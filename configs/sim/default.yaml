@@ -1,10 +1,10 @@
-# The paper's run: 1000 steps of Ts = 5 ms. Units and ranges: rnnctl/config.py (SimConfig).
+# The paper's run: 1000 steps of Ts = 5 ms. Units and ranges: rnnctl/experiments/config.py (SimConfig).
 steps: 1000
 dt: 0.005
 device: cpu
 dtype: float64
-threads: auto  # one intra-op thread below 256 rollouts; see rnnctl/threads.py
-compile: auto  # torch.compile the step where it pays (long runs of small batches); see rnnctl/compiled.py
+threads: auto  # one intra-op thread below 256 rollouts; see rnnctl/sim/threads.py
+compile: auto  # torch.compile the step where it pays (long runs of small batches); see rnnctl/sim/compiled.py
 record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha, guard_count]
 record_every: 1
 angle_bound: 100.0

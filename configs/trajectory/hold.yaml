@@ -1,3 +1,3 @@
-# Hold the start posture.
+# Hold the robot's home posture.
 kind: hold
-theta0: [0.37, -1.0, 0.75, -0.15, 0.56, 3.85]
+theta0: ${robot.home}

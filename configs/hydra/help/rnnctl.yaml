@@ -1,13 +1,14 @@
 # python train_sim.py --help
 app_name: train_sim.py
 header: |
-  train_sim.py: the biped of "Robust Recurrent Neural Network Control of Biped Robot" under
-  computed-torque PD, with and without the RNN compensator, many rollouts in one batch.
+  train_sim.py: the biped of "Robust Recurrent Neural Network Control of Biped Robot" (or any
+  robot: robot=panda, robot=mjcf robot.path=arm.xml) under computed-torque PD, with and without
+  the RNN compensator, many rollouts in one batch.
 footer: |
   Outputs go to outputs/<date>/<time>/ (multirun: outputs/multirun/<date>/<time>/<job>/):
   metrics.json (per rollout and per group of seeds), rollout.npz, figures, config.yaml,
   provenance.json, timing.json. A mistyped key or value stops with one line and exit 2.
-  Units and ranges of every key: rnnctl/config.py. Hydra's own options: --hydra-help.
+  Units and ranges of every key: rnnctl/experiments/config.py. Hydra's own options: --hydra-help.
 template: |
   ${hydra.help.header}
   Usage: python train_sim.py [key=value ...]      one job
@@ -18,6 +19,14 @@ template: |
                   Eq. 36 from 3.6 s; PD once, PD+RNN over 32 weight seeds
     paper_case1   friction only (Eq. 35)
     beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32 seeds each, in one batch
+    arm_case2     the Franka Panda under the case-2 faults carried over (faults/arm_case2)
+
+  == Robots (robot=...; MJCF robots need pip install -e ".[mujoco]") ==
+    biped (default; the paper's, closed form)   two_link   panda   iiwa14
+    biped_mjcf (the biped through the generic rigid-body algorithm)
+    mjcf robot.path=my_arm.xml (any MJCF or URDF of hinge and slide joints)
+    menagerie robot.path=universal_robots_ur5e (needs mujoco-menagerie and the network)
+    per robot: robot.home, robot.gait_amplitude, robot.omega_n, robot.mass_scale, robot.damping
 
   == Main keys (key=default) ==
     rnn.beta=0.8             scaling factor of Eq. 22, in (0, 1]
@@ -26,7 +35,7 @@ template: |
     rnn.rate_scale=2         the constant c of Eq. 23, in (0, 2]; 1: the proof's reading
     rnn.bracket_max=null     cap on Eq. 23's bracket (>= 1; 1: rnnctl's robust setting)
     rnn.hidden=50            hidden units; rnn.init=zero_output | paper
-    controller.omega_n=20    closed-loop natural frequency, rad/s (with controller.zeta=1),
+    controller.omega_n=20    closed-loop natural frequency, rad/s (robot.omega_n; controller.zeta=1),
                              or controller.kp=... controller.kd=... (discrete gains)
     sim.steps=1000           steps of sim.dt=0.005 s (Ts); a short run: sim.steps=100
     sim.dtype=float64        float64 | float32; sim.device=cpu | cuda
@@ -34,9 +43,10 @@ template: |
     sim.threads=auto         torch intra-op threads: auto (1 below 256 rollouts) | 0 (all cores) | n
     sim.compile=auto         torch.compile the step: auto (where it pays) | true | false
     sim.checkpoint_every=0   steps between checkpoints; resume=<checkpoint .pt>
-    faults=paper_case2       fault sets: paper_case1 | paper_case2 | actuator | none
+    faults=paper_case2       fault sets: paper_case1 | paper_case2 | actuator | none | arm_case2 |
+                             two_link_case2; joints and links by number (-1: last) or name
     faults.items.1.onset=1.7 s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor, ...}
-    trajectory=gait          gait | hold | file (trajectory.path=my.csv: time s + 6 angles rad)
+    trajectory=gait          gait | hold | file (trajectory.path=my.csv: time s + one angle rad per joint)
     seed=0                   base seed of the weights and the measurement noise
 
   == Sweep axes, expanded into the batch of one job ==

@@ -1,6 +1,6 @@
 """Tracking metrics, accumulated online so that large batches need not record signals.
 
-Shape legend: B batch (rollouts), F fault onsets, n = 6 joints.
+Shape legend: B batch (rollouts), F fault onsets, n joints.
 
 * MSE of the true tracking error e = theta_d - theta (rad^2), per joint and over the joints,
   over the whole run, over segments split at each rollout's fault onsets, and over the first
@@ -38,6 +38,7 @@ class TrackingMetrics:
         steps: number of samples that will be added (for the recovery-time buffer).
         recovery_tol: rad, threshold of max_j |e_j| for the recovery time.
         first_n: the number of initial samples of the early MSE (paper: 20).
+        n: joints of the robot (the width of each error sample).
 
     Per sample it does two tensor operations: squared errors go into an accumulator that is
     folded into the per-segment sums only when some rollout crosses an onset (the segment of
@@ -46,15 +47,15 @@ class TrackingMetrics:
     """
 
     def __init__(self, onsets: Tensor, dt: float, horizon: float, steps: int,
-                 recovery_tol: float = 0.01, first_n: int = 20):
+                 recovery_tol: float = 0.01, first_n: int = 20, n: int = 6):
         B, F = onsets.shape
         fk = {"dtype": onsets.dtype, "device": onsets.device}
         self.onsets, self.dt, self.horizon, self.tol, self.first_n = onsets, dt, horizon, recovery_tol, first_n
-        self.sum_first = torch.zeros(B, 6, **fk)
+        self.sum_first = torch.zeros(B, n, **fk)
         self.n_first = 0
-        self.sum_seg = torch.zeros(B, F + 1, 6, **fk)
+        self.sum_seg = torch.zeros(B, F + 1, n, **fk)
         self.n_seg = torch.zeros(B, F + 1, **fk)
-        self._acc = torch.zeros(B, 6, **fk)  # squared errors since the last segment change
+        self._acc = torch.zeros(B, n, **fk)  # squared errors since the last segment change
         self._n_acc = 0
         self._hot = None  # (B, F+1) one-hot of each rollout's current segment
         self._changes = sorted({float(o) for o in onsets.flatten().tolist() if math.isfinite(o)})
@@ -72,7 +73,7 @@ class TrackingMetrics:
         self._n_acc = 0
 
     def update(self, t: float, e: Tensor) -> None:
-        """Add the sample e (B, 6) of the true tracking error taken at time t (s)."""
+        """Add the sample e (B, n) of the true tracking error taken at time t (s)."""
         if self._hot is None or (self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]):
             self._flush()
             while self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]:

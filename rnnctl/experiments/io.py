@@ -20,7 +20,7 @@ from omegaconf import OmegaConf
 
 from .config import AppConfig, ConfigError
 
-# Version 2: the loop state of rnnctl.loop.LoopState, the samples recorded so far, no RNG state.
+# Version 2: the loop state of rnnctl.sim.loop.LoopState, the samples recorded so far, no RNG state.
 CHECKPOINT_FORMAT = "rnnctl-checkpoint-2"
 # Settings that may differ between a run and its resumption (they do not change the result).
 RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
@@ -118,7 +118,7 @@ def provenance() -> dict:
                              cwd=Path(__file__).resolve().parent).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         pass
-    from . import __version__
+    from .. import __version__
 
     return {"rnnctl": __version__, "torch": torch.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "git_rev": rev, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}

@@ -1,6 +1,6 @@
 """Reference joint trajectories theta_d(t) (rad), sampled at the controller's period.
 
-Shape legend: T samples, n = 6 joints.
+Shape legend: T samples, n joints (of whichever robot; the loop checks the width).
 
 The paper gives no reference trajectory, only that it "uses gravity to increase angular
 momentum in the single support phase", and the start theta(0) = [0.37, -1, 0.75, -0.15, 0.56,
@@ -9,8 +9,10 @@ that starts at theta(0) with zero velocity: every joint moves by a raised cosine
 
     theta_d(t) = theta(0) + A (1 - cos(2 pi t / T)) / 2
 
-so the stance leg pitches forward while the swing thigh and calf swing through and back, with
-amplitudes A (rad) and period T (s) as parameters. This is rnnctl's choice, not the paper's.
+so the biped's stance leg pitches forward while the swing thigh and calf swing through and
+back, with amplitudes A (rad) and period T (s) as parameters. This is rnnctl's choice, not the
+paper's. Every robot gets the same form around its home posture, with its own amplitudes (its
+config: ``configs/robot/*.yaml``).
 """
 from __future__ import annotations
 
@@ -22,17 +24,26 @@ import numpy as np
 import torch
 from torch import Tensor
 
-THETA0_PAPER = (0.37, -1.0, 0.75, -0.15, 0.56, 3.85)  # rad, paper Sec. 5
-# rnnctl's default amplitudes (rad): stance calf and thigh pitch forward, trunk stays nearly
-# upright, swing thigh and calf swing through, swing foot follows.
+from ..robots.biped import THETA0_PAPER
+
+# rnnctl's default amplitudes for the biped (rad): stance calf and thigh pitch forward, trunk
+# stays nearly upright, swing thigh and calf swing through, swing foot follows.
 GAIT_AMPLITUDE = (0.25, 0.3, -0.1, 0.5, 0.4, 0.3)
 
 
+def _angles(name: str, v, n: int | None = None) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim != 1 or a.size < 1 or not np.isfinite(a).all() or (n is not None and a.size != n):
+        want = f"{n} finite angles" if n is not None else "finite angles, one per joint"
+        raise ValueError(f"trajectory.{name} must be {want} in rad, got {v}")
+    return a
+
+
 class Trajectory:
-    """Base class: ``table(steps, dt)`` returns theta_d at k = -1, 0, ..., steps (steps + 2, 6)."""
+    """Base class: ``table(steps, dt)`` returns theta_d at k = -1, 0, ..., steps (steps + 2, n)."""
 
     def positions(self, t: np.ndarray) -> np.ndarray:
-        """theta_d at times t (T,) in s -> (T, 6) rad."""
+        """theta_d at times t (T,) in s -> (T, n) rad."""
         raise NotImplementedError
 
     def table(self, steps: int, dt: float, dtype=torch.float64, device=None) -> Tensor:
@@ -44,17 +55,16 @@ class Trajectory:
 
 @dataclass
 class GaitTrajectory(Trajectory):
-    """The default gait-like swing (module docstring). theta0, amplitude: 6 values in rad; period in s."""
+    """The default gait-like swing (module docstring). theta0, amplitude: n values each, rad
+    (default: the biped's); period in s."""
 
     theta0: tuple[float, ...] = THETA0_PAPER
     amplitude: tuple[float, ...] = GAIT_AMPLITUDE
     period: float = 2.5
 
     def __post_init__(self):
-        for name in ("theta0", "amplitude"):
-            v = np.asarray(getattr(self, name), dtype=np.float64)
-            if v.shape != (6,) or not np.isfinite(v).all():
-                raise ValueError(f"trajectory.{name} must be 6 finite angles in rad, got {getattr(self, name)}")
+        n = _angles("theta0", self.theta0).size
+        _angles("amplitude", self.amplitude, n)
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"trajectory.period must be > 0 s, got {self.period}")
 
@@ -65,29 +75,30 @@ class GaitTrajectory(Trajectory):
 
 @dataclass
 class HoldTrajectory(Trajectory):
-    """Hold a posture (6 angles, rad)."""
+    """Hold a posture (n angles, rad)."""
 
     theta0: tuple[float, ...] = THETA0_PAPER
 
     def __post_init__(self):
-        v = np.asarray(self.theta0, dtype=np.float64)
-        if v.shape != (6,) or not np.isfinite(v).all():
-            raise ValueError(f"trajectory.theta0 must be 6 finite angles in rad, got {self.theta0}")
+        _angles("theta0", self.theta0)
 
     def positions(self, t):
-        return np.broadcast_to(np.asarray(self.theta0, dtype=np.float64), (len(t), 6)).copy()
+        q = np.asarray(self.theta0, dtype=np.float64)
+        return np.broadcast_to(q, (len(t), q.size)).copy()
 
 
 @dataclass
 class FileTrajectory(Trajectory):
-    """theta_d from a file: CSV (header optional) or NPZ, a time column (s) then 6 angle columns (rad).
+    """theta_d from a file: CSV (header optional) or NPZ, a time column (s) then n angle columns (rad).
 
-    NPZ files hold arrays ``t`` (T,) and ``theta`` (T, 6), or one array ``data`` (T, 7). The
+    NPZ files hold arrays ``t`` (T,) and ``theta`` (T, n), or one array ``data`` (T, n + 1). The
     samples are linearly interpolated to the controller's period. Time must start at 0 or
-    before and increase strictly; the file must cover the horizon.
+    before and increase strictly; the file must cover the horizon. ``joints``: the n the file
+    must have (None: any; the loop checks it against the robot either way).
     """
 
     path: str = ""
+    joints: int | None = None
     _t: np.ndarray = field(init=False, repr=False)
     _q: np.ndarray = field(init=False, repr=False)
 
@@ -101,8 +112,8 @@ class FileTrajectory(Trajectory):
                     t, q = np.asarray(z["t"], float), np.asarray(z["theta"], float)
                 elif "data" in z:
                     d = np.asarray(z["data"], float)
-                    if d.ndim != 2 or d.shape[1] != 7:
-                        raise ValueError(f"{p}: array 'data' must have shape (T, 7) = time + 6 angles, got {d.shape}")
+                    if d.ndim != 2 or d.shape[1] < 2:
+                        raise ValueError(f"{p}: array 'data' must have shape (T, 1 + n) = time + n angles, got {d.shape}")
                     t, q = d[:, 0], d[:, 1:]
                 else:
                     raise ValueError(f"{p}: an NPZ trajectory needs arrays 't' and 'theta', or 'data'; found {list(z)}")
@@ -115,11 +126,15 @@ class FileTrajectory(Trajectory):
                 d = d[1:]
             if d.ndim == 1:
                 d = d[None, :]
-            if d.ndim != 2 or d.shape[1] != 7:
-                raise ValueError(f"{p}: a CSV trajectory needs 7 columns (time in s, then 6 angles in rad), got {d.shape[-1]}")
+            if d.ndim != 2 or d.shape[1] < 2:
+                raise ValueError(f"{p}: a CSV trajectory needs a time column (s) and one angle column (rad) per "
+                                 f"joint, comma-separated; got {d.shape[-1]} column(s)")
             t, q = d[:, 0], d[:, 1:]
-        if q.ndim != 2 or q.shape[1] != 6 or t.shape != (q.shape[0],):
-            raise ValueError(f"{p}: need a time column (T,) and 6 angle columns (T, 6), got {t.shape} and {q.shape}")
+        if q.ndim != 2 or t.shape != (q.shape[0],):
+            raise ValueError(f"{p}: need a time column (T,) and angle columns (T, n), got {t.shape} and {q.shape}")
+        if self.joints is not None and q.shape[1] != self.joints:
+            raise ValueError(f"{p}: has {q.shape[1]} angle column(s); the robot has {self.joints} joints (give a time "
+                             f"column, then one column per joint)")
         if len(t) < 2:
             raise ValueError(f"{p}: need at least 2 samples, got {len(t)}")
         if not (np.isfinite(t).all() and np.isfinite(q).all()):
@@ -134,4 +149,4 @@ class FileTrajectory(Trajectory):
         if t.max() > self._t[-1] + 1e-12:
             raise ValueError(f"{self.path}: covers up to t = {self._t[-1]} s but the run needs t = {t.max():g} s; "
                              "shorten sim.steps or extend the file")
-        return np.stack([np.interp(t, self._t, self._q[:, j]) for j in range(6)], axis=-1)
+        return np.stack([np.interp(t, self._t, self._q[:, j]) for j in range(self._q.shape[1])], axis=-1)

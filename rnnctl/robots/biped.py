@@ -2,14 +2,14 @@
 
 Shape legend: B batch (rollouts), n = 6 joints / generalized coordinates.
 
-Conventions (``shared/MODEL.md`` §1): x forward, z up; every ``theta_i`` is the *absolute*
+Conventions (``docs/model.md`` §1): x forward, z up; every ``theta_i`` is the *absolute*
 angle of link i from the upward vertical, positive from z towards x, and
 ``e(theta) = (sin theta, cos theta)``. The stance foot (link 7) is fixed flat on the ground,
 its ankle at the origin. Links 1-3 (stance calf, stance thigh, trunk) point up from their
 proximal joint, links 4-6 (swing thigh, swing calf, swing foot) point down.
 
 The centre of mass of link k is ``p_k = sum_j L[k, j] e(theta_j)`` with the constant
-lever-arm matrix ``L`` (6x6). Then, exactly (MODEL.md §2)::
+lever-arm matrix ``L`` (6x6). Then, exactly (docs/model.md §2)::
 
     c_ij = sum_k m_k L[k,i] L[k,j] + delta_ij I_i          (constant, kg m^2)
     h_i  = g sum_k m_k L[k,i]                             (N m)
@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from . import ops
+from .. import ops
+from .base import RobotModel
 
 N_JOINTS = 6
 GRAVITY = 9.81  # m/s^2
@@ -47,15 +48,15 @@ _TABLE1 = {
     6: (0.290, 8.200, 0.140, 0.028),  # swing foot
 }
 LINK_NAMES = ("stance calf", "stance thigh", "trunk", "swing thigh", "swing calf", "swing foot")
+THETA0_PAPER = (0.37, -1.0, 0.75, -0.15, 0.56, 3.85)  # rad, the start posture of paper Sec. 5
 
 
-def _check_state(name: str, x: Tensor) -> None:
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape (B, 6) or (6,), got {type(x).__name__}")
-    if x.ndim not in (1, 2) or x.shape[-1] != N_JOINTS:
-        raise ValueError(f"{name} must have shape (B, 6) or (6,), got {tuple(x.shape)}")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} contains non-finite values (NaN or inf); pass finite joint states")
+def _check_scale(scale: Tensor, theta: Tensor) -> Tensor:
+    """link_scale (6,) (one robot) or (B, 6) (one per rollout) in theta's dtype and device."""
+    scale = torch.as_tensor(scale, dtype=theta.dtype, device=theta.device)
+    if scale.ndim not in (1, 2) or scale.shape[-1] != N_JOINTS:
+        raise ValueError(f"link_scale must have shape (B, 6) or (6,) (one factor per link), got {tuple(scale.shape)}")
+    return scale
 
 
 def lever_arms(length: Tensor, com: Tensor) -> Tensor:
@@ -78,8 +79,13 @@ def lever_arms(length: Tensor, com: Tensor) -> Tensor:
 
 
 @dataclass(frozen=True)
-class BipedModel:
-    """Link parameters of the biped, optionally batched per rollout.
+class BipedModel(RobotModel):
+    """The paper's biped as a :class:`~rnnctl.robots.base.RobotModel`, in closed form.
+
+    Its coordinates are the six absolute link angles theta (rad); joint i drives link i, and
+    links and joints are numbered 1..6 as in the paper.
+
+    Link parameters, optionally batched per rollout.
 
     Attributes (each of shape (6,) or (B, 6), indexed by link 1..6):
         length:  l_i, m
@@ -98,6 +104,11 @@ class BipedModel:
     com: Tensor
     inertia: Tensor
     g: float = GRAVITY
+
+    n = N_JOINTS
+    joint_names = tuple(f"theta{i}" for i in range(1, N_JOINTS + 1))
+    link_names = LINK_NAMES
+    name = "biped"
 
     def __post_init__(self) -> None:
         shapes = {}
@@ -122,12 +133,13 @@ class BipedModel:
             torch.broadcast_shapes(*shapes.values())
         except RuntimeError:
             raise ValueError(f"BipedModel parameter batch shapes do not agree: {shapes}") from None
-        # Constant terms (MODEL.md §2), computed once: per-link contributions, then their sums.
+        # Constant terms (docs/model.md §2), computed once: per-link contributions, then their sums.
         C_k, h_k = self._link_terms()
         object.__setattr__(self, "_C_k", C_k)
         object.__setattr__(self, "_h_k", h_k)
         object.__setattr__(self, "c", C_k.sum(-3))
         object.__setattr__(self, "h", h_k.sum(-2))
+        object.__setattr__(self, "_memo", {})  # see _memoized
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -140,7 +152,7 @@ class BipedModel:
     def with_mass_scale(self, scale: Tensor | float) -> "BipedModel":
         """A new model with ``m_i`` and ``I_i`` multiplied by ``scale`` (6,) or (B, 6).
 
-        A uniformly denser link (MODEL.md §2): the paper's fault "link i gets 50% heavier" is
+        A uniformly denser link (docs/model.md §2): the paper's fault "link i gets 50% heavier" is
         ``scale[i-1] = 1.5``.
         """
         scale = torch.as_tensor(scale, dtype=self.mass.dtype, device=self.mass.device)
@@ -185,26 +197,83 @@ class BipedModel:
         return self._C_k, self._h_k
 
     # ------------------------------------------------------------------- dynamics
+    def _memoized(self, key: str, x: Tensor, fn):
+        """fn(x), reused while x is the same, unmodified tensor: the loop asks for the nominal
+        and the true robot's terms at one state, and for a mass fault's constants every step
+        of a phase. Not while torch.compile traces (it dedupes by itself)."""
+        if ops.tracing():
+            return fn(x)
+        hit = self._memo.get(key)
+        if hit is not None and hit[0] is x and hit[1] == x._version:
+            return hit[2]
+        out = fn(x)
+        self._memo[key] = (x, x._version, out)
+        return out
+
+    def constants(self, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """c (..., 6, 6) and h (..., 6) with link k's mass and inertia times link_scale[..., k]
+        ((B, 6); None: the model's own): ``c(s) = sum_k s_k C_k``, ``h(s) = sum_k s_k h_k``."""
+        if link_scale is None:
+            return self.c, self.h
+        if link_scale.ndim == 1:  # one robot
+            return torch.einsum("k,...kij->...ij", link_scale, self._C_k), torch.einsum("k,...ki->...i", link_scale, self._h_k)
+        return self._memoized("scale", link_scale, lambda s: (torch.einsum("bk,...kij->bij", s, self._C_k),
+                                                                torch.einsum("bk,...ki->bi", s, self._h_k)))
+
+    def _split_terms(self, theta, theta_dot, link_scale, check: bool = True):
+        if check:  # not in the loop's step: a check reads the tensor back (a host sync)
+            self.check_state("theta", theta)
+            self.check_state("theta_dot", theta_dot)
+        if link_scale is not None:
+            link_scale = _check_scale(link_scale, theta)
+        c, h = self.constants(link_scale)
+        trig = self._memoized("trig", theta, angle_terms)
+        return dynamics_terms(c, h, theta, theta_dot, trig)
+
+    def terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """M(theta) (B, 6, 6) and the bias C(theta, thd) thd + G(theta) (B, 6), N m."""
+        M, Cthd, G = self._split_terms(q, qd, link_scale)
+        return M, Cthd + G
+
+    def loop_terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """M and the bias in two parts, C thd then G: the closed loop's order of operations.
+        Unchecked (the loop's own tensors; a check would read them back every step)."""
+        M, Cthd, G = self._split_terms(q, qd, link_scale, check=False)
+        return M, (Cthd, G)
+
     def mass_matrix(self, theta: Tensor) -> Tensor:
         """M(theta) (B, 6, 6) from theta (B, 6); (6, 6) for theta (6,)."""
-        _check_state("theta", theta)
+        self.check_state("theta", theta)
         return mass_matrix(self.c, theta)
 
     def coriolis(self, theta: Tensor, theta_dot: Tensor) -> Tensor:
         """The vector C(theta, thd) thd (B, 6), N m."""
-        _check_state("theta", theta)
-        _check_state("theta_dot", theta_dot)
+        self.check_state("theta", theta)
+        self.check_state("theta_dot", theta_dot)
         return coriolis(self.c, theta, theta_dot)
 
-    def gravity(self, theta: Tensor) -> Tensor:
+    def gravity(self, theta: Tensor, link_scale: Tensor | None = None) -> Tensor:
         """G(theta) (B, 6), N m."""
-        _check_state("theta", theta)
-        return gravity(self.h, theta)
+        self.check_state("theta", theta)
+        h = self.constants(None if link_scale is None else _check_scale(link_scale, theta))[1]
+        return gravity(h, theta)
+
+    def home(self) -> Tensor:
+        """theta(0) of the paper (Sec. 5), rad."""
+        return torch.tensor(THETA0_PAPER, dtype=self.dtype, device=self.device)
+
+    def draw_points(self, q: Tensor) -> Tensor:
+        """:meth:`joint_positions` (B, 8, 2)."""
+        return self.joint_positions(q)
+
+    def draw_chains(self) -> list[list[int]]:
+        # stance toe-ankle-knee-hip-trunk top; hip-swing knee-ankle-foot tip
+        return [[7, 0, 1, 2, 3], [2, 4, 5, 6]]
 
     def energy(self, theta: Tensor, theta_dot: Tensor) -> Tensor:
         """Kinetic plus potential energy (B,), J: thd^T M thd / 2 + sum_i h_i cos(theta_i)."""
-        _check_state("theta", theta)
-        _check_state("theta_dot", theta_dot)
+        self.check_state("theta", theta)
+        self.check_state("theta_dot", theta_dot)
         M = mass_matrix(self.c, theta)
         kinetic = 0.5 * torch.einsum("...i,...ij,...j->...", theta_dot, M, theta_dot)
         potential = (self.h * torch.cos(theta)).sum(-1)
@@ -212,7 +281,7 @@ class BipedModel:
 
     def com_positions(self, theta: Tensor) -> Tensor:
         """Centres of mass of links 1..6 in the x-z plane, (B, 6, 2), m."""
-        _check_state("theta", theta)
+        self.check_state("theta", theta)
         L = lever_arms(self.length, self.com)
         e = torch.stack((torch.sin(theta), torch.cos(theta)), dim=-1)  # (B, 6, 2)
         return L @ e
@@ -224,7 +293,7 @@ class BipedModel:
         swing foot tip (``l6`` from the ankle along the foot), and the stance toe (the stance
         foot is drawn flat on the ground, ``l6`` long, forward from the ankle).
         """
-        _check_state("theta", theta)
+        self.check_state("theta", theta)
         l = self.length
         e = torch.stack((torch.sin(theta), torch.cos(theta)), dim=-1)  # (B, 6, 2)
         ln = l[..., :, None]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from .config import ConfigError, config_keys, register_configs, to_app_config
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 # Flags after which rnnctl does not second-guess Hydra (help, other configs, shell completion).
 HANDS_OFF = {"--help", "-h", "--hydra-help", "--version", "--info", "-i", "--shell-completion", "-sc",
              "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}

@@ -1,7 +1,10 @@
 """Disturbances and faults as data (paper Eq. 35-36 and common fault-tolerant-control tests).
 
-Shape legend: B batch (rollouts), n = 6 joints. Links and joints are numbered 1..6 as in the
-paper (joint i drives the absolute angle theta_i of link i).
+Shape legend: B batch (rollouts), n joints, L links. Faults name joints and links of the robot
+they are built for (``FaultSet(..., robot=model)``; default the paper's biped) by 1-based
+number, as the paper numbers the biped's (joint i drives the absolute angle theta_i of link i),
+by negative number from the end (-1: the last), or by name (``model.joint_names``,
+``model.link_names``).
 
 Every fault has an ``onset`` (s) and an optional ``end`` (s; None = to the end of the run) and
 acts while ``onset <= t < end``. Numeric parameters (and the onset) may be Python floats,
@@ -21,23 +24,33 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
-from typing import ClassVar, Sequence
+from typing import ClassVar, NamedTuple, Sequence
 
 import torch
 from torch import Tensor
 
-N_JOINTS = 6
+from ..robots.base import resolve_indices
+from ..robots.biped import BipedModel
+
 Num = float | Tensor
 
 
-def _joints_mask(joints: Sequence[int], fk) -> Tensor:
-    idx = list(joints)
-    bad = [j for j in idx if not (isinstance(j, int) and 1 <= j <= N_JOINTS)]
-    if bad or not idx:
-        raise ValueError(f"link/joint indices must be integers in 1..6 (the paper's numbering), got {list(joints)}")
-    m = torch.zeros(N_JOINTS, **fk)
-    m[[j - 1 for j in idx]] = 1.0
-    return m
+class RobotSpec(NamedTuple):
+    """What a fault needs to know of its robot: joint and link names (and so n and L)."""
+
+    name: str
+    joint_names: tuple[str, ...]
+    link_names: tuple[str, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.joint_names)
+
+    @classmethod
+    def of(cls, robot) -> "RobotSpec":
+        """From a RobotModel (or None: the paper's biped)."""
+        robot = BipedModel if robot is None else robot
+        return cls(robot.name, tuple(robot.joint_names), tuple(robot.link_names))
 
 
 @dataclass
@@ -48,13 +61,14 @@ class Fault:
     end: float | None = None
     kind: ClassVar[str] = "fault"
 
-    def bind(self, batch: int, fk: dict) -> None:
-        """Turn parameters into tensors for a batch of B rollouts.
+    def bind(self, batch: int, fk: dict, robot: RobotSpec | None = None) -> None:
+        """Turn parameters into tensors for a batch of B rollouts of a robot (None: the biped).
 
         FaultSet calls it on its own copy of each fault, so a Fault object can be shared by
-        several FaultSets of different batch sizes.
+        several FaultSets of different batch sizes and robots.
         """
         self._B, self._fk = batch, fk
+        self._robot = robot if robot is not None else RobotSpec.of(None)
         self._salt = id_salt(self)
         self._onset = self._per_rollout("onset", self.onset)
         if not bool(torch.isfinite(self._onset).all()) or bool((self._onset < 0).any()):
@@ -83,10 +97,33 @@ class Fault:
             raise ValueError(f"{self.kind}.{name} must {rng}, got {v if t.numel() <= 8 else 'values outside'}")
         return t
 
-    def _joint_mask(self, name: str) -> Tensor:
-        """The (6,) 0/1 mask of the links or joints listed in the parameter ``name``."""
+    def _per_joint(self, name: str, lo: float | None = None) -> Tensor:
+        """The parameter ``name`` as (B, 1) (a float or a (B,) tensor, as _per_rollout), (1, n)
+        (a list of n values, one per joint) or (B, n) (a tensor)."""
+        v = getattr(self, name)
+        n = self._robot.n
+        if isinstance(v, (list, tuple)) or (isinstance(v, Tensor) and v.ndim == 2):
+            t = torch.as_tensor(v, **self._fk)
+            t = t.unsqueeze(0) if t.ndim == 1 else t
+            if t.ndim != 2 or t.shape[-1] != n or t.shape[0] not in (1, self._B):
+                raise ValueError(f"{self.kind}.{name}: per joint, give {n} values (one per joint of "
+                                 f"{self._robot.name}), got shape {tuple(t.shape)}")
+            if not bool(torch.isfinite(t).all()) or (lo is not None and bool((t < lo).any())):
+                raise ValueError(f"{self.kind}.{name} must be finite" + (f" and >= {lo:g}" if lo is not None else ""))
+            return t
+        return self._per_rollout(name, lo=lo)[:, None]
+
+    def _joint_mask(self, name: str, kind: str = "joint") -> Tensor:
+        """The (n,) or (L,) 0/1 mask of the joints or links (kind) listed in parameter ``name``."""
         setattr(self, name, tuple(getattr(self, name)))
-        return _joints_mask(getattr(self, name), self._fk)
+        names = self._robot.joint_names if kind == "joint" else self._robot.link_names
+        try:
+            idx = resolve_indices(kind, getattr(self, name), names, self._robot.name)
+        except ValueError as err:
+            raise ValueError(f"{self.kind}.{name}: {err}") from None
+        m = torch.zeros(len(names), **self._fk)
+        m[idx] = 1.0
+        return m
 
     def active(self, t: float) -> Tensor:
         """(B,) bool: is the fault acting at time t (s)?"""
@@ -139,18 +176,20 @@ class Fault:
 class Friction(Fault):
     """Static and dynamic friction on every joint, Eq. 35: ``D = coulomb sign(thd) + viscous thd``.
 
-    coulomb in N m, viscous in N m s/rad. The paper's case 1 and 2: 0.5 and 2, from t = 0.
+    coulomb in N m, viscous in N m s/rad: each a float (every joint alike), a (B,) tensor (per
+    rollout), a list of n values (per joint) or a (B, n) tensor. The paper's case 1 and 2: 0.5
+    and 2, from t = 0.
     """
 
     coulomb: Num = 0.5
     viscous: Num = 2.0
     kind: ClassVar[str] = "friction"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
         # Negative friction would feed energy in: not friction.
-        self._c = self._per_rollout("coulomb", lo=0.0)[:, None]
-        self._v = self._per_rollout("viscous", lo=0.0)[:, None]
+        self._c = self._per_joint("coulomb", lo=0.0)
+        self._v = self._per_joint("viscous", lo=0.0)
 
     def torque(self, t, theta, thd, M):
         ph = self.phase(t)
@@ -162,56 +201,69 @@ class Friction(Fault):
 
 @dataclass
 class MassFault(Fault):
-    """Links get ``factor`` times heavier (m_i and I_i, a uniformly denser link; MODEL.md §2).
+    """Links get ``factor`` times heavier (m_i and I_i, a uniformly denser link; docs/model.md §2).
 
-    The paper's case 2: links 2 and 4, factor 1.5, from t = 1.7 s. The controller keeps the
-    nominal model.
+    links: numbers or names of the robot's links (``link_names``). The paper's case 2: links 2
+    and 4, factor 1.5, from t = 1.7 s. The controller keeps the nominal model.
     """
 
-    links: tuple[int, ...] = (2, 4)
+    links: tuple[int | str, ...] = (2, 4)
     factor: Num = 1.5
     onset: Num = 1.7
     kind: ClassVar[str] = "mass"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
-        self._mask = self._joint_mask("links")
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
+        self._mask = self._joint_mask("links", "link")
         self._factor = self._per_rollout("factor")
         if bool((self._factor <= 0).any()):
             raise ValueError(f"mass.factor must be > 0, got {self.factor}")
 
     def mass_scale(self, t):
         f = self._gate(t, self._factor, 1.0)
-        return None if f is None else 1 + (f[:, None] - 1) * self._mask  # (B, 6)
+        return None if f is None else 1 + (f[:, None] - 1) * self._mask  # (B, L)
 
 
 @dataclass
 class NonlinearFault(Fault):
-    """The paper's additive fault of Eq. 36, scaled by ``magnitude``::
+    """The paper's additive fault of Eq. 36 on two joints (i, j), scaled by ``magnitude``::
 
-        F = magnitude * M(theta) [0, 0, 0, a4 theta4^2 thd5^2, a5 thd4 theta5, 0]^T
+        F = magnitude * M(theta) v,  v_i = a4 theta_i^2 thd_j^2,  v_j = a5 thd_i theta_j,  v = 0 elsewhere
 
-    with a4 = 0.6 and a5 = 0.5 (N m per unit of M, the true inertia matrix), from t = 3.6 s.
+    with the true inertia matrix M. The paper's biped: (i, j) = (4, 5), a4 = 0.6 and a5 = 0.5
+    (per rad^2 s^-2 and per s^-1: F is M times an acceleration), from t = 3.6 s. ``joints``
+    names i and j on any robot (numbers or names).
     """
 
     magnitude: Num = 1.0
     a4: float = 0.6
     a5: float = 0.5
     onset: Num = 3.6
+    joints: tuple[int | str, ...] = (4, 5)
     kind: ClassVar[str] = "nonlinear"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
         self._mag = self._per_rollout("magnitude")
+        self.joints = tuple(self.joints)
+        if len(self.joints) != 2:
+            raise ValueError(f"nonlinear.joints must name two joints (i, j), got {list(self.joints)}")
+        try:
+            self._i, self._j = resolve_indices("joint", self.joints, self._robot.joint_names, self._robot.name)
+        except ValueError as err:
+            raise ValueError(f"nonlinear.joints: {err}") from None
+        if self._i == self._j:
+            raise ValueError(f"nonlinear.joints must name two different joints, got {list(self.joints)}")
 
     def torque(self, t, theta, thd, M):
         on = self._gate(t, self._mag, 0.0)
         if on is None:
             return None
-        # Only columns 4 and 5 of M meet the non-zero entries of the bracket.
-        f4 = self.a4 * (theta[:, 3] * thd[:, 4]).square()  # a4 theta4^2 thd5^2
-        f5 = self.a5 * thd[:, 3] * theta[:, 4]  # a5 thd4 theta5
-        F = M[:, :, 3] * f4[:, None] + M[:, :, 4] * f5[:, None]
+        i, j = self._i, self._j
+        # Only columns i and j of M meet the non-zero entries of v.
+        fi = self.a4 * (theta[:, i] * thd[:, j]).square()  # a4 theta_i^2 thd_j^2
+        fj = self.a5 * thd[:, i] * theta[:, j]  # a5 thd_i theta_j
+        F = M[:, :, i] * fi[:, None] + M[:, :, j] * fj[:, None]
         return on[:, None] * F
 
 
@@ -219,12 +271,12 @@ class NonlinearFault(Fault):
 class ActuatorLoss(Fault):
     """Joints deliver only ``effectiveness`` times the commanded torque (0 = dead motor)."""
 
-    joints: tuple[int, ...] = (4,)
+    joints: tuple[int | str, ...] = (4,)
     effectiveness: Num = 0.5
     kind: ClassVar[str] = "actuator"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
         self._mask = self._joint_mask("joints")
         self._eff = self._per_rollout("effectiveness", lo=0.0, hi=1.0)
 
@@ -237,12 +289,12 @@ class ActuatorLoss(Fault):
 class TorqueBias(Fault):
     """A constant torque ``bias`` (N m) opposing the actuators on the given joints."""
 
-    joints: tuple[int, ...] = (4,)
+    joints: tuple[int | str, ...] = (4,)
     bias: Num = 5.0
     kind: ClassVar[str] = "bias"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
         self._mask = self._joint_mask("joints")
         self._bias = self._per_rollout("bias")
 
@@ -253,15 +305,20 @@ class TorqueBias(Fault):
 
 @dataclass
 class SensorFault(Fault):
-    """The measured angles on the given joints read ``theta + bias + noise_std * N(0, 1)`` (rad)."""
+    """The measured angles on the given joints read ``theta + bias + noise_std * N(0, 1)`` (rad).
 
-    joints: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+    joints: None (default) for every joint, or their numbers or names.
+    """
+
+    joints: tuple[int | str, ...] | None = None
     bias: Num = 0.0
     noise_std: Num = 0.0
     kind: ClassVar[str] = "sensor"
 
-    def bind(self, batch, fk):
-        super().bind(batch, fk)
+    def bind(self, batch, fk, robot=None):
+        super().bind(batch, fk, robot)
+        if self.joints is None:
+            self.joints = tuple(range(1, self._robot.n + 1))
         self._mask = self._joint_mask("joints")
         self._bias = self._per_rollout("bias")
         self._std = self._per_rollout("noise_std", lo=0.0)
@@ -273,7 +330,7 @@ class SensorFault(Fault):
         on = self.active(t).to(theta.dtype)[:, None]
         out = theta + on * self._mask * self._bias[:, None]
         if self._noisy:
-            noise = counter_normal(seeds, step, N_JOINTS, salt=self._salt).to(theta)
+            noise = counter_normal(seeds, step, self._robot.n, salt=self._salt).to(theta)
             out = out + on * self._mask * self._std[:, None] * noise
         return out
 
@@ -294,22 +351,30 @@ def make_fault(type: str, **params) -> Fault:
         raise ValueError(f"fault {type!r} has no parameter(s) {sorted(unknown)}; its parameters are {sorted(allowed)}")
     if "links" in params:
         params["links"] = tuple(params["links"])
-    if "joints" in params:
+    if params.get("joints") is not None:
         params["joints"] = tuple(params["joints"])
+    for key in ("coulomb", "viscous"):  # per-joint lists stay lists (a (B,) tensor is per rollout)
+        if isinstance(params.get(key), tuple):
+            params[key] = list(params[key])
     return cls(**params)
 
 
 @dataclass
 class FaultSet:
-    """Compose faults for a batch of B rollouts (see the module docstring)."""
+    """Compose faults for a batch of B rollouts of a robot (see the module docstring).
+
+    robot: the RobotModel whose joints and links the faults name (None: the paper's biped).
+    """
 
     faults: list[Fault] = field(default_factory=list)
     batch: int = 1
     dtype: torch.dtype = torch.float64
     device: torch.device | str | None = None
+    robot: object = None
 
     def __post_init__(self) -> None:
         fk = {"dtype": self.dtype, "device": self.device}
+        self.spec = RobotSpec.of(self.robot)
         for f in self.faults:
             if not isinstance(f, Fault):
                 raise ValueError(f"FaultSet takes Fault objects, got {type(f).__name__}")
@@ -317,7 +382,7 @@ class FaultSet:
         self.faults = [copy.copy(f) for f in self.faults]
         seen: dict[str, int] = {}
         for f in self.faults:
-            f.bind(self.batch, fk)
+            f.bind(self.batch, fk, self.spec)
             # Each noise source its own stream: the type's salt plus its ordinal among the
             # set's faults of that type (two sensor faults on one joint draw different noise).
             n = seen[f.kind] = seen.get(f.kind, -1) + 1
@@ -327,6 +392,15 @@ class FaultSet:
 
         self._torque_faults, self._mass_faults = uses("torque"), uses("mass_scale")
         self._gain_faults, self._sensor_faults = uses("actuator_gain"), uses("measure")
+
+    @property
+    def n(self) -> int:
+        """Joints of the robot the faults were built for."""
+        return self.spec.n
+
+    @property
+    def n_links(self) -> int:
+        return len(self.spec.link_names)
 
     @property
     def has_sensor_faults(self) -> bool:
@@ -350,19 +424,19 @@ class FaultSet:
         raise ValueError(f"the paper has cases 1 and 2, got {case!r}")
 
     def external_torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
-        """D + F + biases at time t (B, 6), N m; None if no fault adds torque now."""
+        """D + F + biases at time t (B, n), N m; None if no fault adds torque now."""
         return _combine((f.torque(t, theta, thd, M) for f in self._torque_faults), torch.add)
 
     def mass_scale(self, t: float) -> Tensor | None:
-        """The true robot's per-link mass and inertia factors (B, 6); None if no mass fault acts."""
+        """The true robot's per-link mass and inertia factors (B, L); None if no mass fault acts."""
         return _combine((f.mass_scale(t) for f in self._mass_faults), torch.mul)
 
     def actuator_gain(self, t: float) -> Tensor | None:
-        """Per-joint actuator effectiveness (B, 6); None if no actuator fault acts."""
+        """Per-joint actuator effectiveness (B, n); None if no actuator fault acts."""
         return _combine((f.actuator_gain(t) for f in self._gain_faults), torch.mul)
 
     def measure(self, t: float, step: int, theta: Tensor, seeds: Tensor) -> Tensor:
-        """The angles the controller sees (B, 6), rad (theta itself when no sensor fault acts)."""
+        """The angles the controller sees (B, n), rad (theta itself when no sensor fault acts)."""
         for f in self._sensor_faults:
             theta = f.measure(t, step, theta, seeds)
         return theta

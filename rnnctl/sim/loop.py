@@ -1,8 +1,9 @@
 """One step of the closed loop as an object: plant, computed-torque PD and RNN compensator.
 
-Shape legend: B batch (rollouts), n = 6 joints.
+Shape legend: B batch (rollouts), n joints, L links.
 
-:class:`ClosedLoop` holds what does not change during a run (the nominal and true robots, the
+:class:`ClosedLoop` holds what does not change during a run (the nominal and true robots, any
+:class:`~rnnctl.robots.base.RobotModel`, the
 controller, the faults, the compensator, the reference table); :class:`LoopState` holds what
 does (plant and controller histories, errors, which rollouts are alive). ``ClosedLoop.step``
 maps the state at step k to the state at k + 1, in the paper's order (its Steps 1-3 for k run
@@ -17,9 +18,9 @@ at the end of step k, as soon as e(k+1) is measured, which is the same sequence)
 The step is plain tensor operations: no ``.item()`` or ``bool()`` on a tensor, no Python branch
 on data. What changes with time alone (which faults act, the true robot after a mass fault)
 is looked up from k, the only Python number the step reads; ``ClosedLoop.advance`` also takes
-k as a 0-d tensor, with every fault in its gated form, which is what rnnctl.compiled traces. Divergence is a tensor too: a
+k as a 0-d tensor, with every fault in its gated form, which is what rnnctl.sim.compiled traces. Divergence is a tensor too: a
 rollout whose theta(k+1) is non-finite or past the bounds is frozen at theta(k) and its step
-kept in ``div_step``; the driver (:func:`rnnctl.rollout.simulate`) reads it when it likes.
+kept in ``div_step``; the driver (:func:`rnnctl.sim.rollout.simulate`) reads it when it likes.
 The compensator, an ``nn.Module``, carries its own state (histories, sensitivities, weights)
 and advances inside the step.
 """
@@ -31,16 +32,16 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from .biped import BipedModel, angle_terms, dynamics_terms
-from .compensator import RNNCompensator
-from .controller import ComputedTorquePD
+from ..control.compensator import RNNCompensator
+from ..control.controller import ComputedTorquePD
+from ..control.plant import backward_velocity, plant_step
+from ..robots.base import RobotModel
 from .faults import FaultSet
-from .plant import advance, backward_velocity
 
 
 @dataclass
 class LoopState:
-    """The closed loop's state after k steps (all (B, 6) in rad unless said).
+    """The closed loop's state after k steps (all (B, n) in rad unless said).
 
     theta, theta_prev: true angles theta(k), theta(k-1).
     theta_m, theta_m_prev: what the controller measured (theta plus sensor faults).
@@ -86,7 +87,7 @@ class LoopState:
 
 @dataclass
 class StepSignals:
-    """What one step produced (B, 6) unless said; all at step k except e_next.
+    """What one step produced (B, n) unless said; all at step k except e_next.
 
     theta, theta_d, e: true angle, reference and true error at k (rad); theta_meas: measured
     angle (rad); tau0, tauc: PD and RNN torques (N m); y_hat: RNN output (rad per step, zeros
@@ -113,26 +114,25 @@ class StepSignals:
 class _Phase:
     """The terms that switch only when a mass or actuator fault does (constant in between)."""
 
-    c: Tensor  # (6, 6) or (B, 6, 6) the true robot's inertia constants
-    h: Tensor  # (6,) or (B, 6) its gravity constants
-    gain: Tensor | None  # (B, 6) actuator effectiveness; None: all 1
+    link_scale: Tensor | None  # (B, L) the true robot's link mass and inertia factors; None: all 1
+    gain: Tensor | None  # (B, n) actuator effectiveness; None: all 1
     nominal_plant: bool  # the true robot is the nominal one (its M can be reused)
 
 
 class ClosedLoop:
-    """B rollouts of the biped under computed-torque PD, with an optional RNN compensator.
+    """B rollouts of a robot under computed-torque PD, with an optional RNN compensator.
 
     Args:
-        model: the nominal robot (the controller's model).
-        controller: computed-torque PD; its gains may be per rollout or per joint.
-        reference: (steps + 2, 6) theta_d at k = -1..steps (rad), from ``Trajectory.table``.
+        model: the nominal robot (the controller's model), any RobotModel with n joints.
+        controller: computed-torque PD on that model; its gains may be per rollout or per joint.
+        reference: (steps + 2, n) theta_d at k = -1..steps (rad), from ``Trajectory.table``.
         batch: B.
-        faults: a FaultSet built for this batch (None: no faults).
-        compensator: an RNNCompensator with n_u = n_y = 6 and batch B (None: PD alone).
+        faults: a FaultSet built for this batch and robot (None: no faults).
+        compensator: an RNNCompensator with n_u = n_y = n and batch B (None: PD alone).
         use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
         plant_model: the true robot before faults (None: the nominal one).
         seeds: (B,) integer seeds of the rollouts' measurement noise (default 0..B-1).
-        rnn_input: "theta" (u = measured angles, MODEL.md §5) or "error" (u = e).
+        rnn_input: "theta" (u = measured angles, docs/model.md §5) or "error" (u = e).
         angle_bound, velocity_bound: |theta| (rad) and |thd| (rad/s) past which a rollout
             is declared diverged.
         need_d: compute StepSignals.d (four more elementwise operations a step).
@@ -140,14 +140,14 @@ class ClosedLoop:
 
     def __init__(
         self,
-        model: BipedModel,
+        model: RobotModel,
         controller: ComputedTorquePD,
         reference: Tensor,
         batch: int = 1,
         faults: FaultSet | None = None,
         compensator: RNNCompensator | None = None,
         use_rnn: Tensor | bool = True,
-        plant_model: BipedModel | None = None,
+        plant_model: RobotModel | None = None,
         seeds: Tensor | None = None,
         rnn_input: str = "theta",
         angle_bound: float = 100.0,
@@ -155,25 +155,39 @@ class ClosedLoop:
         need_d: bool = False,
     ):
         B = batch
+        if not isinstance(model, RobotModel):
+            raise ValueError(f"model must be a RobotModel (rnnctl.BipedModel, rnnctl.load_mjcf(...), or a subclass "
+                             f"of rnnctl.RobotModel), got {type(model).__name__}")
+        n = model.n
         fk = {"dtype": model.dtype, "device": model.device}
         if not isinstance(B, int) or B < 1:
             raise ValueError(f"batch must be a positive integer, got {B!r}")
         if rnn_input not in ("theta", "error"):
             raise ValueError(f"rnn_input must be 'theta' or 'error', got {rnn_input!r}")
-        faults = faults if faults is not None else FaultSet([], B, **fk)
+        if controller.model.n != n:
+            raise ValueError(f"the controller's model has {controller.model.n} joints, the loop's {n}")
+        base = plant_model if plant_model is not None else model
+        if base.n != n or base.n_links != model.n_links:
+            raise ValueError(f"plant_model has {base.n} joints and {base.n_links} links, the nominal model {n} and "
+                             f"{model.n_links}: they must describe the same robot")
+        faults = faults if faults is not None else FaultSet([], B, **fk, robot=model)
         if faults.batch != B:
             raise ValueError(f"faults were built for batch {faults.batch}, the rollout has batch {B}")
+        if faults.n != n or faults.n_links != model.n_links:
+            raise ValueError(f"faults were built for a robot of {faults.n} joints and {faults.n_links} links, the loop's "
+                             f"{model.name} has {n} and {model.n_links}: build the FaultSet with robot=model")
         if compensator is not None:
-            if compensator.batch != B or compensator.n_u != 6 or compensator.n_y != 6:
-                raise ValueError(f"compensator must have n_u = n_y = 6 and batch = {B}; got n_u={compensator.n_u}, "
-                                 f"n_y={compensator.n_y}, batch={compensator.batch}")
+            if compensator.batch != B or compensator.n_u != n or compensator.n_y != n:
+                raise ValueError(f"compensator must have n_u = n_y = {n} (the joints of {model.name}) and batch = {B}; "
+                                 f"got n_u={compensator.n_u}, n_y={compensator.n_y}, batch={compensator.batch}")
             if compensator.V.dtype != model.dtype or compensator.V.device != model.device:
                 raise ValueError(f"compensator is {compensator.V.dtype} on {compensator.V.device}, the model "
                                  f"{model.dtype} on {model.device}; build both alike")
         controller.check_batch(B)
         ref = torch.as_tensor(reference, **fk)
-        if ref.ndim != 2 or ref.shape[1] != 6 or ref.shape[0] < 3:
-            raise ValueError(f"the reference table must have shape (steps + 2, 6), got {tuple(ref.shape)}")
+        if ref.ndim != 2 or ref.shape[1] != n or ref.shape[0] < 3:
+            raise ValueError(f"the reference table must have shape (steps + 2, {n}) for {model.name}, "
+                             f"got {tuple(ref.shape)}")
         if not bool(torch.isfinite(ref).all()):
             raise ValueError("the reference trajectory contains non-finite values")
         seeds_t = torch.arange(B, dtype=torch.int64) if seeds is None else torch.as_tensor(seeds, dtype=torch.int64)
@@ -184,25 +198,27 @@ class ClosedLoop:
             rnn_on.zero_()
 
         self.model, self.controller, self.faults, self.compensator = model, controller, faults, compensator
-        self.ref, self.batch, self.dt, self.fk = ref, B, controller.dt, fk
+        self.ref, self.batch, self.n, self.dt, self.fk = ref, B, n, controller.dt, fk
         self.steps = ref.shape[0] - 2
         self.seeds = seeds_t.to(model.device)
         self.rnn_on = rnn_on
         self.rnn_input, self.need_d = rnn_input, bool(need_d)
         self.angle_bound, self.dtheta_max = float(angle_bound), float(velocity_bound) * self.dt  # rad, rad per step
-        self.base = plant_model if plant_model is not None else model
+        self.base = base
         self.plant_is_nominal = plant_model is None
-        self.sensed = faults.has_sensor_faults  # else theta_m is theta and the trig terms are shared
-        self._C_k, self._h_k = self.base.link_terms()
+        self.sensed = faults.has_sensor_faults  # else theta_m is theta and the nominal terms are the true ones
         self._change_times = faults.change_times("model")
         self._phases: dict[int, _Phase] = {}
-        self._zeros = torch.zeros(B, 6, **fk)
+        self._zeros = torch.zeros(B, n, **fk)
 
     # ------------------------------------------------------------------ state
     def init_state(self, theta0: Tensor | None = None) -> LoopState:
-        """The robot at rest at theta0 ((6,) or (B, 6) rad; default theta_d(0)):
+        """The robot at rest at theta0 ((n,) or (B, n) rad; default theta_d(0)):
         theta(-1) = theta(0), e(-1) = e(0)."""
-        theta = (self.ref[1] if theta0 is None else torch.as_tensor(theta0, **self.fk)).expand(self.batch, 6).clone()
+        theta0 = self.ref[1] if theta0 is None else torch.as_tensor(theta0, **self.fk)
+        if theta0.shape[-1:] != (self.n,) or theta0.ndim > 2:
+            raise ValueError(f"theta0 must have shape ({self.n},) or ({self.batch}, {self.n}), got {tuple(theta0.shape)}")
+        theta = theta0.expand(self.batch, self.n).clone()
         if not bool(torch.isfinite(theta).all()):
             raise ValueError("theta0 contains non-finite values")
         theta_m = self._measure(0, theta)
@@ -213,7 +229,7 @@ class ClosedLoop:
                          torch.full((self.batch,), -1, dtype=torch.int64, device=self.model.device), 0)
 
     def rnn_input_of(self, state: LoopState) -> Tensor:
-        """u(k) of the compensator at this state (B, 6)."""
+        """u(k) of the compensator at this state (B, n)."""
         return state.theta_m if self.rnn_input == "theta" else state.e
 
     def _measure(self, k: int | Tensor, theta: Tensor) -> Tensor:
@@ -231,15 +247,12 @@ class ClosedLoop:
 
     def phase_at(self, t: float | Tensor) -> _Phase:
         """The true robot and actuator gains at time t (s). A 0-d tensor t gives the gated
-        form of every term (no branch on time; the compiled loop's, see rnnctl.compiled)."""
+        form of every term (no branch on time; the compiled loop's, see rnnctl.sim.compiled)."""
         scale = self.faults.mass_scale(t)
-        if scale is None:
-            return _Phase(self.base.c, self.base.h, self.faults.actuator_gain(t), self.plant_is_nominal)
-        return _Phase(torch.einsum("bk,...kij->bij", scale, self._C_k), torch.einsum("bk,...ki->bi", scale, self._h_k),
-                      self.faults.actuator_gain(t), False)
+        return _Phase(scale, self.faults.actuator_gain(t), self.plant_is_nominal and scale is None)
 
     def reference_rows(self, k: int) -> tuple[Tensor, Tensor, Tensor]:
-        """theta_d(k-1), theta_d(k), theta_d(k+1) (6,) each: rows k..k+2 of the table (which
+        """theta_d(k-1), theta_d(k), theta_d(k+1) (n,) each: rows k..k+2 of the table (which
         starts at k = -1)."""
         return self.ref[k], self.ref[k + 1], self.ref[k + 2]
 
@@ -257,7 +270,7 @@ class ClosedLoop:
                 rows: Tensor | None = None) -> tuple[LoopState, StepSignals]:
         """The step's body, given the phase of step k. k is an int (eager) or a 0-d int64
         tensor (compiled: then nothing here depends on its value but tensors, and ``rows``,
-        the (3, 6) reference rows theta_d(k-1..k+1), must be given; None: from the table)."""
+        the (3, n) reference rows theta_d(k-1..k+1), must be given; None: from the table)."""
         dt, ctl, comp = self.dt, self.controller, self.compensator
         t = self.time_of(k)
         # theta_d(k-1), theta_d(k), theta_d(k+1)
@@ -269,21 +282,17 @@ class ClosedLoop:
         else:
             y_hat = y_used = self._zeros
         thd = backward_velocity(s.theta, s.theta_prev, dt)
-        trig = angle_terms(s.theta)
-        nominal = ctl.nominal_terms(s.theta_m, s.theta_m_prev, None if self.sensed else trig)
+        nominal = ctl.nominal_terms(s.theta_m, s.theta_m_prev)
         tau0, tauc = ctl.torques(s.theta_m, s.theta_m_prev, ref_next, ref_now, ref_prev, s.e, s.e_prev,
                                  y_used if comp is not None else None, terms=nominal)
         tau = tau0 + tauc if ph.gain is None else ph.gain * (tau0 + tauc)
         # ---- Step 5: the true plant (Eq. 11) with the faults active now
         if ph.nominal_plant and not self.sensed:
-            M, Cthd, G = nominal  # the same robot at the same state: reuse, bit for bit
+            true = nominal  # the same robot at the same state: reuse, bit for bit
         else:
-            M, Cthd, G = dynamics_terms(ph.c, ph.h, s.theta, thd, trig)
-        rhs = tau - Cthd - G
-        ext = self.faults.external_torque(t, s.theta, thd, M)
-        if ext is not None:
-            rhs = rhs - ext
-        theta_next = advance(s.theta, s.theta_prev, M, rhs, dt)
+            true = self.base.loop_terms(s.theta, thd, ph.link_scale)
+        ext = self.faults.external_torque(t, s.theta, thd, true[0])  # the nonlinear fault needs the true M
+        theta_next = plant_step(self.base, s.theta, s.theta_prev, tau, dt, ext, terms=true)
         # Divergence: non-finite (NaN fails every comparison) or past the bounds; such rollouts
         # freeze at theta(k).
         ok = ((theta_next.abs() <= self.angle_bound) & ((theta_next - s.theta).abs() <= self.dtheta_max)).all(-1)

@@ -1,11 +1,11 @@
 """The closed-loop step compiled by ``torch.compile`` (``sim.compile``), and when to use it.
 
-:class:`CompiledStep` wraps a :class:`~rnnctl.loop.ClosedLoop` and runs the same code,
+:class:`CompiledStep` wraps a :class:`~rnnctl.sim.loop.ClosedLoop` and runs the same code,
 ``ClosedLoop.advance``, traced once into one graph by dynamo and compiled by inductor's CPU
 backend (C++). Nothing in the step depends on a Python number but the static configuration:
 
 * the step k enters as a 0-d int64 tensor and the reference rows theta_d(k-1..k+1) as a
-  (3, 6) slice; the time t = k Ts is a float64 tensor, and every fault is applied in its
+  (3, n) slice; the time t = k Ts is a float64 tensor, and every fault is applied in its
   gated form (``Fault.phase`` is "mixed" for a tensor t; a gate of 1 or 0 is exact, so this
   is the eager loop's arithmetic);
 * the small matrix products, the 6 x 6 Cholesky solve and the RTRL recursion switch to the
@@ -159,7 +159,7 @@ class CompiledStep:
 
     def __call__(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
         B, dtype, steps = self.loop.batch, self.loop.fk["dtype"], self.loop.steps
-        if s.theta.shape != (B, 6) or s.theta.dtype != dtype or not 0 <= k < steps:
+        if s.theta.shape != (B, self.loop.n) or s.theta.dtype != dtype or not 0 <= k < steps:
             raise ValueError(f"CompiledStep: a state of this loop ({B} rollouts, {dtype}) and 0 <= k < {steps} "
                              f"are needed; got theta {tuple(s.theta.shape)} {s.theta.dtype} at k = {k}")
         args = (self._pack(s), self._k[k], self.loop.ref[k:k + 3])
@@ -188,7 +188,7 @@ class CompiledStep:
 
 
 class Stepper:
-    """The step :func:`rnnctl.rollout.simulate` calls: ``loop.step``, or the compiled step
+    """The step :func:`rnnctl.sim.rollout.simulate` calls: ``loop.step``, or the compiled step
     where ``setting`` asks for it (:func:`choose_compile`) and it can work. Where it cannot
     (no C++ compiler, ``check_autograd``, or a first, compiling call that raises: nothing has
     run then, the state is unchanged) one line on stderr says so and the run goes on eagerly.

@@ -1,8 +1,8 @@
-"""Batched closed-loop rollouts: the driver around :class:`rnnctl.loop.ClosedLoop`.
+"""Batched closed-loop rollouts: the driver around :class:`rnnctl.sim.loop.ClosedLoop`.
 
-Shape legend: B batch (rollouts), T recorded samples, n = 6 joints.
+Shape legend: B batch (rollouts), T recorded samples, n joints.
 
-:func:`simulate` builds a :class:`~rnnctl.loop.ClosedLoop`, steps it ``steps`` times, and does
+:func:`simulate` builds a :class:`~rnnctl.sim.loop.ClosedLoop`, steps it ``steps`` times, and does
 around it what a run needs: recording signals, accumulating the metrics, checkpoints, a
 progress bar, packing the result. The step itself (the paper's Steps 1-6) is in loop.py.
 
@@ -20,10 +20,10 @@ from typing import Callable, Iterable
 import torch
 from torch import Tensor
 
-from .biped import BipedModel
-from .compensator import RNNCompensator
+from ..control.compensator import RNNCompensator
+from ..control.controller import ComputedTorquePD
+from ..robots.base import RobotModel
 from .compiled import Stepper, normalize_setting
-from .controller import ComputedTorquePD
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
@@ -38,10 +38,10 @@ class RolloutResult:
     """What :func:`simulate` returns.
 
     times: (T,) s, the time of each recorded sample (k Ts for the recorded k).
-    signals: name -> (T, B, 6) tensors (alpha, guard_count: (T, B)); see SIGNALS and
-        :class:`~rnnctl.loop.StepSignals` for their meaning and units.
+    signals: name -> (T, B, n) tensors (alpha, guard_count: (T, B)); see SIGNALS and
+        :class:`~rnnctl.sim.loop.StepSignals` for their meaning and units.
     diverged: (B,) bool; diverged_step: (B,) int64, the step k whose theta(k+1) broke (-1: none).
-    metrics: one dict per rollout (see rnnctl.metrics), diverged and diverged_step included.
+    metrics: one dict per rollout (see rnnctl.sim.metrics), diverged and diverged_step included.
     guard_count: (B,) Eq. 23 guard fallbacks per rollout.
     wall_time: s spent in the loop (with compile_s when compiled).
     final_state: the LoopState after the last step (theta(steps), ...).
@@ -68,12 +68,12 @@ class RolloutResult:
 class _Recorder:
     """Preallocated (T, B, ...) buffers for the recorded signals, every ``every``-th step."""
 
-    def __init__(self, names: tuple[str, ...], steps: int, every: int, batch: int, fk: dict):
+    def __init__(self, names: tuple[str, ...], steps: int, every: int, batch: int, fk: dict, joints: int = 6):
         self.every, self.count = every, 0
         n = (steps + every - 1) // every
         self.buf = {}
         for name in names:
-            shape = (n, batch) if name in ("alpha", "guard_count") else (n, batch, 6)
+            shape = (n, batch) if name in ("alpha", "guard_count") else (n, batch, joints)
             dtype = torch.int64 if name == "guard_count" else fk["dtype"]
             self.buf[name] = torch.zeros(shape, dtype=dtype, device=fk["device"])
 
@@ -114,7 +114,7 @@ def _progress_bar(total: int, start: int, enabled: bool | None):
 
 
 def simulate(
-    model: BipedModel,
+    model: RobotModel,
     controller: ComputedTorquePD,
     trajectory: Trajectory | Tensor,
     steps: int,
@@ -123,7 +123,7 @@ def simulate(
     compensator: RNNCompensator | None = None,
     use_rnn: Tensor | bool = True,
     theta0: Tensor | None = None,
-    plant_model: BipedModel | None = None,
+    plant_model: RobotModel | None = None,
     seeds: Tensor | Iterable[int] | None = None,
     rnn_input: str = "theta",
     record: Iterable[str] = DEFAULT_RECORD,
@@ -140,17 +140,17 @@ def simulate(
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
 
     Args:
-        model: the nominal robot (the controller's model).
+        model: the nominal robot (the controller's model), any RobotModel of n joints.
         controller: computed-torque PD (its gains may be per rollout or per joint).
-        trajectory: a Trajectory, or a (steps + 2, 6) table of theta_d at k = -1..steps (rad).
+        trajectory: a Trajectory, or a (steps + 2, n) table of theta_d at k = -1..steps (rad).
         batch: B.
-        faults: disturbances and faults (a FaultSet built for this batch); None: none.
+        faults: disturbances and faults (a FaultSet built for this batch and robot); None: none.
         compensator: an RNNCompensator with ``batch == B`` (None: PD alone everywhere). Its
             histories and sensitivities (not its weights) are reset at the start, with
             u(-1) = u(0), since the robot starts at rest: a compensator reused for a second
             episode starts clean and keeps what it learned.
         use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
-        theta0: (6,) or (B, 6) initial angles (rad), at rest; default: the trajectory's start.
+        theta0: (n,) or (B, n) initial angles (rad), at rest; default: the trajectory's start.
         plant_model: the true robot before faults (default: the nominal one).
         seeds: (B,) integer seeds of the rollouts' measurement noise.
         rnn_input: "theta" (u = measured angles) or "error" (u = e).
@@ -166,7 +166,7 @@ def simulate(
         start_state: such a state: continue from it (same arguments otherwise) to ``steps``;
             the result equals the uninterrupted run's bit for bit.
         compile: "auto" (default), "true"/True or "false"/False: run the step compiled by
-            torch.compile (rnnctl.compiled; "auto" only where that is estimated to pay, see
+            torch.compile (rnnctl.sim.compiled; "auto" only where that is estimated to pay, see
             choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
             ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
     """
@@ -181,17 +181,22 @@ def simulate(
     if unknown:
         raise ValueError(f"unknown signal(s) {sorted(unknown)} in record; choose from {SIGNALS}")
     B = batch
+    if not isinstance(model, RobotModel):
+        raise ValueError(f"model must be a RobotModel (rnnctl.BipedModel, rnnctl.load_mjcf(...), or a subclass of "
+                         f"rnnctl.RobotModel), got {type(model).__name__}")
+    n = model.n
     fk = {"dtype": model.dtype, "device": model.device}
     ref = trajectory.table(steps, dt, **fk) if isinstance(trajectory, Trajectory) else torch.as_tensor(trajectory, **fk)
-    if ref.shape != (steps + 2, 6):
-        raise ValueError(f"the reference table must have shape (steps + 2, 6) = ({steps + 2}, 6), got {tuple(ref.shape)}")
+    if ref.shape != (steps + 2, n):
+        raise ValueError(f"the reference table must have shape (steps + 2, n) = ({steps + 2}, {n}) for {model.name}, "
+                         f"got {tuple(ref.shape)}")
     if seeds is not None and not isinstance(seeds, Tensor):
         seeds = list(seeds)
     loop = ClosedLoop(model, controller, ref, B, faults, compensator, use_rnn, plant_model, seeds, rnn_input,
                       angle_bound, velocity_bound, need_d="d" in record)
     state = loop.init_state(theta0)
-    rec = _Recorder(record, steps, record_every, B, fk)
-    metrics = TrackingMetrics(loop.faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol)
+    rec = _Recorder(record, steps, record_every, B, fk, n)
+    metrics = TrackingMetrics(loop.faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol, n=n)
     k0, wall0 = 0, 0.0
     if start_state is not None:
         k0, wall0 = _resume(start_state, B, steps, state, rec, metrics, compensator)

@@ -51,7 +51,7 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from . import ops
+from .. import ops
 
 LAWS = ("conic", "nlms", "fixed")
 INITS = ("paper", "zero_output")

@@ -1,6 +1,6 @@
 """Discrete computed-torque PD control and the RNN's error filter (paper Eq. 12-16).
 
-Shape legend: B batch (rollouts), n = 6 joints.
+Shape legend: B batch (rollouts), n joints.
 
 With ``e = theta_d - theta`` (rad) and dimensionless discrete gains KP, KD::
 
@@ -9,8 +9,8 @@ With ``e = theta_d - theta`` (rad) and dimensionless discrete gains KP, KD::
     tauc(k) = Mn Ts^-2 yhat(k)                                                   (14)
     r(k)    = e(k+1) + (KP + KD - 2) e(k) + (1 - KD) e(k-1)                      (15)
 
-(Eq. 13's second ``K_P`` is read as ``K_D``, MODEL.md §3.) Mn, Cn, Gn come from the *nominal*
-model; thd(k) is the backward difference of Eq. 10. With the nominal model exact,
+(Eq. 13's second ``K_P`` is read as ``K_D``, docs/model.md §3.) Mn, Cn, Gn come from the *nominal*
+model (any :class:`~rnnctl.robots.base.RobotModel`); thd(k) is the backward difference of Eq. 10. With the nominal model exact,
 ``r(k) = d(k) - yhat(k)`` with ``d(k) = Ts^2 M^-1 (D + F)``.
 
 The error dynamics ``z^2 + (KP + KD - 2) z + (1 - KD)`` (Eq. 16) are stable iff (Jury)
@@ -23,8 +23,8 @@ import math
 import torch
 from torch import Tensor
 
-from . import ops
-from .biped import BipedModel, dynamics_terms
+from .. import ops
+from ..robots.base import RobotModel
 from .plant import backward_velocity
 
 JURY_REGION = "KP > 0, 0 < KD < 2 and KP + 2 KD < 4"
@@ -77,10 +77,10 @@ def filtered_error(e_next: Tensor, e: Tensor, e_prev: Tensor, kp, kd) -> Tensor:
     return e_next + (kp + kd - 2) * e + (1 - kd) * e_prev
 
 
-def _gain_tensor(name: str, g, fk) -> Tensor:
+def _gain_tensor(name: str, g, fk, n: int) -> Tensor:
     t = torch.as_tensor(g, **fk)
-    if t.ndim > 2 or (t.ndim == 2 and t.shape[-1] != 6):
-        raise ValueError(f"{name} must be a float, a (B,) tensor (one gain per rollout) or a (B, 6) / (1, 6) "
+    if t.ndim > 2 or (t.ndim == 2 and t.shape[-1] != n):
+        raise ValueError(f"{name} must be a float, a (B,) tensor (one gain per rollout) or a (B, {n}) / (1, {n}) "
                          f"tensor (per rollout and joint), got shape {tuple(t.shape)}")
     return t
 
@@ -92,31 +92,35 @@ class ComputedTorquePD:
         model: the nominal robot the controller believes in (faults do not change it).
         dt: sampling period Ts, s.
         kp, kd: dimensionless discrete gains, each a float (shared), a (B,) tensor (one per
-            rollout) or a (B, 6) / (1, 6) tensor (per rollout and joint; (1, 6): per joint,
+            rollout) or a (B, n) / (1, n) tensor (per rollout and joint; (1, n): per joint,
             shared by the batch). A 1-D tensor is always per rollout: per-joint gains are
-            (1, 6). Rejected outside the Jury region; :meth:`check_batch` checks the shapes
+            (1, n). Rejected outside the Jury region; :meth:`check_batch` checks the shapes
             against a batch.
     """
 
-    def __init__(self, model: BipedModel, dt: float, kp: float | Tensor, kd: float | Tensor):
+    def __init__(self, model: RobotModel, dt: float, kp: float | Tensor, kd: float | Tensor):
+        if not isinstance(model, RobotModel):
+            raise ValueError(f"model must be a RobotModel (rnnctl.BipedModel, rnnctl.load_mjcf(...), or a subclass "
+                             f"of rnnctl.RobotModel), got {type(model).__name__}")
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt (the sampling period Ts) must be a positive number of seconds, got {dt!r}")
         fk = {"dtype": model.dtype, "device": model.device}
-        self.kp, self.kd = _gain_tensor("kp", kp, fk), _gain_tensor("kd", kd, fk)
+        self.kp, self.kd = _gain_tensor("kp", kp, fk, model.n), _gain_tensor("kd", kd, fk, model.n)
         check_jury(self.kp.cpu(), self.kd.cpu())
         self.model, self.dt = model, float(dt)
 
     def check_batch(self, batch: int) -> None:
         """Raise ValueError unless the gains fit a batch of ``batch`` rollouts."""
+        n = self.model.n
         for name, g in (("kp", self.kp), ("kd", self.kd)):
             if g.ndim == 1 and g.shape[0] != batch:
                 raise ValueError(f"{name} has shape {tuple(g.shape)}: a 1-D gain is one per rollout and needs "
-                                 f"shape ({batch},); for per-joint gains pass shape (1, 6) or ({batch}, 6)")
+                                 f"shape ({batch},); for per-joint gains pass shape (1, {n}) or ({batch}, {n})")
             if g.ndim == 2 and g.shape[0] not in (1, batch):
-                raise ValueError(f"{name} has shape {tuple(g.shape)}; per-joint gains need (1, 6) or ({batch}, 6)")
+                raise ValueError(f"{name} has shape {tuple(g.shape)}; per-joint gains need (1, {n}) or ({batch}, {n})")
 
     @classmethod
-    def from_frequency(cls, model: BipedModel, dt: float, omega_n: float, zeta: float = 1.0) -> "ComputedTorquePD":
+    def from_frequency(cls, model: RobotModel, dt: float, omega_n: float, zeta: float = 1.0) -> "ComputedTorquePD":
         """Gains from a closed-loop natural frequency (rad/s) and damping (see gains_from_frequency)."""
         return cls(model, dt, *gains_from_frequency(omega_n, zeta, dt))
 
@@ -133,32 +137,37 @@ class ComputedTorquePD:
         e: Tensor,
         e_prev: Tensor,
         y_hat: Tensor | None = None,
-        terms: tuple[Tensor, Tensor, Tensor] | None = None,
+        terms: tuple[Tensor, tuple[Tensor, ...]] | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """tau0(k) and tauc(k) (B, 6), N m, Eq. 13-14.
+        """tau0(k) and tauc(k) (B, n), N m, Eq. 13-14.
 
-        theta, theta_prev: measured theta(k), theta(k-1) (B, 6), rad.
-        theta_d_next, theta_d, theta_d_prev: theta_d(k+1), theta_d(k), theta_d(k-1) (6,) or (B, 6).
-        e, e_prev: e(k), e(k-1) (B, 6), rad.
-        y_hat: (B, 6) the RNN output in joint-increment units (rad per step); None: tauc = 0.
-        terms: optional nominal (Mn, Cn thd, Gn) at (theta, thd), if the caller has them.
+        theta, theta_prev: measured theta(k), theta(k-1) (B, n), rad.
+        theta_d_next, theta_d, theta_d_prev: theta_d(k+1), theta_d(k), theta_d(k-1) (n,) or (B, n).
+        e, e_prev: e(k), e(k-1) (B, n), rad.
+        y_hat: (B, n) the RNN output in joint-increment units (rad per step); None: tauc = 0.
+        terms: optional nominal (Mn, bias parts) at (theta, thd) (:meth:`nominal_terms`).
         """
         kp, kd = self._gain(self.kp), self._gain(self.kd)
         if terms is None:
             terms = self.nominal_terms(theta, theta_prev)
-        Mn, Cn, Gn = terms
+        Mn, bias_parts = terms
         incr = theta_d_next - 2 * theta_d + theta_d_prev + kp * e + kd * (e - e_prev)  # rad per step
         if y_hat is not None:
             incr = torch.stack((incr, y_hat.expand_as(incr)), dim=-1)  # one product with Mn for both
             both = ops.matmul(Mn, incr) / (self.dt * self.dt)
-            return both[..., 0] + Cn + Gn, both[..., 1]
-        tau0 = ops.matvec(Mn, incr) / (self.dt * self.dt) + Cn + Gn
-        return tau0, torch.zeros_like(tau0)
+            tau0, tauc = both[..., 0], both[..., 1]
+        else:
+            tau0 = ops.matvec(Mn, incr) / (self.dt * self.dt)
+            tauc = None
+        for part in bias_parts:  # + Cn thd + Gn (or the whole bias): the order the model gives
+            tau0 = tau0 + part
+        return tau0, (torch.zeros_like(tau0) if tauc is None else tauc)
 
-    def nominal_terms(self, theta: Tensor, theta_prev: Tensor, trig=None) -> tuple[Tensor, Tensor, Tensor]:
-        """Mn, Cn thd, Gn of the nominal model at the measured state (thd by Eq. 10)."""
+    def nominal_terms(self, theta: Tensor, theta_prev: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """Mn and the nominal bias Cn thd + Gn (as the model's parts, RobotModel.loop_terms) at
+        the measured state (thd by Eq. 10)."""
         thd = backward_velocity(theta, theta_prev, self.dt)
-        return dynamics_terms(self.model.c, self.model.h, theta, thd, trig)
+        return self.model.loop_terms(theta, thd)
 
     def filtered_error(self, e_next: Tensor, e: Tensor, e_prev: Tensor) -> Tensor:
         """r(k) of Eq. 15 with this controller's gains (see :func:`filtered_error`)."""

@@ -1,9 +1,9 @@
 """The experiment runner behind ``train_sim.py``: config -> batch -> outputs.
 
 :func:`run` is a plain function (tests call it directly): it builds the batch of the config
-(rnnctl.batch: one rollout per sweep combination), simulates it, labels failures, summarizes
+(rnnctl.experiments.batch: one rollout per sweep combination), simulates it, labels failures, summarizes
 per group of seeds, and writes into the run directory ``metrics.json``, ``rollout.npz`` and the
-figures (rnnctl.io, rnnctl.plots), then prints the table of groups.
+figures (rnnctl.experiments.io, rnnctl.experiments.plots), then prints the table of groups.
 """
 from __future__ import annotations
 
@@ -16,12 +16,12 @@ import torch
 from omegaconf import OmegaConf
 
 from .batch import Batch, build
-from .compiled import choose_compile
+from ..sim.compiled import choose_compile
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
                  save_signals, write_json, write_text)
-from .metrics import batch_summary, group_summary, label_failures
-from .threads import choose_threads
+from ..sim.metrics import batch_summary, group_summary, label_failures
+from ..sim.threads import choose_threads
 
 
 def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_jobs: int = 1) -> dict:
@@ -36,7 +36,7 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     if (out / "metrics.json").exists() and not cfg.overwrite:
         raise ConfigError(f"{out} already holds the results of a run; choose another hydra.run.dir or pass overwrite=true")
     batch = build(cfg)
-    # Per job (joblib reuses worker processes), from the batch size (rnnctl/threads.py).
+    # Per job (joblib reuses worker processes), from the batch size (rnnctl/sim/threads.py).
     torch.set_num_threads(choose_threads(cfg.sim.threads, batch.size, concurrent_jobs))
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)

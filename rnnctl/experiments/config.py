@@ -6,6 +6,7 @@ dataclasses, so a bad value fails before any work with a ConfigError naming the 
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
@@ -14,11 +15,13 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from .compensator import INITS, LAWS
-from .controller import JURY_REGION, gains_from_frequency, in_jury_region
-from .faults import FAULT_TYPES, make_fault
-from .rollout import DEFAULT_RECORD, SIGNALS
-from .trajectory import GAIT_AMPLITUDE, THETA0_PAPER
+from ..control.compensator import INITS, LAWS
+from ..control.controller import JURY_REGION, gains_from_frequency, in_jury_region
+from ..sim.faults import FAULT_TYPES, make_fault
+from ..sim.rollout import DEFAULT_RECORD, SIGNALS
+from ..robots import ROBOTS, make_robot
+from ..sim.faults import RobotSpec
+from ..sim.trajectory import GAIT_AMPLITUDE, THETA0_PAPER
 
 CONTROLLERS = ("pd", "pd_rnn")
 TRAJECTORIES = ("gait", "hold", "file")
@@ -42,17 +45,69 @@ def _finite_pos(x) -> bool:
 
 @dataclass
 class RobotConfig:
-    """The true robot. The controller always uses Table 1 (the nominal model)."""
+    """The robot (the controller's nominal model) and its per-robot defaults (configs/robot/).
 
-    name: str = "paper"  # Table 1 of the paper
-    # Per-link factors (links 1..6) on m_i and I_i of the *true* plant from t = 0: a model error
-    # the controller does not know about. 1 = exact nominal model.
-    mass_scale: list[float] = field(default_factory=lambda: [1.0] * 6)
+    The true plant is the same robot, with mass_scale and the faults on top."""
+
+    # biped (the paper's Table 1, closed form; 'paper' is the same) | two_link | panda | iiwa14 |
+    # biped_mjcf (the biped through the generic rigid-body algorithm) | mjcf (robot.path) | menagerie
+    name: str = "biped"
+    path: str = ""  # robot=mjcf: an MJCF or URDF file; robot=menagerie: a Menagerie model (its directory)
+    damping: bool = False  # an MJCF robot's nominal model includes the file's joint damping
+    # The start posture (rad, one per joint; null: the file's 'home' keyframe) and the default
+    # gait around it: amplitudes (rad per joint; null: 0.2 rad on each) and period (s).
+    home: Optional[list[float]] = field(default_factory=lambda: list(THETA0_PAPER))
+    gait_amplitude: Optional[list[float]] = field(default_factory=lambda: list(GAIT_AMPLITUDE))
+    gait_period: float = 2.5
+    omega_n: float = 20.0  # rad/s, the default closed-loop natural frequency of the PD (controller.omega_n)
+    # The friction of the fault sets written for any robot (faults/arm_case2.yaml): Coulomb
+    # (N m) and viscous (N m s/rad). Eq. 11 is explicit in the friction, so Ts viscous must stay
+    # well below 2 lambda_min(M) (the lightest joint's inertia, kg m^2).
+    friction_coulomb: float = 0.5
+    friction_viscous: float = 2.0
+    # Per-link factors on m_i and I_i of the *true* plant from t = 0: a model error the
+    # controller does not know about. Empty or all 1: the exact nominal model.
+    mass_scale: list[float] = field(default_factory=list)
 
     def __post_init__(self):
-        _need(self.name == "paper", f"robot.name: only 'paper' (Table 1) is defined, got {self.name!r}")
-        _need(len(self.mass_scale) == 6 and all(_finite_pos(s) for s in self.mass_scale),
-              f"robot.mass_scale must be 6 positive factors, got {list(self.mass_scale)}")
+        _need(self.name in ROBOTS, f"robot.name must be one of {list(ROBOTS)}, got {self.name!r}")
+        _need(self.name not in ("mjcf", "menagerie") or bool(self.path),
+              f"robot={self.name} needs robot.path=" + ("<an MJCF or URDF file>" if self.name == "mjcf"
+                                                       else "<a Menagerie model, e.g. universal_robots_ur5e>"))
+        _need(all(_finite_pos(s) for s in self.mass_scale),
+              f"robot.mass_scale must be positive factors, one per link, got {list(self.mass_scale)}")
+        _need(_finite_pos(self.gait_period), f"robot.gait_period must be > 0 s, got {self.gait_period}")
+        _need(_finite_pos(self.omega_n), f"robot.omega_n must be > 0 rad/s, got {self.omega_n}")
+        _need(self.friction_coulomb >= 0 and self.friction_viscous >= 0,
+              "robot.friction_coulomb and robot.friction_viscous must be >= 0")
+
+    def spec(self) -> "RobotSpecInfo":
+        """The robot's joints, links, home posture and limits (loaded once per process)."""
+        try:
+            return _robot_info(self.name, self.path, self.damping)
+        except (ValueError, ImportError) as err:
+            raise ConfigError(f"robot={self.name}: {err}") from None
+
+
+@dataclass(frozen=True)
+class RobotSpecInfo:
+    """What config validation needs of a robot, without keeping the model."""
+
+    faults: RobotSpec
+    home: tuple[float, ...] | None
+    joint_range: tuple[tuple[float, float], ...] | None
+
+    @property
+    def n(self) -> int:
+        return self.faults.n
+
+
+@functools.lru_cache(maxsize=16)
+def _robot_info(name: str, path: str, damping: bool) -> RobotSpecInfo:
+    m = make_robot(name, path, damping=damping)
+    home, rng = m.home(), m.joint_range()
+    return RobotSpecInfo(RobotSpec.of(m), None if home is None else tuple(home.tolist()),
+                         None if rng is None else tuple(map(tuple, rng.tolist())))
 
 
 @dataclass
@@ -62,7 +117,9 @@ class ControllerConfig:
 
     kp: Optional[float] = None
     kd: Optional[float] = None
-    omega_n: float = 20.0  # rad/s; with zeta = 1 and Ts = 5 ms: KP = 0.00906, KD = 0.181
+    # rad/s (configs/controller/pd.yaml takes the robot's robot.omega_n); the biped's 20 rad/s
+    # with zeta = 1 and Ts = 5 ms gives KP = 0.00906, KD = 0.181.
+    omega_n: float = 20.0
     zeta: float = 1.0
 
     def gains(self, dt: float) -> tuple[float, float]:
@@ -121,40 +178,61 @@ class RNNConfig:
 
 @dataclass
 class TrajectoryConfig:
-    """Reference theta_d(t). kind: gait (rnnctl's default, see rnnctl.trajectory) | hold | file."""
+    """Reference theta_d(t). kind: gait (rnnctl's default, see rnnctl.sim.trajectory) | hold | file.
+
+    theta0 and amplitude default to the robot's (configs/trajectory/*.yaml interpolate
+    robot.home and robot.gait_amplitude); null takes the robot file's home posture and 0.2 rad."""
 
     kind: str = "gait"
-    theta0: list[float] = field(default_factory=lambda: list(THETA0_PAPER))  # rad, the start posture
-    amplitude: list[float] = field(default_factory=lambda: list(GAIT_AMPLITUDE))  # rad, gait only
+    theta0: Optional[list[float]] = field(default_factory=lambda: list(THETA0_PAPER))  # rad, the start posture
+    amplitude: Optional[list[float]] = field(default_factory=lambda: list(GAIT_AMPLITUDE))  # rad, gait only
     period: float = 2.5  # s, gait only
-    path: str = ""  # kind=file: CSV or NPZ, time (s) + 6 angles (rad)
+    path: str = ""  # kind=file: CSV or NPZ, time (s) + one angle (rad) per joint
 
     def __post_init__(self):
         _need(self.kind in TRAJECTORIES, f"trajectory.kind must be one of {list(TRAJECTORIES)}, got {self.kind!r}")
-        _need(len(self.theta0) == 6 and all(math.isfinite(x) for x in self.theta0),
-              f"trajectory.theta0 must be 6 finite angles (rad), got {list(self.theta0)}")
-        _need(len(self.amplitude) == 6, f"trajectory.amplitude must be 6 angles (rad), got {list(self.amplitude)}")
+        _need(self.theta0 is None or (len(self.theta0) >= 1 and all(math.isfinite(x) for x in self.theta0)),
+              f"trajectory.theta0 must be finite angles (rad), one per joint, got {self.theta0}")
+        _need(self.amplitude is None or all(math.isfinite(x) for x in self.amplitude),
+              f"trajectory.amplitude must be finite angles (rad), one per joint, got {self.amplitude}")
         _need(_finite_pos(self.period), f"trajectory.period must be > 0 s, got {self.period}")
         _need(self.kind != "file" or bool(self.path), "trajectory=file needs trajectory.path=<CSV or NPZ file>")
+
+    def start(self, robot: RobotSpecInfo) -> list[float]:
+        """theta0, or the robot's home posture where it is null."""
+        if self.theta0 is not None:
+            return list(self.theta0)
+        if robot.home is None:
+            raise ConfigError("trajectory.theta0 is null and the robot has no home posture; give trajectory.theta0")
+        return list(robot.home)
+
+    def amplitudes(self, robot: RobotSpecInfo) -> list[float]:
+        return list(self.amplitude) if self.amplitude is not None else [0.2] * robot.n
 
 
 @dataclass
 class FaultsConfig:
     """Disturbances and faults: a list of {type: ..., parameters}; types are those of
-    rnnctl.faults (friction, mass, nonlinear, actuator, bias, sensor)."""
+    rnnctl.sim.faults (friction, mass, nonlinear, actuator, bias, sensor)."""
 
     name: str = "paper_case2"
     items: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self):
         for i, spec in enumerate(self.items):
-            spec = dict(spec)
-            kind = spec.pop("type", None)
+            kind = dict(spec).get("type")
             _need(kind in FAULT_TYPES, f"faults.items[{i}].type must be one of {sorted(FAULT_TYPES)}, got {kind!r}")
+
+    def check(self, robot: RobotSpec) -> None:
+        """ConfigError unless every item builds for this robot (its joints and links)."""
+        for i, spec in enumerate(self.items):
+            spec = dict(spec)
+            kind = spec.pop("type")
             try:
-                make_fault(kind, **spec).bind(1, {"dtype": torch.float64, "device": "cpu"})
+                make_fault(kind, **spec).bind(1, {"dtype": torch.float64, "device": "cpu"}, robot)
             except (ValueError, TypeError) as err:
-                raise ConfigError(f"faults.items[{i}] ({kind}): {err}") from None
+                raise ConfigError(f"faults.items[{i}] ({kind}) on {robot.name}: {err}; choose a fault set for this "
+                                  f"robot (faults=..., e.g. faults=none) or override the item") from None
 
 
 @dataclass
@@ -182,10 +260,10 @@ class SimConfig:
     device: str = "cpu"
     dtype: str = "float64"  # float64 | float32
     # torch intra-op threads for this job: auto (one below 256 rollouts, else the free cores
-    # shared among concurrent jobs; rnnctl/threads.py has the measurements), 0 (all cores) or n.
+    # shared among concurrent jobs; rnnctl/sim/threads.py has the measurements), 0 (all cores) or n.
     threads: str = "auto"
     # torch.compile the closed-loop step: auto (only where it pays: long runs of small
-    # batches; rnnctl/compiled.py has the measurements), true or false.
+    # batches; rnnctl/sim/compiled.py has the measurements), true or false.
     compile: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
@@ -258,6 +336,20 @@ class AppConfig:
     overwrite: bool = False  # allow writing into a run dir that already holds results
 
     def __post_init__(self):
+        robot = self.robot.spec()
+        n, L = robot.n, len(robot.faults.link_names)
+        _need(not self.robot.mass_scale or len(self.robot.mass_scale) == L,
+              f"robot.mass_scale must have one factor per link of {robot.faults.name} ({L}: "
+              f"{list(robot.faults.link_names)}), got {len(self.robot.mass_scale)}")
+        if self.trajectory.kind != "file":
+            th0 = self.trajectory.start(robot)
+            _need(len(th0) == n, f"trajectory.theta0 has {len(th0)} angles; {robot.faults.name} has {n} joints "
+                  f"{list(robot.faults.joint_names)} (set robot.home or trajectory.theta0)")
+            amp = self.trajectory.amplitudes(robot)
+            _need(self.trajectory.kind != "gait" or len(amp) == n,
+                  f"trajectory.amplitude has {len(amp)} angles; {robot.faults.name} has {n} joints (set "
+                  "robot.gait_amplitude or trajectory.amplitude)")
+        self.faults.check(robot.faults)
         if self.controller.kp is None:  # explicit gains were checked by ControllerConfig
             c = self.controller
             try:
@@ -372,7 +464,7 @@ def compose(*overrides: str, config_dir: str | None = None) -> AppConfig:
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    d = Path(config_dir) if config_dir else Path(__file__).resolve().parents[1] / "configs"
+    d = Path(config_dir) if config_dir else Path(__file__).resolve().parents[2] / "configs"
     if not (d / "config.yaml").is_file():
         raise ConfigError(f"no configs/config.yaml at {d}; pass config_dir= the project's configs folder")
     register_configs()

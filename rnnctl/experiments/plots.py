@@ -16,9 +16,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from .biped import LINK_NAMES, BipedModel  # noqa: E402
+from ..robots import BipedModel, RobotModel  # noqa: E402
 from .io import atomic_path  # noqa: E402
-from .metrics import group_key  # noqa: E402
+from ..sim.metrics import group_key  # noqa: E402
 
 COLORS = {"pd": "tab:red", "pd_rnn": "tab:blue", "ref": "k"}
 ONSET_STYLE = dict(color="0.55", ls=":", lw=0.9)
@@ -81,27 +81,46 @@ def _onset_lines(ax, specs, i, label: bool = False) -> None:
             first = False
 
 
-def _per_joint(res, specs, shown, out: Path, name: str, title: str, ylabel: str, draw, log: bool = False) -> Path:
-    """A 3 x 2 grid, one panel per joint; ``draw(ax, t, j)`` fills panel j."""
+def panel_titles(model: RobotModel | None, n: int) -> list[str]:
+    """One title per joint: the biped's by its links (joint i drives link i), others by joint."""
+    if model is None:
+        return [f"joint {j + 1}" for j in range(n)]
+    if isinstance(model, BipedModel):
+        return [f"link {j + 1} ({name})" for j, name in enumerate(model.link_names)]
+    return [f"joint {j + 1} ({name})" for j, name in enumerate(model.joint_names)]
+
+
+def _per_joint(res, specs, shown, out: Path, name: str, title: str, ylabel: str, draw, log: bool = False,
+               model: RobotModel | None = None) -> Path:
+    """A grid of two columns, one panel per joint; ``draw(ax, t, j)`` fills panel j."""
     t = host(res.times)
-    fig, axes = plt.subplots(3, 2, figsize=(10, 7.5), sharex=True)
+    n = res.signals["theta" if "theta" in res.signals else "e"].shape[-1]
+    rows, cols = (n + 1) // 2, (2 if n > 1 else 1)
+    fig, axes = plt.subplots(rows, cols, figsize=(10 if cols == 2 else 6, 2.5 * rows + 0.5), sharex=True,
+                             squeeze=False)
     ref_i = shown[-1][1] if shown else 0
+    titles = panel_titles(model, n)
     for j, ax in enumerate(axes.flat):
+        if j >= n:
+            ax.set_visible(False)
+            continue
         draw(ax, t, j)
         _onset_lines(ax, specs, ref_i, label=(j == 0))
-        ax.set_title(f"link {j + 1} ({LINK_NAMES[j]})", fontsize=9)
+        ax.set_title(titles[j], fontsize=9)
         ax.set_ylabel(ylabel)
         if log:
             ax.set_yscale("log")
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
+    for j, ax in enumerate(axes.flat):
+        if j >= n - cols:
+            ax.set_xlabel("time (s)")
+            ax.xaxis.set_tick_params(labelbottom=True)
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(title + "\n" + caption(res, specs, shown), fontsize=10)
     fig.tight_layout()
     return _save(fig, out / name)
 
 
-def fig_tracking(res, specs, out: Path) -> Path:
+def fig_tracking(res, specs, out: Path, model: RobotModel | None = None) -> Path:
     """Figs. 6 and 8: actual and desired joint angles."""
     shown = shown_rollouts(res, specs)
     th, thd = host(res.signals["theta"]), host(res.signals["theta_d"])
@@ -112,10 +131,10 @@ def fig_tracking(res, specs, out: Path) -> Path:
             ax.plot(t, th[:, i, j], color=COLORS[c], lw=1, label=c)
 
     return _per_joint(res, specs, shown, out, "fig6_8_tracking.png",
-                      "Actual and desired joint angles (cf. paper Figs. 6, 8)", "angle (rad)", draw)
+                      "Actual and desired joint angles (cf. paper Figs. 6, 8)", "angle (rad)", draw, model=model)
 
 
-def fig_squared_error(res, specs, out: Path) -> Path:
+def fig_squared_error(res, specs, out: Path, model: RobotModel | None = None) -> Path:
     """Figs. 7 and 9: squared tracking error, PD against PD+RNN."""
     shown = shown_rollouts(res, specs)
     e2 = host(res.signals["e"]) ** 2
@@ -126,14 +145,16 @@ def fig_squared_error(res, specs, out: Path) -> Path:
             ax.plot(t[k0:], _positive(e2[k0:, i, j]), color=COLORS[c], lw=0.9, label=c)
 
     return _per_joint(res, specs, shown, out, "fig7_9_squared_error.png",
-                      "Squared tracking error (cf. paper Figs. 7, 9)", "e^2 (rad^2)", draw, log=True)
+                      "Squared tracking error (cf. paper Figs. 7, 9)", "e^2 (rad^2)", draw, log=True, model=model)
 
 
-def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
-    """Fig. 10: the RNN's output against the true fault term for one link, and r(k)."""
+def fig_compensation(res, specs, out: Path, link: int = 4, model: RobotModel | None = None) -> Path | None:
+    """Fig. 10: the RNN's output against the true fault term for one joint (the paper's link 4;
+    the last joint of a robot with fewer), and r(k)."""
     shown = [i for c, i in shown_rollouts(res, specs) if c == "pd_rnn"]
     if not shown or not {"y_hat", "d", "r"} <= set(res.signals):
         return None
+    link = min(link, res.signals["y_hat"].shape[-1])
     i, t, j = shown[0], host(res.times), link - 1
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     a1.plot(t, host(res.signals["d"][:, i, j]), color="k", lw=1.2, label="true d(k) (fault + disturbance)")
@@ -146,7 +167,8 @@ def fig_compensation(res, specs, out: Path, link: int = 4) -> Path | None:
     for ax in (a1, a2):
         _onset_lines(ax, specs, i, label=ax is a1)
     a1.legend(fontsize=8)
-    fig.suptitle(f"Compensation and estimation error of the RNN, link {link} (cf. paper Fig. 10)\n"
+    what = panel_titles(model, res.signals["y_hat"].shape[-1])[j]
+    fig.suptitle(f"Compensation and estimation error of the RNN, {what} (cf. paper Fig. 10)\n"
                  + caption(res, specs, [("pd_rnn", i)]), fontsize=10)
     fig.tight_layout()
     return _save(fig, out / "fig10_compensation.png")
@@ -228,20 +250,25 @@ def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 2
     return _save(fig, out / "fig11_beta.png")
 
 
-def fig_posture(res, specs, model: BipedModel, out: Path, frames: int = 9) -> Path | None:
-    """A filmstrip of stick figures over the run: actual (solid) over the reference (dashed)."""
-    if "theta" not in res.signals or "theta_d" not in res.signals:
+def fig_posture(res, specs, model: RobotModel, out: Path, frames: int = 9) -> Path | None:
+    """A filmstrip of stick figures over the run: actual (solid) over the reference (dashed);
+    only for robots that can draw themselves (RobotModel.draw_points), projected on x-z."""
+    if "theta" not in res.signals or "theta_d" not in res.signals or not model.can_draw():
         return None
     shown = shown_rollouts(res, specs)
     c, i = shown[-1] if shown else ("pd", 0)
     T = res.times.shape[0]
     ks = np.linspace(0, T - 1, frames).astype(int)
     m = model.to(dtype=torch.float64, device="cpu")
-    pts = host(m.joint_positions(res.signals["theta"][ks, i].double().cpu()))  # (F, 8, 2) m
-    ref = host(m.joint_positions(res.signals["theta_d"][ks, i].double().cpu()))
+    pts = host(m.draw_points(res.signals["theta"][ks, i].double().cpu()))  # (F, P, 2) m
+    ref = host(m.draw_points(res.signals["theta_d"][ks, i].double().cpu()))
     fig, ax = plt.subplots(figsize=(13, 3.2))
-    chains = [[7, 0, 1, 2, 3], [2, 4, 5, 6]]  # stance toe-ankle-knee-hip-trunk; hip-knee-ankle-foot
-    span = 1.1
+    chains = m.draw_chains()
+    biped = isinstance(model, BipedModel)
+    lo, hi = min(float(pts[..., 1].min()), float(ref[..., 1].min()), 0.0), max(float(pts[..., 1].max()),
+                                                                             float(ref[..., 1].max()))
+    width = max(float(np.ptp(np.concatenate((pts[..., 0], ref[..., 0])))), 0.5)
+    span = 1.1 if biped else 1.2 * width
     for f, k in enumerate(ks):
         dx = f * span
         for c_ in chains:  # the reference wide and pale behind, the actual pose thin on top
@@ -249,19 +276,20 @@ def fig_posture(res, specs, model: BipedModel, out: Path, frames: int = 9) -> Pa
                     solid_capstyle="round", label="reference" if f == 0 and c_ is chains[0] else None)
             ax.plot(pts[f, c_, 0] + dx, pts[f, c_, 1], color=COLORS[c], lw=1.4, solid_capstyle="round",
                     label="actual" if f == 0 and c_ is chains[0] else None)
-        ax.text(dx, -0.32, f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
+        ax.text(dx, lo - 0.08 * (hi - lo + 0.5), f"t = {float(res.times[k]):.2f} s", ha="center", fontsize=8)
     ax.axhline(0, color="0.4", lw=0.8)
-    ax.plot([-0.5, 0.0], [0.9, 0.9], color="k", lw=2)  # scale bar
-    ax.text(-0.25, 0.94, "0.5 m", ha="center", fontsize=8)
+    ax.plot([-0.5, 0.0], [hi - 0.1, hi - 0.1], color="k", lw=2)  # scale bar
+    ax.text(-0.25, hi - 0.06, "0.5 m", ha="center", fontsize=8)
     ax.set_aspect("equal")
-    ax.set_ylim(-0.4, 1.05)
+    ax.set_ylim(lo - 0.15 * (hi - lo + 0.5), hi + 0.05)
     ax.axis("off")
     ax.legend(loc="upper right", fontsize=8, ncols=2)
     dev = float(np.abs(pts - ref).max())
+    note = ("angles absolute from the upward vertical (docs/model.md); the single-support model has no ground "
+            "contact, so the swing ankle may pass below the line" if biped else
+            f"{model.name}: link origins seen from the side (x-z plane)")
     ax.set_title(f"Posture over time, {caption(res, specs, [(c, i)])[7:]}\n(largest joint-position gap to the reference in these "
-                 f"frames: {dev * 100:.1f} cm)\nangles absolute from the upward vertical (MODEL.md); the "
-                 "single-support model has no ground contact, so the swing ankle may pass below the line",
-                 fontsize=9)
+                 f"frames: {dev * 100:.1f} cm)\n{note}", fontsize=9)
     fig.tight_layout()
     return _save(fig, out / "posture_filmstrip.png")
 
@@ -277,10 +305,10 @@ def make_all(res, specs, model, out: Path, groups: list[dict] | None = None) -> 
     """Every figure the recorded signals allow; returns the paths written."""
     paths = []
     if {"theta", "theta_d"} <= set(res.signals):
-        paths.append(fig_tracking(res, specs, out))
+        paths.append(fig_tracking(res, specs, out, model))
     if "e" in res.signals:
-        paths.append(fig_squared_error(res, specs, out))
-    for f in (fig_compensation(res, specs, out), fig_beta(res, specs, out, groups),
+        paths.append(fig_squared_error(res, specs, out, model))
+    for f in (fig_compensation(res, specs, out, model=model), fig_beta(res, specs, out, groups),
               fig_posture(res, specs, model, out)):
         if f is not None:
             paths.append(f)

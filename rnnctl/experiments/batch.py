@@ -2,12 +2,12 @@
 
     from rnnctl import build, compose
     batch = build(compose("experiment=beta_sweep", "sim.steps=200"))
-    res = batch.simulate()                       # an rnnctl.rollout.RolloutResult
+    res = batch.simulate()                       # an rnnctl.sim.rollout.RolloutResult
     batch.specs[3].label, res.metrics[3]["mse"]
 
 The sweep axes of a config (``sweep.beta``, ``sweep.onset``, ``sweep.magnitude``,
 ``sweep.seeds``) expand into the batch dimension: one rollout per combination, described by
-a :class:`RolloutSpec`. Nothing here writes files (that is rnnctl.app).
+a :class:`RolloutSpec`. Nothing here writes files (that is rnnctl.experiments.app).
 """
 from __future__ import annotations
 
@@ -17,14 +17,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from .biped import BipedModel
-from .compensator import RNNCompensator
+from ..control.compensator import RNNCompensator
+from ..control.controller import ComputedTorquePD
+from ..robots import RobotModel, make_robot
 from .config import MAGNITUDE_PARAM, AppConfig, ConfigError
-from .controller import ComputedTorquePD
-from .faults import FAULT_TYPES, FaultSet, make_fault
-from .metrics import fault_key, group_key
-from .rollout import RolloutResult, simulate
-from .trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
+from ..sim.faults import FAULT_TYPES, FaultSet, make_fault
+from ..sim.metrics import fault_key, group_key
+from ..sim.rollout import RolloutResult, simulate
+from ..sim.trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
 
 
 @dataclass
@@ -93,11 +93,12 @@ def expand_sweep(cfg: AppConfig) -> list[RolloutSpec]:
     return specs
 
 
-def build_faults(specs: list[RolloutSpec], dtype, device) -> FaultSet:
-    """One FaultSet for the batch; parameters that differ between rollouts become (B,) tensors."""
+def build_faults(specs: list[RolloutSpec], dtype, device, robot: RobotModel | None = None) -> FaultSet:
+    """One FaultSet for the batch of this robot (None: the biped); parameters that differ
+    between rollouts become (B,) tensors."""
     B = len(specs)
     if not specs[0].faults:
-        return FaultSet([], B, dtype, device)
+        return FaultSet([], B, dtype, device, robot=robot)
     faults = []
     for i, first in enumerate(specs[0].faults):
         params = {}
@@ -110,16 +111,30 @@ def build_faults(specs: list[RolloutSpec], dtype, device) -> FaultSet:
             else:
                 params[key] = v
         faults.append(make_fault(first["type"], **params))
-    return FaultSet(faults, B, dtype, device)
+    return FaultSet(faults, B, dtype, device, robot=robot)
 
 
 def build_trajectory(cfg: AppConfig) -> Trajectory:
-    t = cfg.trajectory
+    t, robot = cfg.trajectory, cfg.robot.spec()
     if t.kind == "gait":
-        return GaitTrajectory(tuple(t.theta0), tuple(t.amplitude), t.period)
+        return GaitTrajectory(tuple(t.start(robot)), tuple(t.amplitudes(robot)), t.period)
     if t.kind == "hold":
-        return HoldTrajectory(tuple(t.theta0))
-    return FileTrajectory(t.path)
+        return HoldTrajectory(tuple(t.start(robot)))
+    return FileTrajectory(t.path, joints=robot.n)
+
+
+def check_joint_range(ref: Tensor, robot: RobotModel) -> None:
+    """ConfigError where the reference (T, n) leaves a joint's range (the robot file's limits)."""
+    rng = robot.joint_range()
+    if rng is None:
+        return
+    lo, hi = ref.min(0).values.cpu(), ref.max(0).values.cpu()
+    rng = rng.cpu().to(lo.dtype)
+    for j in range(robot.n):
+        if lo[j] < rng[j, 0] - 1e-9 or hi[j] > rng[j, 1] + 1e-9:
+            raise ConfigError(f"the reference trajectory takes joint {robot.joint_names[j]} to [{lo[j]:.3f}, {hi[j]:.3f}] "
+                              f"rad, outside its range [{rng[j, 0]:.3f}, {rng[j, 1]:.3f}] in {robot.name}'s file; "
+                              "lower trajectory.amplitude or move trajectory.theta0")
 
 
 def fault_onsets(items: list[dict]) -> list[float]:
@@ -133,15 +148,15 @@ class Batch:
 
     specs: one RolloutSpec per rollout (B); model: the nominal robot; plant_model: the true
     robot before faults (None: the nominal one); controller, faults, compensator (None when
-    no rollout uses the RNN); reference: (steps + 2, 6) theta_d (rad); use_rnn: (B,) bool;
+    no rollout uses the RNN); reference: (steps + 2, n) theta_d (rad); use_rnn: (B,) bool;
     acting: (B, F) bool, which fault acts in which rollout within the run; late: the
     "type@onset" of the faults that act in no rollout (their onset is past the run's end).
     """
 
     cfg: AppConfig
     specs: list[RolloutSpec]
-    model: BipedModel
-    plant_model: BipedModel | None
+    model: RobotModel
+    plant_model: RobotModel | None
     controller: ComputedTorquePD
     faults: FaultSet
     compensator: RNNCompensator | None
@@ -180,14 +195,15 @@ def build(cfg: AppConfig) -> Batch:
     specs = expand_sweep(cfg)
     B = len(specs)
     try:
+        nominal = make_robot(cfg.robot.name, cfg.robot.path, dtype=dtype, device=device, damping=cfg.robot.damping)
         ref = build_trajectory(cfg).table(steps, dt, dtype=dtype, device=device)
-        faults = build_faults(specs, dtype, device)
-    except ValueError as err:
+        faults = build_faults(specs, dtype, device, nominal)
+    except (ValueError, ImportError) as err:
         raise ConfigError(str(err)) from None
+    check_joint_range(ref, nominal)
     acting = faults.acting_by((steps - 1) * dt)
     late = [f"{s['type']}@{o:g}s" for f_i, (s, o) in enumerate(zip(specs[0].faults, fault_onsets(specs[0].faults)))
             if not bool(acting[:, f_i].any())] if specs[0].faults else []
-    nominal = BipedModel.paper(dtype=dtype, device=device)
     plant_model = None  # the true robot is the nominal one unless robot.mass_scale says otherwise
     if any(x != 1.0 for x in cfg.robot.mass_scale):
         plant_model = nominal.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
@@ -199,7 +215,7 @@ def build(cfg: AppConfig) -> Batch:
     if bool(use_rnn.any()):
         betas = torch.tensor([s.beta if s.beta is not None else r.beta for s in specs], dtype=dtype)
         compensator = RNNCompensator(
-            6, 6, r.hidden, batch=B, lam=r.lam, beta=betas, law=r.law, init=r.init, dtype=dtype,
+            nominal.n, nominal.n, r.hidden, batch=B, lam=r.lam, beta=betas, law=r.law, init=r.init, dtype=dtype,
             device=device, generator=[torch.Generator().manual_seed(s.seed) for s in specs], lr=r.lr,
             truncate=r.truncate, train_w=r.train_w, lr_w=r.lr_w, guard_tol=r.guard_tol, rate_scale=r.rate_scale,
             bracket_max=r.bracket_max)

@@ -1,0 +1,161 @@
+"""The closed loop (rnnctl.sim.loop) and the app on robots other than the biped: every piece
+sized by the robot's n joints and L links, checked against one plain loop written here."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import rnnctl
+from rnnctl import (ActuatorLoss, ClosedLoop, ComputedTorquePD, FaultSet, Friction, GaitTrajectory, MassFault,
+                    NonlinearFault, RNNCompensator, SensorFault, TorqueBias, load_mjcf, simulate)
+from rnnctl.experiments.app import run
+from rnnctl.experiments.config import ConfigError
+
+pytest.importorskip("mujoco")
+
+DT = 0.005
+
+
+def plain_loop(model, kp, kd, ref, steps, net, faults):
+    """Eq. 10-15 written out for one rollout, no batching tricks: friction (coulomb, viscous,
+    per joint), a mass fault (link index, factor, onset) and the nonlinear fault (i, j, onset)."""
+    (cou, vis), (link, factor, t_mass), (i, j, t_nl) = faults
+    theta = theta_prev = ref[1].clone()
+    e = e_prev = ref[1] - theta
+    out = []
+    for k in range(steps):
+        t = k * DT
+        thd = (theta - theta_prev) / DT
+        Mn, bn = model.terms(theta, thd)
+        incr = ref[k + 2] - 2 * ref[k + 1] + ref[k] + kp * e + kd * (e - e_prev)
+        y = net(theta.unsqueeze(0))[0]
+        tau = Mn @ (incr + y) / DT**2 + bn
+        scale = torch.ones(model.n_links, dtype=theta.dtype)
+        if t + 1e-9 >= t_mass:
+            scale[link] = factor
+        M, b = model.terms(theta, thd, scale)
+        ext = cou * torch.sign(thd) + vis * thd
+        if t + 1e-9 >= t_nl:
+            v = torch.zeros_like(theta)
+            v[i], v[j] = 0.6 * (theta[i] * thd[j]) ** 2, 0.5 * thd[i] * theta[j]
+            ext = ext + M @ v
+        theta_next = 2 * theta - theta_prev + DT**2 * torch.linalg.solve(M, tau - b - ext)
+        e_next = ref[k + 2] - theta_next
+        net.adapt((e_next + (kp + kd - 2) * e + (1 - kd) * e_prev).unsqueeze(0))
+        theta_prev, theta, e_prev, e = theta, theta_next, e, e_next
+        out.append(theta)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("name", ["panda", "two_link"])
+def test_closed_loop_on_an_mjcf_robot_equals_a_plain_loop(name):
+    model = load_mjcf(name)
+    n, steps = model.n, 300
+    kp, kd = rnnctl.gains_from_frequency(20.0, 1.0, DT)
+    ref = GaitTrajectory(tuple(model.home().tolist()), (0.3,) * n, 1.0).table(steps, DT)
+    # Viscous friction per joint (a list in the config). No Coulomb term here: sign(thd) at the
+    # turning points would turn rounding differences of 1e-16 rad into 1e-8 rad.
+    vis = torch.linspace(0.5, 2.0, n)
+    i, j = (3, 5) if n == 7 else (0, 1)
+    faults = [Friction(coulomb=0.0, viscous=vis.tolist()), MassFault(links=(model.link_names[-1],), factor=2.0, onset=0.5),
+              NonlinearFault(joints=(i + 1, j + 1), onset=1.0)]
+
+    def net():
+        return RNNCompensator(n, n, 20, batch=1, beta=0.5, generator=torch.Generator().manual_seed(3))
+
+    res = simulate(model, ComputedTorquePD(model, DT, kp, kd), ref, steps, 1, FaultSet(faults, 1, robot=model), net(),
+                   record=("theta",))
+    want = plain_loop(model, kp, kd, ref, steps, net(), ((0.0, vis), (model.n_links - 1, 2.0, 0.5), (i, j, 1.0)))
+    err = (res.signals["theta"][1:, 0] - want[:-1]).abs().max()
+    assert err < 1e-10, err
+    assert (res.final_state.theta[0] - want[-1]).abs().max() < 1e-10
+
+
+def test_every_fault_type_binds_to_joint_and_link_names_and_numbers():
+    model = load_mjcf("panda")
+    fs = FaultSet([Friction(), MassFault(links=("link7", 3)), NonlinearFault(joints=("joint4", -2)),
+                   ActuatorLoss(joints=(-1,)), TorqueBias(joints=("joint2",)), SensorFault(noise_std=1e-3)], 4,
+                  robot=model)
+    assert fs.n == 7 and fs.n_links == 7
+    scale = fs.mass_scale(2.0)
+    assert scale.shape == (4, 7) and scale[0].tolist() == [1, 1, 1.5, 1, 1, 1, 1.5]
+    assert fs.actuator_gain(0.0)[0].tolist() == [1, 1, 1, 1, 1, 1, 0.5]
+    theta = torch.zeros(4, 7)
+    assert fs.measure(0.0, 3, theta, torch.arange(4)).shape == (4, 7)
+    with pytest.raises(ValueError, match=r"mass.links: link 9 does not exist on panda: number its links 1..7"):
+        FaultSet([MassFault(links=(9,))], 1, robot=model)
+    with pytest.raises(ValueError, match="panda has no joint named 'knee'"):
+        FaultSet([TorqueBias(joints=("knee",))], 1, robot=model)
+    with pytest.raises(ValueError, match="per joint, give 7 values"):
+        FaultSet([Friction(coulomb=[0.5, 0.5])], 1, robot=model)
+
+
+def test_the_loop_refuses_parts_built_for_another_robot():
+    panda, biped = load_mjcf("panda"), rnnctl.BipedModel.paper()
+    ctl = ComputedTorquePD.from_frequency(panda, DT, 20.0)
+    ref = GaitTrajectory(tuple(panda.home().tolist()), (0.1,) * 7).table(10, DT)
+    with pytest.raises(ValueError, match="build the FaultSet with robot=model"):
+        ClosedLoop(panda, ctl, ref, 1, FaultSet([Friction()], 1))  # a biped FaultSet
+    with pytest.raises(ValueError, match=r"n_u = n_y = 7"):
+        ClosedLoop(panda, ctl, ref, 1, compensator=RNNCompensator(6, 6, 10))
+    with pytest.raises(ValueError, match=r"shape \(steps \+ 2, 7\)"):
+        ClosedLoop(panda, ctl, GaitTrajectory().table(10, DT), 1)
+    with pytest.raises(ValueError, match="the controller's model has 6 joints"):
+        ClosedLoop(panda, ComputedTorquePD.from_frequency(biped, DT, 20.0), ref, 1)
+
+
+TINY = ("sim.steps=200", "sim.progress=false", "sweep.seeds=2")
+
+
+@pytest.mark.parametrize("robot, faults, n", [("panda", "arm_case2", 7), ("two_link", "two_link_case2", 2)])
+def test_the_app_runs_each_shipped_robot_with_figures_sized_by_its_joints(compose_cfg, tmp_path, robot, faults, n):
+    cfg = compose_cfg(f"robot={robot}", f"faults={faults}", *TINY, "faults.items.1.onset=0.5",
+                      "faults.items.2.onset=0.8")
+    run(cfg, tmp_path)
+    rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
+    assert len(rows) == 3 and all(len(r["mse_per_joint"]) == n for r in rows)
+    assert all(not r["diverged"] for r in rows)
+    pd = next(r for r in rows if r["controller"] == "pd")
+    assert all(r["mse"] < pd["mse"] for r in rows if r["controller"] == "pd_rnn")
+    for fig in ("fig6_8_tracking.png", "fig7_9_squared_error.png", "fig10_compensation.png", "posture_filmstrip.png"):
+        assert (tmp_path / fig).stat().st_size > 10_000, fig
+
+
+def test_arm_case2_composes_on_the_panda_with_two_betas(compose_cfg):
+    cfg = compose_cfg("experiment=arm_case2")
+    assert cfg.robot.name == "panda" and cfg.faults.name == "arm_case2" and cfg.sweep.beta == [0.8, 0.5]
+    assert cfg.trajectory.theta0 == cfg.robot.home and len(cfg.trajectory.amplitude) == 7
+
+
+def test_a_users_mjcf_file_is_a_robot_of_the_app(compose_cfg, tmp_path):
+    arm = tmp_path / "arm.xml"
+    arm.write_text("""<mujoco model="arm"><worldbody><body name="a"><joint name="j1" axis="0 1 0"/>
+      <inertial pos="0.2 0 0" mass="1" diaginertia="0.01 0.01 0.01"/><body name="b" pos="0.4 0 0">
+      <joint name="j2" axis="0 1 0"/><inertial pos="0.1 0 0" mass="0.5" diaginertia="0.01 0.01 0.01"/>
+      </body></body></worldbody></mujoco>""")
+    cfg = compose_cfg("robot=mjcf", f"robot.path={arm}", "faults=none", *TINY)
+    assert cfg.trajectory.theta0 is None  # the file's home (qpos0 here) and 0.2 rad on each joint
+    run(cfg, tmp_path / "out")
+    rows = json.loads((tmp_path / "out" / "metrics.json").read_text())["rollouts"]
+    assert len(rows) == 3 and len(rows[0]["mse_per_joint"]) == 2
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (("robot=two_link",), r"faults.items\[1\] \(mass\) on two_link: mass.links: link 4 does not exist"),
+    (("robot=panda", "robot.mass_scale=[1,2]"), "robot.mass_scale must have one factor per link of panda"),
+    (("robot=panda", "robot.gait_amplitude=[0.1,0.1]"), "trajectory.amplitude has 2 angles; panda has 7 joints"),
+    (("robot=mjcf",), "robot.path"),
+    (("robot=mjcf", "robot.path=/no/such.xml"), "does not exist"),
+])
+def test_a_config_that_does_not_fit_the_robot_fails_with_one_line(compose_cfg, overrides, match):
+    with pytest.raises(Exception, match=match):
+        compose_cfg(*overrides)
+
+
+def test_a_reference_outside_the_joint_ranges_is_refused_before_work(compose_cfg, tmp_path):
+    cfg = compose_cfg("robot=panda", "faults=arm_case2", "robot.gait_amplitude=[0,3,0,0,0,0,0]", *TINY)
+    with pytest.raises(ConfigError, match=r"joint joint2 to \[0.000, 2.71\d\] rad, outside its range \[-1.763, 1.763\]"):
+        run(cfg, tmp_path)
+    assert not (tmp_path / "metrics.json").exists()
