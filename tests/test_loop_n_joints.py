@@ -147,6 +147,7 @@ def test_a_users_mjcf_file_is_a_robot_of_the_app(compose_cfg, tmp_path):
     (("robot=panda", "robot.mass_scale=[1,2]"), "robot.mass_scale must have one factor per link of panda"),
     (("robot=panda", "robot.gait_amplitude=[0.1,0.1]"), "trajectory.amplitude has 2 angles; panda has 7 joints"),
     (("robot=mjcf",), "robot.path"),
+    (("robot=menagerie",), "robot.name"),
     (("robot=mjcf", "robot.path=/no/such.xml"), "does not exist"),
 ])
 def test_a_config_that_does_not_fit_the_robot_fails_with_one_line(compose_cfg, overrides, match):
@@ -159,3 +160,39 @@ def test_a_reference_outside_the_joint_ranges_is_refused_before_work(compose_cfg
     with pytest.raises(ConfigError, match=r"joint joint2 to \[0.000, 2.71\d\] rad, outside its range \[-1.763, 1.763\]"):
         run(cfg, tmp_path)
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_a_checkpointed_and_resumed_arm_run_equals_the_uninterrupted_one():
+    model = load_mjcf("two_link")
+    ctl = ComputedTorquePD.from_frequency(model, DT, 20.0)
+    traj = GaitTrajectory(tuple(model.home().tolist()), (0.4, 0.5), 1.0)
+
+    def go(**kw):
+        net = RNNCompensator(2, 2, 10, batch=2, beta=0.5, generator=[torch.Generator().manual_seed(s) for s in (0, 1)])
+        faults = FaultSet([Friction(viscous=[1.0, 0.5]), MassFault(links=("forearm",), factor=2.0, onset=0.3)], 2,
+                          robot=model)
+        return simulate(model, ctl, traj, 120, 2, faults, net, record=("theta", "y_hat"), **kw)
+
+    saved = {}
+    whole = go(checkpoint_every=50, on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    resumed = go(start_state=saved[50])
+    assert torch.equal(whole.signals["theta"], resumed.signals["theta"])
+    assert torch.equal(whole.signals["y_hat"], resumed.signals["y_hat"])
+    assert whole.metrics == resumed.metrics
+
+
+def test_simulate_runs_a_loop_built_already_and_refuses_its_parts_twice():
+    model = load_mjcf("two_link")
+    ctl = ComputedTorquePD.from_frequency(model, DT, 20.0)
+    ref = GaitTrajectory(tuple(model.home().tolist()), (0.4, 0.5), 1.0).table(60, DT)
+    faults = FaultSet([Friction()], 2, robot=model)
+    loop = ClosedLoop(model, ctl, ref, 2, faults, seeds=[3, 4])
+    a = simulate(loop, record=("theta",))
+    b = simulate(model, ctl, ref, 60, 2, faults, seeds=[3, 4], record=("theta",))
+    assert torch.equal(a.signals["theta"], b.signals["theta"]) and a.signals["theta"].shape == (60, 2, 2)
+    with pytest.raises(ValueError, match=r"simulate\(loop\) takes the loop's own parts"):
+        simulate(loop, ctl)
+    with pytest.raises(ValueError, match="has 60 steps, got steps=10"):
+        simulate(loop, steps=10)
+    with pytest.raises(TypeError):
+        ClosedLoop(model, ctl, ref, 2, faults, None, True)  # use_rnn is keyword-only

@@ -235,7 +235,33 @@ def test_make_robot_names_and_shipped_data():
         home, rng = m.home(), m.joint_range()
         if rng is not None:  # the home posture lies inside the joint ranges
             assert bool(((home >= rng[:, 0]) & (home <= rng[:, 1])).all())
-    with pytest.raises(ValueError, match="robot=mjcf needs robot.path"):
-        make_robot("mjcf")
-    with pytest.raises(ValueError, match="unknown robot"):
+    with pytest.raises(ValueError, match=r"unknown robot 'hexapod'.*robot=mjcf robot.path"):
         make_robot("hexapod")
+    with pytest.raises(ValueError, match="unknown robot kind"):
+        make_robot("panda", kind="urdf")
+
+
+def test_a_menagerie_robot_loads_through_the_package_api(monkeypatch):
+    """robot=menagerie asks mujoco_menagerie for the model's default MjModel (the package itself
+    downloads, so CI stands a fake package in for it)."""
+    import sys
+    import types
+
+    asked = []
+
+    class Robot:
+        default_model = "two_link"
+
+        def model(self, entry):
+            asked.append(entry)
+            return compile_mjcf("two_link")
+
+    fake = types.SimpleNamespace(get=lambda name: Robot() if name == "my_arm" else (_ for _ in ()).throw(KeyError(name)))
+    monkeypatch.setitem(sys.modules, "mujoco_menagerie", fake)
+    m = make_robot("my_arm", kind="menagerie")
+    assert isinstance(m, RigidBodyModel) and m.n == 2 and m.name == "my_arm" and asked == ["two_link"]
+    with pytest.raises(ValueError, match="MuJoCo Menagerie could not give 'nope'"):
+        make_robot("nope", kind="menagerie")
+    monkeypatch.setitem(sys.modules, "mujoco_menagerie", None)  # not installed
+    with pytest.raises(ImportError, match="pip install mujoco-menagerie"):
+        make_robot("my_arm", kind="menagerie")

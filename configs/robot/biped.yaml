@@ -1,5 +1,6 @@
 # The paper's biped (Table 1), dynamics in closed form (rnnctl.robots.biped). The true plant
 # equals the nominal model at t = 0 (mass_scale: per-link factors on the true plant).
+kind: biped
 name: biped
 path: ""
 damping: false

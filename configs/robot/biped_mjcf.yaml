@@ -1,6 +1,7 @@
 # The paper's biped written as an MJCF tree of six relative hinges (rnnctl/robots/data/biped.xml),
 # through the generic rigid-body algorithm: joint angles q with theta = T q (docs/model.md §5).
 # For checking the closed form; the default gait is the biped's, mapped to relative angles.
+kind: mjcf
 name: biped_mjcf
 path: ""
 damping: false

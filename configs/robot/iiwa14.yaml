@@ -1,4 +1,5 @@
 # KUKA LBR iiwa 14, 7 joints (rnnctl/robots/data/iiwa14.xml: Menagerie's inertial data, BSD-3-Clause).
+kind: mjcf
 name: iiwa14
 path: ""
 damping: false

@@ -1,8 +1,10 @@
-# A MuJoCo Menagerie robot through the mujoco-menagerie package (which downloads it on first use,
-# so it needs the network): robot=menagerie robot.path=universal_robots_ur5e. Offline, download
-# the model yourself and use robot=mjcf robot.path=... instead.
-name: menagerie
-path: ???
+# A MuJoCo Menagerie robot through the mujoco-menagerie package, which downloads it on first use
+# (so it needs the network): robot=menagerie robot.name=universal_robots_ur5e. Offline, download
+# the model yourself and use robot=mjcf robot.path=... instead. Robots with a free or ball joint
+# (humanoids, quadrupeds) are refused: rnnctl's rigid-body model is fixed-base.
+kind: menagerie
+name: ""  # required: robot.name=<a Menagerie model>
+path: ""
 damping: false
 home: null
 gait_amplitude: null

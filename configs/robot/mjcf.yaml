@@ -2,8 +2,9 @@
 # compiled by MuJoCo). home null: the file's 'home' keyframe (else qpos0); gait_amplitude null:
 # 0.2 rad on every joint. Faults must name joints and links that exist (numbers, -1 for the
 # last, or names): e.g. faults=arm_case2.
-name: mjcf
-path: ???
+kind: mjcf
+name: mjcf  # a label for messages and figures
+path: ""  # required: robot.path=<an MJCF or URDF file>
 damping: false
 home: null
 gait_amplitude: null

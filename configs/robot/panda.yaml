@@ -1,5 +1,6 @@
 # Franka Emika Panda, 7 joints (rnnctl/robots/data/panda.xml: Menagerie's inertial data, Apache-2.0).
 # The nominal model leaves out the file's joint damping (1 N m s/rad) unless robot.damping=true.
+kind: mjcf
 name: panda
 path: ""
 damping: false

@@ -1,4 +1,5 @@
 # A planar two-link arm (rnnctl/robots/data/two_link.xml): the textbook case of computed torque.
+kind: mjcf
 name: two_link
 path: ""
 damping: false

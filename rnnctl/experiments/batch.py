@@ -183,7 +183,7 @@ class Batch:
                     checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile)
         args.update(kw)
         return simulate(self.model, self.controller, self.reference, c.sim.steps, self.size, self.faults,
-                        self.compensator, self.use_rnn, **args)
+                        self.compensator, use_rnn=self.use_rnn, **args)
 
 
 def build(cfg: AppConfig) -> Batch:
@@ -195,7 +195,8 @@ def build(cfg: AppConfig) -> Batch:
     specs = expand_sweep(cfg)
     B = len(specs)
     try:
-        nominal = make_robot(cfg.robot.name, cfg.robot.path, dtype=dtype, device=device, damping=cfg.robot.damping)
+        nominal = make_robot(cfg.robot.name, cfg.robot.path, kind=cfg.robot.kind, dtype=dtype, device=device,
+                             damping=cfg.robot.damping)
         ref = build_trajectory(cfg).table(steps, dt, dtype=dtype, device=device)
         faults = build_faults(specs, dtype, device, nominal)
     except (ValueError, ImportError) as err:

@@ -19,7 +19,7 @@ from ..control.compensator import INITS, LAWS
 from ..control.controller import JURY_REGION, gains_from_frequency, in_jury_region
 from ..sim.faults import FAULT_TYPES, make_fault
 from ..sim.rollout import DEFAULT_RECORD, SIGNALS
-from ..robots import ROBOTS, make_robot
+from ..robots import KINDS, ROBOTS, make_robot
 from ..sim.faults import RobotSpec
 from ..sim.trajectory import GAIT_AMPLITUDE, THETA0_PAPER
 
@@ -49,10 +49,13 @@ class RobotConfig:
 
     The true plant is the same robot, with mass_scale and the faults on top."""
 
-    # biped (the paper's Table 1, closed form; 'paper' is the same) | two_link | panda | iiwa14 |
-    # biped_mjcf (the biped through the generic rigid-body algorithm) | mjcf (robot.path) | menagerie
+    # biped: the paper's Table 1 in closed form | mjcf: a rigid-body tree from robot.path (MJCF or
+    # URDF), or the shipped file of robot.name | menagerie: the MuJoCo Menagerie model robot.name
+    kind: str = "biped"
+    # biped ('paper' is the same) | two_link | panda | iiwa14 | biped_mjcf (the biped through the
+    # generic algorithm) | any label with robot.path | a Menagerie model (kind menagerie)
     name: str = "biped"
-    path: str = ""  # robot=mjcf: an MJCF or URDF file; robot=menagerie: a Menagerie model (its directory)
+    path: str = ""  # kind=mjcf: an MJCF or URDF file (empty: the shipped robot robot.name)
     damping: bool = False  # an MJCF robot's nominal model includes the file's joint damping
     # The start posture (rad, one per joint; null: the file's 'home' keyframe) and the default
     # gait around it: amplitudes (rad per joint; null: 0.2 rad on each) and period (s).
@@ -70,10 +73,14 @@ class RobotConfig:
     mass_scale: list[float] = field(default_factory=list)
 
     def __post_init__(self):
-        _need(self.name in ROBOTS, f"robot.name must be one of {list(ROBOTS)}, got {self.name!r}")
-        _need(self.name not in ("mjcf", "menagerie") or bool(self.path),
-              f"robot={self.name} needs robot.path=" + ("<an MJCF or URDF file>" if self.name == "mjcf"
-                                                       else "<a Menagerie model, e.g. universal_robots_ur5e>"))
+        _need(self.kind in KINDS, f"robot.kind must be one of {list(KINDS)}, got {self.kind!r}")
+        _need(self.kind != "biped" or self.name in ("biped", "paper"),
+              f"robot.kind=biped is the paper's biped (robot.name biped or paper), got robot.name={self.name!r}")
+        _need(self.kind != "mjcf" or bool(self.path) or self.name in ROBOTS[2:],
+              f"robot.name={self.name!r} is not a shipped robot ({list(ROBOTS[2:])}); robot=mjcf needs "
+              "robot.path=<an MJCF or URDF file>")
+        _need(self.kind != "menagerie" or bool(self.name),
+              "robot=menagerie needs robot.name=<a Menagerie model, e.g. universal_robots_ur5e>")
         _need(all(_finite_pos(s) for s in self.mass_scale),
               f"robot.mass_scale must be positive factors, one per link, got {list(self.mass_scale)}")
         _need(_finite_pos(self.gait_period), f"robot.gait_period must be > 0 s, got {self.gait_period}")
@@ -84,7 +91,7 @@ class RobotConfig:
     def spec(self) -> "RobotSpecInfo":
         """The robot's joints, links, home posture and limits (loaded once per process)."""
         try:
-            return _robot_info(self.name, self.path, self.damping)
+            return _robot_info(self.kind, self.name, self.path, self.damping)
         except (ValueError, ImportError) as err:
             raise ConfigError(f"robot={self.name}: {err}") from None
 
@@ -103,8 +110,8 @@ class RobotSpecInfo:
 
 
 @functools.lru_cache(maxsize=16)
-def _robot_info(name: str, path: str, damping: bool) -> RobotSpecInfo:
-    m = make_robot(name, path, damping=damping)
+def _robot_info(kind: str, name: str, path: str, damping: bool) -> RobotSpecInfo:
+    m = make_robot(name, path, kind=kind, damping=damping)
     home, rng = m.home(), m.joint_range()
     return RobotSpecInfo(RobotSpec.of(m), None if home is None else tuple(home.tolist()),
                          None if rng is None else tuple(map(tuple, rng.tolist())))

@@ -8,11 +8,9 @@
 
 :func:`make_robot` is the one place a robot is made from a name: ``biped`` (the default; also
 ``paper``), the shipped MJCF robots ``two_link``, ``panda``, ``iiwa14`` and ``biped_mjcf``,
-``mjcf`` with a path, and ``menagerie`` with a MuJoCo Menagerie model's name.
+any MJCF or URDF file (kind "mjcf"), and a MuJoCo Menagerie model by name (kind "menagerie").
 """
 from __future__ import annotations
-
-from pathlib import Path
 
 import torch
 
@@ -21,46 +19,51 @@ from .biped import BipedModel
 from .mjcf import SHIPPED, data_path, load_mjcf
 from .rigid_body import RigidBodyModel
 
-ROBOTS = ("biped", "paper", "two_link", "panda", "iiwa14", "biped_mjcf", "mjcf", "menagerie")
+ROBOTS = ("biped", "paper", "two_link", "panda", "iiwa14", "biped_mjcf")  # the names make_robot knows
+KINDS = ("biped", "mjcf", "menagerie")
 
 
-def make_robot(name: str = "biped", path: str = "", *, dtype: torch.dtype = torch.float64,
+def make_robot(name: str = "biped", path: str = "", *, kind: str | None = None, dtype: torch.dtype = torch.float64,
                device: torch.device | str | None = None, damping: bool = False) -> RobotModel:
-    """The robot called ``name`` (ROBOTS): the biped in closed form, a shipped MJCF robot, the
-    MJCF or URDF file ``path`` (name "mjcf"), or a MuJoCo Menagerie model (name "menagerie",
-    path: its directory, e.g. ``universal_robots_ur5e``; needs the mujoco-menagerie package and,
-    on first use, the network). damping: keep the file's joint damping in the model."""
-    if name in ("biped", "paper"):
+    """The robot called ``name``: the biped in closed form ("biped", also "paper"), a shipped MJCF
+    robot (ROBOTS), or, by kind:
+
+    * ``kind="mjcf"`` with ``path``: any MJCF or URDF file (``name`` labels it);
+    * ``kind="menagerie"``: the MuJoCo Menagerie model ``name`` (e.g. "universal_robots_ur5e"),
+      through the mujoco-menagerie package, which downloads it on first use (network needed).
+
+    damping: keep the file's joint damping in the model's bias (RigidBodyModel)."""
+    kind = kind or ("biped" if name in ("biped", "paper") else "mjcf")
+    if kind not in KINDS:
+        raise ValueError(f"unknown robot kind {kind!r}; choose one of {list(KINDS)}")
+    if kind == "biped":
         return BipedModel.paper(dtype=dtype, device=device)
-    if name in ("two_link", "panda", "iiwa14", "biped_mjcf"):
-        return load_mjcf(data_path(name.replace("_mjcf", "")), dtype=dtype, device=device, damping=damping,
-                         name=name)
-    if name == "mjcf":
-        if not path:
-            raise ValueError("robot=mjcf needs robot.path=<an MJCF or URDF file>")
-        return load_mjcf(path, dtype=dtype, device=device, damping=damping)
-    if name == "menagerie":
-        return load_mjcf(menagerie_path(path), dtype=dtype, device=device, damping=damping, name=path)
-    raise ValueError(f"unknown robot {name!r}; choose one of {list(ROBOTS)}")
+    if kind == "menagerie":
+        return load_mjcf(menagerie_model(name), dtype=dtype, device=device, damping=damping, name=name)
+    if path:
+        return load_mjcf(path, dtype=dtype, device=device, damping=damping, name=name if name != "mjcf" else None)
+    if name in ROBOTS[2:]:
+        return load_mjcf(data_path(name.replace("_mjcf", "")), dtype=dtype, device=device, damping=damping, name=name)
+    raise ValueError(f"unknown robot {name!r}: choose one of {list(ROBOTS)}, or give an MJCF or URDF file "
+                     "(robot=mjcf robot.path=...)")
 
 
-def menagerie_path(model: str) -> Path:
-    """The MJCF file of a MuJoCo Menagerie model (its directory name), through the
-    mujoco-menagerie package (which downloads the models on first use)."""
-    if not model:
-        raise ValueError("robot=menagerie needs robot.path=<a Menagerie model directory, e.g. universal_robots_ur5e>")
+def menagerie_model(name: str):
+    """The compiled MjModel of a MuJoCo Menagerie robot (its directory name), its default model
+    file, through the mujoco-menagerie package (which downloads it on first use)."""
+    if not name:
+        raise ValueError("robot=menagerie needs robot.name=<a Menagerie model, e.g. universal_robots_ur5e>")
     try:
-        import mujoco_menagerie  # type: ignore[import-not-found]
+        import mujoco_menagerie as mm  # type: ignore[import-not-found]
     except ImportError:
-        raise ImportError("robot=menagerie needs the mujoco-menagerie package (pip install mujoco-menagerie) and "
-                          "network access on first use; or download the model and use robot=mjcf robot.path=...") from None
-    root = Path(getattr(mujoco_menagerie, "get_path", lambda: Path(mujoco_menagerie.__file__).parent)())
-    d = root / model
-    stem = model.split("_", 1)[-1] if not (d / f"{model}.xml").is_file() else model
-    for cand in (d / f"{model}.xml", d / f"{stem}.xml", d / "scene.xml"):
-        if cand.is_file():
-            return cand
-    raise ValueError(f"no MJCF file found for Menagerie model {model!r} under {d}")
+        raise ImportError("robot=menagerie needs the mujoco-menagerie package (pip install mujoco-menagerie) and the "
+                          "network on first use; offline, use robot=mjcf robot.path=<the model's XML file>") from None
+    try:
+        robot = mm.get(name)
+        return robot.model(robot.default_model)
+    except Exception as err:  # unknown name, no network, ...: the package's own words
+        raise ValueError(f"MuJoCo Menagerie could not give {name!r}: {type(err).__name__}: "
+                         f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}") from None
 
 
-__all__ = ["BipedModel", "RigidBodyModel", "RobotModel", "ROBOTS", "SHIPPED", "load_mjcf", "make_robot"]
+__all__ = ["BipedModel", "KINDS", "RigidBodyModel", "RobotModel", "ROBOTS", "SHIPPED", "load_mjcf", "make_robot"]

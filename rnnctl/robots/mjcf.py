@@ -38,9 +38,12 @@ def _import_mujoco():
     return mujoco
 
 
-def compile_mjcf(source: str | Path):
-    """The compiled ``mujoco.MjModel`` of a file path, a shipped robot's name, or an XML string."""
+def compile_mjcf(source):
+    """The compiled ``mujoco.MjModel`` of a file path, a shipped robot's name, an XML string, or
+    an MjModel itself."""
     mujoco = _import_mujoco()
+    if isinstance(source, mujoco.MjModel):
+        return source
     if isinstance(source, str) and source.lstrip().startswith("<"):
         try:
             return mujoco.MjModel.from_xml_string(source)
@@ -60,7 +63,8 @@ def compile_mjcf(source: str | Path):
 
 def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
               damping: bool = False, name: str | None = None, home: str | None = "home") -> RigidBodyModel:
-    """A RigidBodyModel from an MJCF or URDF file, a shipped robot's name or an XML string.
+    """A RigidBodyModel from an MJCF or URDF file, a shipped robot's name, an XML string or a
+    compiled ``mujoco.MjModel``.
 
     Args:
         damping: include the joints' damping in the model's bias (the nominal model a
@@ -144,8 +148,8 @@ def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device:
     def t(x):
         return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype, device=device)
 
-    model_name = name or (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_MODEL, 0) if hasattr(mujoco.mjtObj, "mjOBJ_MODEL")
-                          else None) or (Path(str(source)).stem if not str(source).lstrip().startswith("<") else "mjcf")
+    model_name = name or _model_name(m) or (Path(str(source)).stem if isinstance(source, (str, Path)) and
+                                             not str(source).lstrip().startswith("<") else "mjcf")
     return RigidBodyModel(
         parent=tuple(parent), pos=t(pos), quat=t(quat), joint=tuple(joint), joint_type=tuple(jt),
         axis=t(m.jnt_axis), anchor=t(m.jnt_pos), qpos0=t(m.qpos0[qadr]), mass=t(m.body_mass[keep]),
@@ -153,6 +157,14 @@ def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device:
         damping=t(m.dof_damping[dof]), gravity_vec=t(gravity),
         joint_names=tuple(nm(JOINT, j) for j in range(m.njnt)), link_names=tuple(nm(BODY, b) for b in keep),
         name=model_name, range_=t(rng) if limited.any() else None, home_=t(home_q), include_damping=damping)
+
+
+def _model_name(m) -> str | None:
+    """The <mujoco model="..."> name of a compiled model (MuJoCo keeps it in m.names at 0)."""
+    try:
+        return bytes(m.names).split(b"\0", 1)[0].decode() or None
+    except Exception:
+        return None
 
 
 def _quat_np(q: np.ndarray) -> np.ndarray:

@@ -122,6 +122,10 @@ class _Phase:
 class ClosedLoop:
     """B rollouts of a robot under computed-torque PD, with an optional RNN compensator.
 
+    The options after ``compensator`` are keyword-only; :func:`rnnctl.simulate` takes the same
+    ones (``simulate(model, ctl, traj, steps, B, faults, net, seeds=..., ...)``) and forwards
+    them here, so this is the one place they are listed.
+
     Args:
         model: the nominal robot (the controller's model), any RobotModel with n joints.
         controller: computed-torque PD on that model; its gains may be per rollout or per joint.
@@ -146,6 +150,7 @@ class ClosedLoop:
         batch: int = 1,
         faults: FaultSet | None = None,
         compensator: RNNCompensator | None = None,
+        *,
         use_rnn: Tensor | bool = True,
         plant_model: RobotModel | None = None,
         seeds: Tensor | None = None,

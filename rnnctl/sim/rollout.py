@@ -114,49 +114,43 @@ def _progress_bar(total: int, start: int, enabled: bool | None):
 
 
 def simulate(
-    model: RobotModel,
-    controller: ComputedTorquePD,
-    trajectory: Trajectory | Tensor,
-    steps: int,
+    model: RobotModel | ClosedLoop,
+    controller: ComputedTorquePD | None = None,
+    trajectory: Trajectory | Tensor | None = None,
+    steps: int | None = None,
     batch: int = 1,
     faults: FaultSet | None = None,
     compensator: RNNCompensator | None = None,
-    use_rnn: Tensor | bool = True,
+    *,
     theta0: Tensor | None = None,
-    plant_model: RobotModel | None = None,
-    seeds: Tensor | Iterable[int] | None = None,
-    rnn_input: str = "theta",
     record: Iterable[str] = DEFAULT_RECORD,
     record_every: int = 1,
-    angle_bound: float = 100.0,
-    velocity_bound: float = 1e3,
     recovery_tol: float = 0.01,
     progress: bool | None = False,
     checkpoint_every: int = 0,
     on_checkpoint: Callable[[int, dict], None] | None = None,
     start_state: dict | None = None,
     compile: str | bool = "auto",
+    **loop_options,
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
 
+    ``simulate(model, controller, trajectory, steps, batch, faults, compensator, **options)``
+    builds the :class:`~rnnctl.sim.loop.ClosedLoop` of these parts and the loop's keyword
+    options (``use_rnn``, ``plant_model``, ``seeds``, ``rnn_input``, ``angle_bound``,
+    ``velocity_bound``: see ClosedLoop, where they are documented once); ``simulate(loop)``
+    runs a loop built already (its reference table fixes the steps).
+
     Args:
-        model: the nominal robot (the controller's model), any RobotModel of n joints.
-        controller: computed-torque PD (its gains may be per rollout or per joint).
-        trajectory: a Trajectory, or a (steps + 2, n) table of theta_d at k = -1..steps (rad).
-        batch: B.
-        faults: disturbances and faults (a FaultSet built for this batch and robot); None: none.
-        compensator: an RNNCompensator with ``batch == B`` (None: PD alone everywhere). Its
-            histories and sensitivities (not its weights) are reset at the start, with
-            u(-1) = u(0), since the robot starts at rest: a compensator reused for a second
+        model: the nominal robot (any RobotModel of n joints), or a ClosedLoop.
+        controller, faults, compensator, batch: the loop's parts (see ClosedLoop). The
+            compensator's histories and sensitivities (not its weights) are reset at the start,
+            with u(-1) = u(0), since the robot starts at rest: a compensator reused for a second
             episode starts clean and keeps what it learned.
-        use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
+        trajectory: a Trajectory, or a (steps + 2, n) table of theta_d at k = -1..steps (rad).
+        steps: the number of steps.
         theta0: (n,) or (B, n) initial angles (rad), at rest; default: the trajectory's start.
-        plant_model: the true robot before faults (default: the nominal one).
-        seeds: (B,) integer seeds of the rollouts' measurement noise.
-        rnn_input: "theta" (u = measured angles) or "error" (u = e).
         record: names from SIGNALS to keep; record_every: keep every k-th step.
-        angle_bound, velocity_bound: |theta| (rad) and |thd| (rad/s) past which a rollout is
-            declared diverged.
         recovery_tol: rad, for the recovery time metric.
         progress: draw a progress bar (None: when stderr is a terminal).
         checkpoint_every: every this many steps (0: never) call ``on_checkpoint(k, state)``
@@ -170,9 +164,6 @@ def simulate(
             choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
             ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
     """
-    dt = controller.dt
-    if not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(record_every, int) or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every!r}")
     normalize_setting(compile)  # a bad value fails here, before any work
@@ -180,20 +171,36 @@ def simulate(
     unknown = set(record) - set(SIGNALS)
     if unknown:
         raise ValueError(f"unknown signal(s) {sorted(unknown)} in record; choose from {SIGNALS}")
-    B = batch
-    if not isinstance(model, RobotModel):
-        raise ValueError(f"model must be a RobotModel (rnnctl.BipedModel, rnnctl.load_mjcf(...), or a subclass of "
-                         f"rnnctl.RobotModel), got {type(model).__name__}")
-    n = model.n
-    fk = {"dtype": model.dtype, "device": model.device}
-    ref = trajectory.table(steps, dt, **fk) if isinstance(trajectory, Trajectory) else torch.as_tensor(trajectory, **fk)
-    if ref.shape != (steps + 2, n):
-        raise ValueError(f"the reference table must have shape (steps + 2, n) = ({steps + 2}, {n}) for {model.name}, "
-                         f"got {tuple(ref.shape)}")
-    if seeds is not None and not isinstance(seeds, Tensor):
-        seeds = list(seeds)
-    loop = ClosedLoop(model, controller, ref, B, faults, compensator, use_rnn, plant_model, seeds, rnn_input,
-                      angle_bound, velocity_bound, need_d="d" in record)
+    if isinstance(model, ClosedLoop):
+        loop = model
+        given = [name for name, v in (("controller", controller), ("trajectory", trajectory), ("faults", faults),
+                                      ("compensator", compensator)) if v is not None] + sorted(loop_options)
+        if given or batch not in (1, loop.batch):
+            raise ValueError(f"simulate(loop) takes the loop's own parts; pass {given or ['batch']} to ClosedLoop instead")
+        if steps not in (None, loop.steps):
+            raise ValueError(f"the loop's reference table has {loop.steps} steps, got steps={steps}")
+        steps = loop.steps
+        loop.need_d = loop.need_d or "d" in record
+    else:
+        if not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        if not isinstance(model, RobotModel):
+            raise ValueError(f"model must be a RobotModel (rnnctl.BipedModel, rnnctl.load_mjcf(...), or a subclass of "
+                             f"rnnctl.RobotModel) or a ClosedLoop, got {type(model).__name__}")
+        if controller is None or trajectory is None:
+            raise ValueError("simulate(model, controller, trajectory, steps, ...) needs a controller and a trajectory")
+        fk = {"dtype": model.dtype, "device": model.device}
+        ref = trajectory.table(steps, controller.dt, **fk) if isinstance(trajectory, Trajectory) else \
+            torch.as_tensor(trajectory, **fk)
+        if ref.shape != (steps + 2, model.n):
+            raise ValueError(f"the reference table must have shape (steps + 2, n) = ({steps + 2}, {model.n}) for "
+                             f"{model.name}, got {tuple(ref.shape)}")
+        seeds = loop_options.get("seeds")
+        if seeds is not None and not isinstance(seeds, Tensor):
+            loop_options["seeds"] = list(seeds)
+        loop = ClosedLoop(model, controller, ref, batch, faults, compensator, need_d="d" in record, **loop_options)
+    B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
+    fk = loop.fk
     state = loop.init_state(theta0)
     rec = _Recorder(record, steps, record_every, B, fk, n)
     metrics = TrackingMetrics(loop.faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol, n=n)
@@ -233,7 +240,7 @@ def simulate(
         m["diverged"] = bool(div_cpu[b])
         m["diverged_step"] = int(step_cpu[b]) if m["diverged"] else None
         m["guard_count"] = int(guard_cpu[b])
-    times = torch.arange(0, steps, record_every, dtype=model.dtype) * dt
+    times = torch.arange(0, steps, record_every, dtype=fk["dtype"]) * dt
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
                          step.compiled, step.compile_s)
 

@@ -25,7 +25,7 @@ template: |
     biped (default; the paper's, closed form)   two_link   panda   iiwa14
     biped_mjcf (the biped through the generic rigid-body algorithm)
     mjcf robot.path=my_arm.xml (any MJCF or URDF of hinge and slide joints)
-    menagerie robot.path=universal_robots_ur5e (needs mujoco-menagerie and the network)
+    menagerie robot.name=universal_robots_ur5e (needs mujoco-menagerie and the network)
     per robot: robot.home, robot.gait_amplitude, robot.omega_n, robot.mass_scale, robot.damping
 
   == Main keys (key=default) ==
