@@ -1,6 +1,6 @@
 """Gather a sweep's results into CSV files and one plot.
 
-    python -m rnnctl.experiments.report outputs/multirun/2026-12-12/10-00-00 [--out DIR]
+    python -m rnnctl.report outputs/multirun/2026-12-12/10-00-00 [--out DIR]
 
 Every ``metrics.json`` below the directory (one per Hydra job, several rollouts each) becomes
 rows of ``report.csv`` (one per rollout); ``report_groups.csv`` has one row per group of

@@ -155,6 +155,7 @@ class RigidBodyModel(RobotModel):
             # dof_anc[i, j]: joint i lies on the path to joint j (i = j included)
             "dof_anc": anc[owner_t.cpu()][:, owner_t.cpu()].to(**fk),
             "R_rel": quat_to_matrix(self.quat),
+            "hinge": torch.tensor([t == HINGE for t in self.joint_type], device=self.mass.device)[:, None],
         }
         object.__setattr__(self, "_tree", tree)
 
@@ -231,8 +232,7 @@ class RigidBodyModel(RobotModel):
         Rj, xj = R[:, own], x[:, own]  # (B, n, 3, 3), (B, n, 3): each joint's link frame
         a = (Rj @ self.axis.unsqueeze(-1)).squeeze(-1)  # world axes (B, n, 3)
         p = xj + (Rj @ self.anchor.unsqueeze(-1)).squeeze(-1)  # world anchors
-        hinge = torch.tensor([t == HINGE for t in self.joint_type], device=q.device)[:, None]
-        S = torch.where(hinge, torch.cat((a, torch.linalg.cross(p, a)), -1), torch.cat((torch.zeros_like(a), a), -1))
+        S = torch.where(self._tree["hinge"], torch.cat((a, torch.linalg.cross(p, a)), -1), torch.cat((torch.zeros_like(a), a), -1))
         c = x + (R @ self.com.unsqueeze(-1)).squeeze(-1)  # world coms (B, L, 3)
         Ic = R @ self.inertia @ R.transpose(-1, -2)  # about the com, world axes
         m = self.mass.expand(q.shape[0], -1)

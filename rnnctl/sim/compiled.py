@@ -126,7 +126,7 @@ class CompiledStep:
 
         sig_names = [f.name for f in fields(StepSignals)]
 
-        # The reference rows come in as a (3, 6) slice rather than gathered from the whole
+        # The reference rows come in as a (3, n) slice rather than gathered from the whole
         # table, so the graph does not depend on the run's length: inductor's on-disk cache
         # then serves any later run of the same batch size and configuration.
         def body(tensors, k_t, rows):

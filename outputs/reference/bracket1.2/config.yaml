@@ -1,5 +1,26 @@
 robot:
-  name: paper
+  kind: biped
+  name: biped
+  path: ''
+  damping: false
+  home:
+  - 0.37
+  - -1.0
+  - 0.75
+  - -0.15
+  - 0.56
+  - 3.85
+  gait_amplitude:
+  - 0.25
+  - 0.3
+  - -0.1
+  - 0.5
+  - 0.4
+  - 0.3
+  gait_period: 2.5
+  omega_n: 20.0
+  friction_coulomb: 0.5
+  friction_viscous: 2.0
   mass_scale:
   - 1.0
   - 1.0

@@ -1,0 +1,3 @@
+- experiment=arm_case2
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,5 @@
+- experiment=arm_case2
+- rnn=nlms
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true
