@@ -72,6 +72,11 @@ MISTAKES = [
     (["faults.items.0.coulomb=-1"], ["coulomb", ">= 0"]),
     (["~sim.record"], ["sim.record", "cannot be deleted"]),
     (["trajectory=file", "trajectory.path=/no/such.csv"], ["/no/such.csv", "trajectory.path"]),
+    # suggestions among the keys of the node the typo is in (a fault item's parameters)
+    (["faults.items.0.colomb=1"], ["colomb", "did you mean faults.items.0.coulomb?"]),
+    # a sweep without -m: one line instead of Hydra's four-line "Ambiguous value"
+    (["rnn.beta=0.2,0.5,0.8"], ["rnn.beta=0.2,0.5,0.8 is a sweep", "add -m", "sweep.beta=[0.2,0.5,0.8]"]),
+    (["robot=panda", "faults=paper_case1", "robot.mass_scale=[1,2]"], ["robot.mass_scale", "one factor per link"]),
 ]
 
 

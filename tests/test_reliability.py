@@ -308,3 +308,15 @@ def test_figures_survive_a_batch_in_which_every_rollout_diverges(compose_cfg, tm
     assert all(r["diverged"] for r in rows)
     for name in ("fig6_8_tracking.png", "fig7_9_squared_error.png", "fig11_beta.png", "posture_filmstrip.png"):
         assert (tmp_path / name).stat().st_size > 0, name
+
+
+@pytest.mark.parametrize("sep, name", [(";", "semicolon"), (" ", "space"), ("\t", "tab")])
+def test_trajectory_files_with_other_separators_read_and_name_the_separator(tmp_path, sep, name):
+    from rnnctl.sim.trajectory import FileTrajectory
+
+    p = tmp_path / "traj.csv"
+    p.write_text("\n".join(sep.join(str(x) for x in (t, 0.1, 0.2)) for t in (0, 1, 10)) + "\n")
+    traj = FileTrajectory(str(p), joints=2)
+    assert traj.table(4, 0.005).shape == (6, 2)
+    with pytest.raises(ValueError, match=rf"has 2 angle column\(s\) \(read as {name}-separated\); the robot has 6"):
+        FileTrajectory(str(p), joints=6)

@@ -56,3 +56,32 @@ def test_a_joblib_multirun_runs_each_job_on_one_thread(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     for job in "01":
         assert json.loads((tmp_path / job / "timing.json").read_text())["torch_threads"] == 1
+
+
+def test_simulate_applies_the_thread_policy_and_restores_the_callers_setting():
+    """The library's run is as fast as the CLI's: simulate takes sim.threads' policy itself."""
+    import torch
+
+    from rnnctl import BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, simulate
+
+    model = BipedModel.paper()
+    ctl = ComputedTorquePD.from_frequency(model, 0.005, 20.0)
+    seen = []
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        def probe(k, state):
+            seen.append(torch.get_num_threads())
+
+        res = simulate(model, ctl, GaitTrajectory(), 20, 2, FaultSet([], 2), record=(), checkpoint_every=5,
+                       on_checkpoint=probe)
+        assert seen and set(seen) == {1} and res.threads == 1  # auto: one thread below 256 rollouts
+        assert torch.get_num_threads() == 2  # the caller's setting, back
+        seen.clear()
+        res = simulate(model, ctl, GaitTrajectory(), 20, 2, record=(), checkpoint_every=5, on_checkpoint=probe,
+                       threads=None)
+        assert set(seen) == {2} and res.threads == 2  # None: left as the caller has it
+        with pytest.raises(ValueError, match="threads must be 'auto'"):
+            simulate(model, ctl, GaitTrajectory(), 20, 2, threads="many")
+    finally:
+        torch.set_num_threads(before)

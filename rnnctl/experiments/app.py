@@ -18,8 +18,8 @@ from omegaconf import OmegaConf
 from .batch import Batch, build
 from ..sim.compiled import choose_compile
 from .config import AppConfig, ConfigError, sampling_warning
-from .io import (CHECKPOINT_FORMAT, atomic_torch_save, config_fingerprint, load_checkpoint, provenance,
-                 save_signals, write_json, write_text)
+from .io import (CHECKPOINT_FORMAT, atomic_torch_save, claim_run_dir, config_fingerprint, load_checkpoint,
+                 provenance, save_signals, write_json, write_text)
 from ..sim.metrics import batch_summary, group_summary, label_failures
 from ..sim.threads import choose_threads
 
@@ -30,14 +30,20 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     job: a line naming the job (a multirun's overrides), printed above its table.
     concurrent_jobs: jobs running side by side on this machine (for sim.threads=auto).
     Raises ConfigError (a ValueError) for inputs that only show their problem once built
-    (a trajectory file, a fault parameter); nothing is written then.
+    (a trajectory file, a fault parameter), and for a directory another run is writing into
+    (io.claim_run_dir); nothing is written then.
     """
-    out = Path(out_dir)
+    with claim_run_dir(Path(out_dir)) as out:
+        return _run(cfg, out, job, concurrent_jobs)
+
+
+def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int) -> dict:
     if (out / "metrics.json").exists() and not cfg.overwrite:
         raise ConfigError(f"{out} already holds the results of a run; choose another hydra.run.dir or pass overwrite=true")
     batch = build(cfg)
-    # Per job (joblib reuses worker processes), from the batch size (rnnctl/sim/threads.py).
-    torch.set_num_threads(choose_threads(cfg.sim.threads, batch.size, concurrent_jobs))
+    # Per job (joblib reuses worker processes), from the batch size and the jobs beside this
+    # one (rnnctl/sim/threads.py); simulate sets it for the run and restores it afterwards.
+    threads = choose_threads(cfg.sim.threads, batch.size, concurrent_jobs)
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
     start_state = load_checkpoint(cfg.resume, fingerprint, batch.model.device) if cfg.resume else None
@@ -52,7 +58,7 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     compiling = choose_compile(cfg.sim.compile, batch.size, steps, batch.model.device.type)[0]
     head = (f"rnnctl: job {job}\n" if job else "")
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
-          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {torch.get_num_threads()} thread(s), "
+          f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
           f"{'compiled' if compiling else 'eager'} step); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
@@ -61,7 +67,7 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     if batch.late:
         print(f"rnnctl: warning: fault(s) {', '.join(batch.late)} start after the run ends at {steps * dt:g} s "
               "and do not act (lengthen sim.steps to see them)", file=sys.stderr)
-    res = batch.simulate(on_checkpoint=save_checkpoint, start_state=start_state)
+    res = batch.simulate(on_checkpoint=save_checkpoint, start_state=start_state, threads=threads)
 
     rows = rollout_rows(batch, res.metrics)
     label_failures(rows, cfg.sim.failure_tol)
@@ -74,11 +80,14 @@ def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     write_json(out / "provenance.json", {**provenance(), "resumed_from": cfg.resume,
-                                         "torch_threads": torch.get_num_threads()})
+                                         "torch_threads": res.threads})
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
-                                     "torch_threads": torch.get_num_threads(), "compiled": res.compiled,
+                                     "torch_threads": res.threads, "compiled": res.compiled,
                                      "compile_s": res.compile_s,
-                                     "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None})
+                                     "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None,
+                                     # the same without the compile time (= the above when eager)
+                                     "rollout_steps_per_s_after_compile": batch.size * steps / (res.wall_time - res.compile_s)
+                                     if res.wall_time - res.compile_s > 0 else None})
     save_signals(out / "rollout.npz", res, batch.specs)
     if cfg.experiment.plots:
         from . import plots  # matplotlib only when figures are wanted

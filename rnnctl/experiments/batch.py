@@ -180,7 +180,7 @@ class Batch:
         args = dict(plant_model=self.plant_model, seeds=[s.seed for s in self.specs], rnn_input=c.rnn.input,
                     record=c.sim.record, record_every=c.sim.record_every, angle_bound=c.sim.angle_bound,
                     velocity_bound=c.sim.velocity_bound, recovery_tol=c.sim.recovery_tol, progress=c.sim.progress,
-                    checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile)
+                    checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile, threads=c.sim.threads)
         args.update(kw)
         return simulate(self.model, self.controller, self.reference, c.sim.steps, self.size, self.faults,
                         self.compensator, use_rnn=self.use_rnn, **args)

@@ -60,8 +60,27 @@ def _groups() -> list[str]:
     return sorted(p.name for p in CONFIG_DIR.iterdir() if p.is_dir() and p.name != "hydra")
 
 
-def one_line(err: Exception, override: str, keys: list[str]) -> str:
-    """A composition error of Hydra or OmegaConf as one line that names the key and the fix."""
+def sibling_keys(key: str, cfg) -> list[str]:
+    """The keys beside ``key`` (dotted, list items as .N): those of its parent node in cfg, and for
+    an entry of faults.items, every parameter of that fault's type. [] where there is no such node."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from ..sim.faults import FAULT_TYPES
+
+    parent = re.sub(r"\[(\d+)\]", r".\1", key).rsplit(".", 1)[0] if "." in key or "[" in key else ""
+    node = OmegaConf.select(cfg, parent) if parent and cfg is not None else None
+    if not isinstance(node, DictConfig):
+        return []
+    names = set(node.keys())
+    cls = FAULT_TYPES.get(node.get("type")) if re.fullmatch(r"faults\.items\.\d+", parent) else None
+    if cls is not None:
+        names |= {f for f in cls.__dataclass_fields__ if f != "kind"}
+    return [f"{parent}.{k}" for k in sorted(names)]
+
+
+def one_line(err: Exception, override: str, keys: list[str], cfg=None) -> str:
+    """A composition error of Hydra or OmegaConf as one line that names the key and the fix.
+    cfg: the config composed without this override (for the keys beside an unknown one)."""
     msg, cause = str(err), err.__cause__
     cmsg = str(cause) if cause is not None else ""
     full_key = (re.search(r"full_key: (\S+)", cmsg) or re.search(r"override '([^']+)'", msg))
@@ -73,7 +92,8 @@ def one_line(err: Exception, override: str, keys: list[str]) -> str:
         options = _group_options(group)
         return (f"{group}={opt}: no such {group} option{suggest(opt, options)}; choose from {', '.join(options)}")
     if "not in" in cmsg or "No match in config" in msg or "Could not override" in msg:
-        near = suggest(key, keys + _groups())
+        dotted = re.sub(r"\[(\d+)\]", r".\1", key)
+        near = suggest(dotted, sibling_keys(key, cfg)) or suggest(key, keys + _groups())
         return f"{override}: {key} is not a config key{near}; python train_sim.py --help lists them"
     m = re.search(r"could not be converted to (\w+)", cmsg)
     if m:
@@ -126,6 +146,17 @@ def precheck(argv: list[str]) -> str | None:
         checks = _checks(overrides)
     except OverrideParseException as err:
         return f"could not parse the overrides: {str(err).strip().splitlines()[0]}"
+    multirun = any(a in ("-m", "--multirun") or a.startswith("hydra.mode=MULTIRUN") for a in argv)
+    if not multirun and len(checks) > 1:  # a sweep (a,b,c) without -m: Hydra's four-line "Ambiguous value"
+        first = next((o for o in overrides if not o.startswith("hydra") and "=" in o and
+                      ("," in o.split("=", 1)[1] or "range(" in o or "choice(" in o)), None)
+        if first is None:
+            return "a sweep override needs -m (one job per value)"
+        key, vals = first.split("=", 1)
+        batch = {"rnn.beta": "sweep.beta", "faults.items.1.onset": "sweep.onset"}.get(key)
+        return (f"{first} is a sweep: add -m to run one job per value" +
+                (f", or use {batch}=[{vals}] to run them all in one batch" if batch else "") +
+                f", or quote it ({key}='{vals}') if you mean the text")
     register_configs()
     keys: list[str] = []
     try:
@@ -138,7 +169,11 @@ def precheck(argv: list[str]) -> str | None:
                     cfg = compose("config", overrides=ovs)
                 except (HydraException, OmegaConfBaseException) as err:
                     bad = _culprit(err, ovs)
-                    return one_line(err, bad, keys)
+                    try:
+                        rest = compose("config", overrides=[o for o in ovs if o != bad])
+                    except (HydraException, OmegaConfBaseException):
+                        rest = None
+                    return one_line(err, bad, keys, rest)
             try:
                 to_app_config(cfg)
             except ConfigError as err:

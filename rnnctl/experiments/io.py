@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import socket
 import subprocess
 import tempfile
 import time
@@ -41,6 +42,58 @@ def atomic_path(path: Path):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+CLAIM = ".rnnctl-claim"  # held in a run dir while a run writes into it
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+@contextmanager
+def claim_run_dir(out: Path):
+    """Own the run directory ``out`` while the block runs: an exclusive create of its claim file
+    (atomic on POSIX file systems), so that a second run into the same directory, started at the
+    same moment, sees the first and stops with ConfigError instead of mixing its files in. A claim
+    left by a run that died (same host, process gone) is taken over. The claim is removed at the
+    end; a directory that this claim created and that is still empty then goes with it."""
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / CLAIM
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            try:
+                other = json.loads(path.read_text() or "{}")
+            except (OSError, ValueError):
+                other = {}
+            stale = other.get("host") == me["host"] and isinstance(other.get("pid"), int) and not _alive(other["pid"])
+            if not stale:
+                who = f"pid {other.get('pid')} on {other.get('host')}, since {other.get('started')}" if other else "?"
+                raise ConfigError(f"{out} is being written by another run ({who}); choose another hydra.run.dir "
+                                  f"(or remove {path} if that run is gone)") from None
+            path.unlink(missing_ok=True)  # a claim of a run that died: take it over
+    else:
+        raise ConfigError(f"could not claim {out}: {path} keeps coming back; another run is starting there")
+    with os.fdopen(fd, "w") as f:
+        json.dump(me, f)
+    try:
+        yield out
+    finally:
+        path.unlink(missing_ok=True)
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
 
 
 def write_text(path: Path, text: str) -> None:

@@ -73,10 +73,11 @@ def caption(res, specs, shown) -> str:
     return "shown: " + "; ".join(parts)
 
 
-def _onset_lines(ax, specs, i, label: bool = False) -> None:
+def _onset_lines(ax, specs, i, label: bool = False, t_end: float | None = None) -> None:
+    """Dotted lines at rollout i's fault onsets inside the run (up to t_end, s)."""
     first = True
     for f in specs[i].faults:
-        if f.get("onset", 0) > 0:
+        if f.get("onset", 0) > 0 and (t_end is None or f["onset"] <= t_end):
             ax.axvline(f["onset"], **ONSET_STYLE, label=("fault onset" if label and first else None))
             first = False
 
@@ -105,7 +106,7 @@ def _per_joint(res, specs, shown, out: Path, name: str, title: str, ylabel: str,
             ax.set_visible(False)
             continue
         draw(ax, t, j)
-        _onset_lines(ax, specs, ref_i, label=(j == 0))
+        _onset_lines(ax, specs, ref_i, label=(j == 0), t_end=float(t[-1]))
         ax.set_title(titles[j], fontsize=9)
         ax.set_ylabel(ylabel)
         if log:
@@ -165,7 +166,7 @@ def fig_compensation(res, specs, out: Path, link: int = 4, model: RobotModel | N
     a2.set_ylabel("r(k) (rad per step)")
     a2.set_xlabel("time (s)")
     for ax in (a1, a2):
-        _onset_lines(ax, specs, i, label=ax is a1)
+        _onset_lines(ax, specs, i, label=ax is a1, t_end=float(t[-1]))
     a1.legend(fontsize=8)
     what = panel_titles(model, res.signals["y_hat"].shape[-1])[j]
     fig.suptitle(f"Compensation and estimation error of the RNN, {what} (cf. paper Fig. 10)\n"

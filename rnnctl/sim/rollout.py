@@ -27,6 +27,7 @@ from .compiled import Stepper, normalize_setting
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
+from .threads import choose_threads
 from .trajectory import Trajectory
 
 SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
@@ -49,6 +50,7 @@ class RolloutResult:
     compiled: whether the step ran compiled (sim.compile); compile_s: s spent on compiling
         (importing inductor, finding a C++ compiler, and the first step, which traces and
         compiles; part of wall_time; 0 eager).
+    threads: torch's intra-op threads during the run (read back).
     """
 
     times: Tensor
@@ -63,6 +65,7 @@ class RolloutResult:
     record_every: int = 1
     compiled: bool = False
     compile_s: float = 0.0
+    threads: int = 1
 
 
 class _Recorder:
@@ -131,6 +134,7 @@ def simulate(
     on_checkpoint: Callable[[int, dict], None] | None = None,
     start_state: dict | None = None,
     compile: str | bool = "auto",
+    threads: str | int | None = "auto",
     **loop_options,
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
@@ -163,7 +167,13 @@ def simulate(
             torch.compile (rnnctl.sim.compiled; "auto" only where that is estimated to pay, see
             choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
             ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
+        threads: torch's intra-op threads for the run, restored afterwards: "auto" (default:
+            one below 256 rollouts, else the free cores; rnnctl.sim.threads, where the
+            measurements are: many threads on small tensors slow the loop down, and collapse
+            it on a busy machine), an integer (0: all cores) or None (leave torch's setting).
     """
+    if threads is not None and not (threads == "auto" or str(threads).isdigit()):
+        raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
         raise ValueError(f"record_every must be a positive integer, got {record_every!r}")
     normalize_setting(compile)  # a bad value fails here, before any work
@@ -199,6 +209,20 @@ def simulate(
         if seeds is not None and not isinstance(seeds, Tensor):
             loop_options["seeds"] = list(seeds)
         loop = ClosedLoop(model, controller, ref, batch, faults, compensator, need_d="d" in record, **loop_options)
+    B = loop.batch
+    caller_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(choose_threads(threads if threads == "auto" else int(threads), B))
+    try:
+        return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
+                      on_checkpoint, start_state, compile)
+    finally:
+        torch.set_num_threads(caller_threads)
+
+
+def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
+           on_checkpoint, start_state, compile) -> RolloutResult:
+    """simulate's loop over the steps, with the thread count set."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
     state = loop.init_state(theta0)
@@ -242,7 +266,7 @@ def simulate(
         m["guard_count"] = int(guard_cpu[b])
     times = torch.arange(0, steps, record_every, dtype=fk["dtype"]) * dt
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
-                         step.compiled, step.compile_s)
+                         step.compiled, step.compile_s, torch.get_num_threads())
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

@@ -89,7 +89,8 @@ class HoldTrajectory(Trajectory):
 
 @dataclass
 class FileTrajectory(Trajectory):
-    """theta_d from a file: CSV (header optional) or NPZ, a time column (s) then n angle columns (rad).
+    """theta_d from a file: CSV (header optional; comma-, semicolon-, tab- or space-separated) or
+    NPZ, a time column (s) then n angle columns (rad).
 
     NPZ files hold arrays ``t`` (T,) and ``theta`` (T, n), or one array ``data`` (T, n + 1). The
     samples are linearly interpolated to the controller's period. Time must start at 0 or
@@ -118,23 +119,25 @@ class FileTrajectory(Trajectory):
                 else:
                     raise ValueError(f"{p}: an NPZ trajectory needs arrays 't' and 'theta', or 'data'; found {list(z)}")
         else:
+            delim, name = _delimiter(p)
             try:
-                d = np.genfromtxt(p, delimiter=",", dtype=float, comments="#")
+                d = np.genfromtxt(p, delimiter=delim, dtype=float, comments="#")
             except ValueError as err:
-                raise ValueError(f"{p}: could not read as CSV ({err})") from None
+                raise ValueError(f"{p}: could not read as {name}-separated text ({err})") from None
             if d.ndim == 2 and np.isnan(d[0]).all():  # a header row
                 d = d[1:]
             if d.ndim == 1:
                 d = d[None, :]
             if d.ndim != 2 or d.shape[1] < 2:
-                raise ValueError(f"{p}: a CSV trajectory needs a time column (s) and one angle column (rad) per "
-                                 f"joint, comma-separated; got {d.shape[-1]} column(s)")
+                raise ValueError(f"{p}: a text trajectory needs a time column (s) and one angle column (rad) per "
+                                 f"joint; read as {name}-separated it has {d.shape[-1]} column(s)")
             t, q = d[:, 0], d[:, 1:]
         if q.ndim != 2 or t.shape != (q.shape[0],):
             raise ValueError(f"{p}: need a time column (T,) and angle columns (T, n), got {t.shape} and {q.shape}")
         if self.joints is not None and q.shape[1] != self.joints:
-            raise ValueError(f"{p}: has {q.shape[1]} angle column(s); the robot has {self.joints} joints (give a time "
-                             f"column, then one column per joint)")
+            sep = "" if p.suffix.lower() == ".npz" else f" (read as {_delimiter(p)[1]}-separated)"
+            raise ValueError(f"{p}: has {q.shape[1]} angle column(s){sep}; the robot has {self.joints} joints (give a "
+                             f"time column, then one column per joint)")
         if len(t) < 2:
             raise ValueError(f"{p}: need at least 2 samples, got {len(t)}")
         if not (np.isfinite(t).all() and np.isfinite(q).all()):
@@ -150,3 +153,18 @@ class FileTrajectory(Trajectory):
             raise ValueError(f"{self.path}: covers up to t = {self._t[-1]} s but the run needs t = {t.max():g} s; "
                              "shorten sim.steps or extend the file")
         return np.stack([np.interp(t, self._t, self._q[:, j]) for j in range(self._q.shape[1])], axis=-1)
+
+
+def _delimiter(path: Path) -> tuple[str | None, str]:
+    """The column separator of a text trajectory, from its first data line: comma, semicolon,
+    tab or spaces (None: numpy's any whitespace), and its name for messages."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            for sep, name in ((",", "comma"), (";", "semicolon"), ("\t", "tab")):
+                if sep in line:
+                    return sep, name
+            return None, "space"
+    return ",", "comma"
