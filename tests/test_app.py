@@ -237,3 +237,12 @@ def test_the_recorded_signals_default_is_one_list(compose_cfg):
     from rnnctl.sim.rollout import DEFAULT_RECORD
 
     assert tuple(compose_cfg().sim.record) == DEFAULT_RECORD
+
+
+@pytest.mark.slow
+def test_a_fresh_default_run_reproduces_the_stored_reference_metrics(compose_cfg, tmp_path):
+    """outputs/reference/paper_case2/metrics.json is what `python train_sim.py` writes, byte for
+    byte: a change of any number needs a deliberate regeneration (scripts/make_reference.sh)."""
+    run(compose_cfg("experiment.plots=false", "sim.progress=false"), tmp_path)
+    ref = ROOT / "outputs" / "reference" / "paper_case2" / "metrics.json"
+    assert (tmp_path / "metrics.json").read_bytes() == ref.read_bytes()

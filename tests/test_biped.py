@@ -214,3 +214,16 @@ def test_float32_and_unbatched_shapes():
 def test_bad_input_raises_value_error(model, call, match):
     with pytest.raises(ValueError, match=match):
         call(model)
+
+
+def test_table_1_is_the_papers_printed_table():
+    """Paper Table 1 as printed (length m, mass kg, mass center m, inertia kg m^2), by link type:
+    coxa (3), thigh (2, 4), calf (1, 5), foot (6, 7)."""
+    printed = {"coxa": (0.204, 5.900, 0.070, 0.010), "thigh": (0.412, 13.20, 0.210, 0.067),
+               "calf": (0.385, 7.700, 0.223, 0.010), "foot": (0.290, 8.200, 0.140, 0.028)}
+    kind = {1: "calf", 2: "thigh", 3: "coxa", 4: "thigh", 5: "calf", 6: "foot"}
+    m = BipedModel.paper()
+    for link, k in kind.items():
+        got = tuple(float(getattr(m, f)[link - 1]) for f in ("length", "mass", "com", "inertia"))
+        assert got == printed[k], (link, got, printed[k])
+    assert m.g == 9.81

@@ -46,13 +46,21 @@ def test_compiled_equals_eager_case2():
     """float64 theta of the compiled loop equals the eager loop's to 1e-12 rad over 200 steps
     with friction, the mass fault and F all acting (onsets per rollout), PD-only rollouts
     sharing the batch."""
+    from torch._dynamo.utils import counters
+
     B = 4
     use = torch.tensor([True, True, True, False])
     eager, comp_e = run(B, case2_early(B), False, use_rnn=use)
+    graphs = counters["stats"]["unique_graphs"]
     comp, comp_c = run(B, case2_early(B), True, use_rnn=use)
     assert comp.compiled and not eager.compiled and comp.compile_s > 0
+    # torch's own counter: dynamo traced a graph for this run (a 'compiled' flag alone proves nothing)
+    assert counters["stats"]["unique_graphs"] > graphs
     th_e, th_c = eager.signals["theta"], comp.signals["theta"]
     assert (th_e - th_c).abs().max() <= 1e-12
+    # ... and that graph is what ran: the fused kernels sum in another order, so the angles
+    # differ from eager's in the last bits somewhere (measured: 9e-16 rad), never bit for bit.
+    assert not torch.equal(th_e, th_c)
     assert (eager.final_state.theta - comp.final_state.theta).abs().max() <= 1e-12
     # Everything else the run produced, at the same tolerance scaled to its size.
     for name in ("tauc", "alpha", "r"):

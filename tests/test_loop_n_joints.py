@@ -196,3 +196,21 @@ def test_simulate_runs_a_loop_built_already_and_refuses_its_parts_twice():
         simulate(loop, steps=10)
     with pytest.raises(TypeError):
         ClosedLoop(model, ctl, ref, 2, faults, None, True)  # use_rnn is keyword-only
+
+
+def test_the_velocity_bound_stops_a_rollout_at_the_first_step_past_it():
+    """A rollout whose |theta(k+1) - theta(k)| / Ts passes velocity_bound is frozen at theta(k)
+    and flagged with step k."""
+    model = load_mjcf("two_link")
+    ctl = ComputedTorquePD.from_frequency(model, DT, 20.0)
+    ref = GaitTrajectory(tuple(model.home().tolist()), (0.4, 0.5), 1.0).table(200, DT)
+    free = simulate(model, ctl, ref, 200, 1, record=("theta",))
+    th = torch.cat((free.signals["theta"][:, 0], free.final_state.theta))  # theta(0..200)
+    speed = ((th[1:] - th[:-1]).abs() / DT).max(-1).values  # rad/s over step k
+    bound = float(speed.max()) * 0.7
+    k_first = int(torch.nonzero(speed > bound)[0])
+    res = simulate(model, ctl, ref, 200, 1, velocity_bound=bound, record=("theta",))
+    assert res.diverged.tolist() == [True] and res.diverged_step.tolist() == [k_first]
+    assert torch.equal(res.final_state.theta[0], th[k_first])  # frozen at theta(k)
+    ok = simulate(model, ctl, ref, 200, 1, velocity_bound=float(speed.max()) * 1.01, record=())
+    assert not bool(ok.diverged.any())

@@ -1,0 +1,59 @@
+"""The metrics report what they name (rnnctl.sim.metrics): the true tracking error, the
+failure labels at their boundaries, several PD baselines by their median."""
+import pytest
+import torch
+
+from rnnctl import BipedModel, ComputedTorquePD, FaultSet, Friction, GaitTrajectory, SensorFault, simulate
+from rnnctl.sim.metrics import label_failures
+
+DT = 0.005
+
+
+def test_the_mse_is_of_the_true_error_even_when_the_sensor_lies():
+    """With a 0.02 rad sensor bias the controller tracks the measured angles; the reported MSE must
+    be recomputed from the recorded true angles and the reference, not from what was measured."""
+    model = BipedModel.paper()
+    ctl = ComputedTorquePD.from_frequency(model, DT, 20.0)
+    steps = 300
+    ref = GaitTrajectory().table(steps, DT)
+    faults = FaultSet([Friction(), SensorFault(bias=0.02, joints=(2, 4))], 2)
+    res = simulate(model, ctl, ref, steps, 2, faults, record=("theta", "e", "theta_meas"))
+    theta = torch.cat((res.signals["theta"][1:], res.final_state.theta[None]))  # theta(1..steps)
+    e_true = ref[2:steps + 2, None, :] - theta  # the samples the metrics take: e(k + 1)
+    for b in range(2):
+        want = float(e_true[:, b].square().mean())
+        assert res.metrics[b]["mse"] == pytest.approx(want, rel=1e-12)
+        assert res.metrics[b]["max_abs_error"] == pytest.approx(float(e_true[:, b].abs().max()), rel=1e-12)
+    measured = ref[2:steps + 2, None, :] - torch.cat((res.signals["theta_meas"][1:], res.final_state.theta_m[None]))
+    assert abs(float(measured[:, 0].square().mean()) / res.metrics[0]["mse"] - 1) > 0.05  # they do differ
+
+
+def row(controller, mse, max_abs=0.01, faults=(), diverged=False):
+    return {"controller": controller, "mse": mse, "max_abs_error": max_abs, "faults": list(faults),
+            "diverged": diverged}
+
+
+def test_tracking_fails_only_past_the_tolerance():
+    rows = [row("pd_rnn", 1e-4, max_abs=0.3), row("pd_rnn", 1e-4, max_abs=0.3 + 1e-12)]
+    label_failures(rows, failure_tol=0.3)
+    assert [r["failure"] for r in rows] == [None, "tracking"]  # exactly at the tolerance is not a failure
+
+
+def test_worse_than_pd_compares_with_the_median_of_several_pd_baselines():
+    """Under measurement noise PD runs once per seed: a PD+RNN rollout is worse than PD when its
+    MSE passes the baselines' median, not their best."""
+    noisy = [{"type": "sensor", "noise_std": 0.001}]
+    pds = [row("pd", m, faults=noisy) for m in (1.0, 2.0, 3.0)]
+    rnn = [row("pd_rnn", 1.5, faults=noisy), row("pd_rnn", 2.5, faults=noisy), row("pd_rnn", 2.5)]
+    rows = pds + rnn
+    label_failures(rows, failure_tol=0.3)
+    assert [r["failure"] for r in rnn] == [None, "worse_than_pd", None]  # the last has no PD twin
+
+
+def test_a_swept_noise_level_runs_pd_once_per_seed(compose_cfg):
+    from rnnctl.experiments.batch import expand_sweep
+
+    cfg = compose_cfg("faults.items=[{type:friction},{type:sensor,noise_std:0.0}]", "sweep.fault=1",
+                      "sweep.magnitude=[0.001,0.002]", "sweep.seeds=3")
+    pd = [s for s in expand_sweep(cfg) if s.controller == "pd"]
+    assert len(pd) == 6 and len({(s.seed, s.faults[1]["noise_std"]) for s in pd}) == 6
