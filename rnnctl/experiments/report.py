@@ -3,10 +3,13 @@
     python -m rnnctl.report outputs/multirun/2026-12-12/10-00-00 [--out DIR]
 
 Every ``metrics.json`` below the directory (one per Hydra job, several rollouts each) becomes
-rows of ``report.csv`` (one per rollout); ``report_groups.csv`` has one row per group of
-rollouts that differ only by seed, across jobs (controller, beta, law, rate_scale, faults),
-with the MSE's median, p10, p90 and the failures; ``report.png`` plots, per fault setting, the
-median MSE against beta with its p10-p90 band for PD+RNN and PD's median as a dashed line.
+rows of ``report.csv`` (one per rollout). A group is every rollout that shares every setting
+but the seed: the settings that vary across the jobs (any key of their ``config.yaml``, found
+by comparing them: ``controller.omega_n``, ``rnn.rate_scale``, ...) are the report's axes, a
+column each in both CSV files, beside the in-batch ones (controller, beta, law, rate_scale,
+faults). ``report_groups.csv`` has one row per group with the MSE's median, p10, p90 and the
+failures; ``report.png`` plots the median MSE against beta with its p10-p90 band for PD+RNN,
+one line per combination of the axes and the fault setting, PD's median dashed.
 """
 from __future__ import annotations
 
@@ -19,6 +22,9 @@ from pathlib import Path
 
 from ..sim.metrics import fault_key, group_summary
 
+# Settings that do not change a result (a job's seed is what a group pools over).
+NOT_AXES = {"seed", "resume", "overwrite", "sim.progress", "sim.checkpoint_every", "sim.threads", "experiment.plots",
+            "sweep.seeds", "experiment.name", "faults.name"}
 FIELDS = ["job", "overrides", "label", "controller", "beta", "law", "rate_scale", "seed", "diverged",
           "diverged_step", "failed", "failure", "mse", "mse_first20", "max_abs_error", "guard_count",
           "recovery_time", "segments_mse", "faults"]
@@ -34,33 +40,74 @@ def _overrides(job_dir: Path) -> str:
     return " ".join(lines)
 
 
-def load(sweep_dir: Path) -> list[tuple[str, str, dict]]:
-    """(job, overrides, rollout row) for every rollout of every job under sweep_dir."""
-    out = []
+def _settings(job_dir: Path) -> dict:
+    """The job's resolved config (its config.yaml) as dotted keys; lists and dicts as JSON."""
+    f = job_dir / "config.yaml"
+    if not f.is_file():
+        return {}
+    import yaml
+
+    out = {}
+
+    def walk(node, prefix):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        else:
+            out[prefix[:-1]] = json.dumps(node, sort_keys=True) if isinstance(node, list) else node
+
+    walk(yaml.safe_load(f.read_text()) or {}, "")
+    return out
+
+
+def find_axes(settings: list[dict]) -> list[str]:
+    """The settings whose values differ between jobs (NOT_AXES aside), in a stable order."""
+    keys = sorted({k for s in settings for k in s})
+    return [k for k in keys if k not in NOT_AXES and not k.startswith("hydra")
+            and len({json.dumps(s.get(k), sort_keys=True) for s in settings}) > 1]
+
+
+def load(sweep_dir: Path) -> tuple[list[tuple[str, str, dict]], list[str]]:
+    """(job, overrides, rollout row) for every rollout of every job under sweep_dir, each row
+    with the job's values of the axes; and the axes."""
+    jobs = []
     for mf in sorted(sweep_dir.rglob("metrics.json")):
         try:
             data = json.loads(mf.read_text())
         except json.JSONDecodeError as err:
             print(f"rnnctl.report: skipping unreadable {mf}: {err}", file=sys.stderr)
             continue
-        job = mf.parent.relative_to(sweep_dir).as_posix() or "."
-        ov = _overrides(mf.parent)
-        out += [(job, ov, r) for r in data.get("rollouts", [])]
-    return out
+        jobs.append((mf.parent, data))
+    settings = [_settings(d) for d, _ in jobs]
+    axes = find_axes(settings)
+    out = []
+    for (d, data), st in zip(jobs, settings):
+        job = d.relative_to(sweep_dir).as_posix() or "."
+        ov = _overrides(d)
+        out += [(job, ov, {**r, **{a: _applies(a, r, st) for a in axes}}) for r in data.get("rollouts", [])]
+    return out, axes
 
 
-def gather(sweep_dir: Path) -> list[dict]:
-    """One flat row per rollout of every job under sweep_dir (the columns of report.csv)."""
+def _applies(axis: str, row: dict, settings: dict):
+    """The job's value of an axis for this rollout; None where it does not apply (the network's
+    settings, rnn.*, to a PD rollout: PD rollouts of jobs that differ only there are one group)."""
+    return None if row.get("controller") == "pd" and axis.startswith("rnn.") else settings.get(axis)
+
+
+def gather(sweep_dir: Path) -> tuple[list[dict], list[str]]:
+    """One flat row per rollout of every job under sweep_dir (the columns of report.csv), and the axes."""
     rows = []
-    for job, ov, r in load(sweep_dir):
+    raw, axes = load(sweep_dir)
+    for job, ov, r in raw:
         rows.append({
-            "job": job, "overrides": ov, **{k: r.get(k) for k in FIELDS if k in r and k not in ("faults",)},
+            "job": job, "overrides": ov, **{a: r[a] for a in axes},
+            **{k: r.get(k) for k in FIELDS if k in r and k not in ("faults",)},
             "failed": r.get("failed", r["diverged"]), "failure": r.get("failure"),
             "recovery_time": json.dumps(r["recovery_time"]),
             "segments_mse": json.dumps([s["mse"] for s in r["segments"]]),
             "faults": json.dumps(r["faults"]),
         })
-    return rows
+    return rows, axes
 
 
 def write_csv(rows: list[dict], path: Path, fields: list[str] = FIELDS) -> None:
@@ -72,19 +119,25 @@ def write_csv(rows: list[dict], path: Path, fields: list[str] = FIELDS) -> None:
                                                           else r[k]) for k in fields})
 
 
-def plot(groups: list[dict], path: Path, n_rollouts: int) -> None:
+def axes_label(g: dict, axes: list[str]) -> str:
+    """'omega_n=10 rate_scale=2' for a group's values of the axes (last key part only)."""
+    return " ".join(f"{a.rsplit('.', 1)[-1]}={g.get(a)}" for a in axes)
+
+
+def plot(groups: list[dict], path: Path, n_rollouts: int, axes: list[str] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    by_faults = defaultdict(list)
+    lines = defaultdict(list)  # one line per combination of the axes and the fault setting
     for g in groups:
-        by_faults[fault_key(g["faults"])].append(g)
+        lines[(axes_label(g, list(axes)), fault_key(g["faults"]))].append(g)
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for gi, (faults, gs) in enumerate(sorted(by_faults.items())):
+    for gi, ((setting, faults), gs) in enumerate(sorted(lines.items())):
         name = ", ".join(f"{f['type']}" + (f"@{f['onset']:g}s" if "onset" in f else "") for f in json.loads(faults)) \
             or "no faults"
+        name = f"{setting}: {name}" if setting else name
         color = f"C{gi % 10}"
         rnn = sorted((g for g in gs if g["controller"] == "pd_rnn"), key=lambda g: (g["beta"], str(g["law"])))
         ok = [g for g in rnn if g["mse_median"] is not None]
@@ -118,27 +171,29 @@ def _fmt(x) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rnnctl.experiments.report", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m rnnctl.report", description=__doc__.split("\n\n")[0])
     p.add_argument("sweep_dir", type=Path, help="a Hydra run or multirun directory")
     p.add_argument("--out", type=Path, default=None, help="where to write the report (default: sweep_dir)")
     a = p.parse_args(argv)
     if not a.sweep_dir.is_dir():
         p.error(f"{a.sweep_dir} is not a directory")
-    raw = load(a.sweep_dir)
+    raw, axes = load(a.sweep_dir)
     if not raw:
         p.error(f"no metrics.json found under {a.sweep_dir}; point it at a train_sim.py run or multirun directory")
-    rows = gather(a.sweep_dir)
-    groups = group_summary([r for _, _, r in raw])
+    rows, _ = gather(a.sweep_dir)
+    groups = group_summary([r for _, _, r in raw], axes=tuple(axes))
     out = a.out or a.sweep_dir
     out.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, out / "report.csv")
-    write_csv(groups, out / "report_groups.csv", GROUP_FIELDS)
-    plot(groups, out / "report.png", len(rows))
+    write_csv(rows, out / "report.csv", FIELDS[:2] + axes + FIELDS[2:])
+    write_csv(groups, out / "report_groups.csv", axes + GROUP_FIELDS)
+    plot(groups, out / "report.png", len(rows), axes)
     jobs = len({r["job"] for r in rows})
-    print(f"rnnctl.report: {len(rows)} rollouts from {jobs} job(s) in {len(groups)} group(s)")
+    print(f"rnnctl.report: {len(rows)} rollouts from {jobs} job(s) in {len(groups)} group(s)"
+          + (f"; the jobs differ in {', '.join(axes)}" if axes else ""))
     for g in groups:
         beta = "" if g["beta"] is None else f" beta={g['beta']:g}"
-        print(f"  {g['controller']}{beta}: n={g['n']}, MSE median {_fmt(g['mse_median'])} "
+        setting = axes_label(g, axes)
+        print(f"  {g['controller']}{beta}{' ' + setting if setting else ''}: n={g['n']}, MSE median {_fmt(g['mse_median'])} "
               f"[{_fmt(g['mse_p10'])}, {_fmt(g['mse_p90'])}], failed {g['n_failed']}/{g['n']}")
     print(f"-> {out / 'report.csv'}, {out / 'report_groups.csv'}, {out / 'report.png'}")
     return 0

@@ -237,18 +237,20 @@ def _quantiles(values: list[float], qs=(0.1, 0.5, 0.9)) -> list[float | None]:
     return [float(torch.quantile(v, q)) for q in qs]
 
 
-def group_summary(rows: list[dict], level: float = 0.9) -> list[dict]:
-    """One entry per group of rows with equal (controller, beta, law, rate_scale, faults),
-    in order of first appearance.
+def group_summary(rows: list[dict], level: float = 0.9, axes: tuple[str, ...] = ()) -> list[dict]:
+    """One entry per group of rows with equal (controller, beta, law, rate_scale, faults) and
+    equal values of the extra ``axes`` (row keys: the settings a sweep varies across jobs, see
+    rnnctl.experiments.report), in order of first appearance.
 
     MSE statistics are over the group's rollouts that did not diverge (a diverged rollout has
     no MSE); n_diverged and n_failed count beside them, so read them together.
     """
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault(group_key(r), []).append(r)
+        groups.setdefault(group_key(r) + tuple(json.dumps(r.get(a), sort_keys=True) for a in axes), []).append(r)
     out = []
     for key, rs in groups.items():
+        key = key[: len(GROUP_KEYS) + 1]
         mses = [r["mse"] for r in rs if r["mse"] is not None]
         p10, med, p90 = _quantiles(mses)
         f10, f50, f90 = _quantiles([r["mse_first20"] for r in rs if r["mse_first20"] is not None])
@@ -257,7 +259,7 @@ def group_summary(rows: list[dict], level: float = 0.9) -> list[dict]:
                            r["segments"][i]["mse"] is not None]) for i in range(nseg)]
         n, n_failed = len(rs), sum(1 for r in rs if r.get("failed", r["diverged"]))
         out.append({
-            **dict(zip(GROUP_KEYS, key[:-1])), "faults": rs[0]["faults"],
+            **dict(zip(GROUP_KEYS, key[:-1])), **{a: rs[0].get(a) for a in axes}, "faults": rs[0]["faults"],
             "label": re.sub(r" seed=-?\d+", "", rs[0]["label"]),
             "n": n, "mse_median": med, "mse_p10": p10, "mse_p90": p90, "mse_worst": max(mses) if mses else None,
             "mse_first20_median": f50, "mse_first20_p10": f10, "mse_first20_p90": f90,
