@@ -197,6 +197,15 @@ def make_tables(times: dict[str, float]) -> str:
     parts.append("**The paper's initialization** (`rnn.init=paper`: V, W ~ U(-1, 1)), case 2, 200 steps:\n\n" + table(
         ["beta", "diverged", "median step of divergence"], lines))
 
+    ch = chatter("paper_case2")
+    if ch:
+        parts.append("**The chatter at the paper's beta** (default run, `outputs/reference/paper_case2/rollout.npz`): "
+                     f"with c beta = 1.6 > 1 the output error r(k) of every PD+RNN rollout that did not diverge "
+                     f"changes sign at {ch['flip_median']:.1%} of steps (median over {ch['n']} rollouts; min "
+                     f"{ch['flip_min']:.1%}), and the network's torque tauc on the trunk (joint 3) peaks at "
+                     f"{ch['trunk_med']:.0f} [{ch['trunk_p10']:.0f}, {ch['trunk_p90']:.0f}] N m against PD's "
+                     f"{ch['pd_trunk']:.1f} N m peak tau0 there (median [p10, p90] over those rollouts).")
+
     arm, arm_nlms = groups("arm_case2"), groups("arm_case2_nlms")
     lines = [["PD", "1", mse(pick(arm, "pd")), *seg_cells(pick(arm, "pd")), fails(pick(arm, "pd"))]]
     for label, g in (("PD+RNN, conic, beta = 0.8", pick(arm, "pd_rnn", 0.8)),
@@ -220,6 +229,26 @@ def make_tables(times: dict[str, float]) -> str:
                     f"{runs[len(runs) // 2]:.1f} s end to end (median of {len(runs)}: {runs[0]:.1f}-{runs[-1]:.1f} s)"
                     if runs else "") + ".")
     return "\n\n".join(parts) + "\n"
+
+
+def chatter(name: str) -> dict | None:
+    """Sign changes of r(k) and the trunk's peak network torque over the PD+RNN rollouts of a
+    job that did not diverge (from its rollout.npz; None where it is not there)."""
+    import numpy as np
+
+    f = OUT / name / "rollout.npz"
+    if not f.is_file():
+        return None
+    z = np.load(f)
+    rs = rows(name)
+    ok = [i for i, r in enumerate(rs) if r["controller"] == "pd_rnn" and not r["diverged"]]
+    pd = [i for i, r in enumerate(rs) if r["controller"] == "pd"]
+    r = z["r"][:, ok]  # (T, B', n)
+    flips = (np.sign(r[1:]) != np.sign(r[:-1])).mean(axis=(0, 2))
+    trunk = np.abs(z["tauc"][:, ok, 2]).max(0)
+    return {"n": len(ok), "flip_median": float(np.median(flips)), "flip_min": float(flips.min()),
+            "trunk_med": float(np.median(trunk)), "trunk_p10": float(np.percentile(trunk, 10)),
+            "trunk_p90": float(np.percentile(trunk, 90)), "pd_trunk": float(np.abs(z["tau0"][:, pd[0], 2]).max())}
 
 
 def fig11_readings(path: Path) -> None:

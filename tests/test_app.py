@@ -148,7 +148,7 @@ def test_default_run_writes_metrics_signals_and_figures(tmp_path):
     p = _cli(f"hydra.run.dir={tmp_path}")
     assert p.returncode == 0, p.stderr
     for f in ("metrics.json", "rollout.npz", "fig6_8_tracking.png", "fig7_9_squared_error.png",
-              "fig10_compensation.png", "posture_filmstrip.png"):
+              "fig10_compensation.png", "fig_torques.png", "posture_filmstrip.png"):
         assert (tmp_path / f).is_file(), f
     assert not (tmp_path / "fig11_beta.png").exists()  # one beta: Fig. 11 would be one dot
     for f in tmp_path.glob("*.png"):
@@ -246,3 +246,26 @@ def test_a_fresh_default_run_reproduces_the_stored_reference_metrics(compose_cfg
     run(compose_cfg("experiment.plots=false", "sim.progress=false"), tmp_path)
     ref = ROOT / "outputs" / "reference" / "paper_case2" / "metrics.json"
     assert (tmp_path / "metrics.json").read_bytes() == ref.read_bytes()
+
+
+def test_a_sweep_over_onsets_names_segments_by_index_and_each_figure_its_fault_setting(compose_cfg, tmp_path, capsys):
+    from rnnctl.experiments import plots
+    from rnnctl.experiments.batch import build
+
+    cfg = compose_cfg("sweep.beta=[0.5,0.8]", "sweep.seeds=2", "sweep.fault=1", "sweep.onset=[0.1,0.2]",
+                      "sim.steps=60", "sim.progress=false")
+    run(cfg, tmp_path)
+    table = capsys.readouterr().out
+    assert "segments from (s)" in table and "mse seg 1" in table and "mse 0.1s-" not in table
+    assert "0, 0.1" in table and "0, 0.2" in table  # each row's own segment times
+    # Fig. 11 draws one curve per fault setting and says so; the others name their setting
+    groups = json.loads((tmp_path / "metrics.json").read_text())["summary"]["groups"]
+    assert len(plots.beta_curves_by_faults(groups)) == 2
+    from types import SimpleNamespace
+
+    batch = build(cfg)
+    rows = json.loads((tmp_path / "metrics.json").read_text())["rollouts"]
+    shown = plots.shown_rollouts(SimpleNamespace(metrics=rows), batch.specs)
+    cap = plots.caption(None, batch.specs, shown)
+    assert "(1 of 2 fault settings)" in cap and "mass@0.1s factor=1.5" in cap
+    assert _is_image(tmp_path / "fig11_beta.png") and _is_image(tmp_path / "fig_torques.png")

@@ -132,15 +132,20 @@ def print_table(groups: list[dict], rows: list[dict], head: str | None = None) -
     MSE in rad^2 over the rollouts that did not diverge, and failures n/N), headed by ``head``
     (a multirun job's overrides) and written in one piece, so parallel jobs do not interleave."""
     nseg = max(len(g["segments"]) for g in groups)
-    t0s = [next((g["segments"][s]["t0"] for g in groups if s < len(g["segments"])), None) for s in range(nseg)]
-    cols = ["group", "n", "mse median [p10, p90]", *[f"mse {t:g}s-" for t in t0s], "first20 median", "failed"]
+    starts = {tuple(s["t0"] for s in g["segments"]) for g in groups}
+    if len(starts) == 1:  # every group splits at the same onsets: the times head the columns
+        seg_cols, start_col = [f"mse {t:g}s-" for t in next(iter(starts))], []
+    else:  # onsets differ between groups (a swept onset): columns by index, times in each row
+        seg_cols, start_col = [f"mse seg {s + 1}" for s in range(nseg)], ["segments from (s)"]
+    cols = ["group", "n", "mse median [p10, p90]", *start_col, *seg_cols, "first20 median", "failed"]
     lines = []
     for g in groups:
         n = g["n"]
         segs = [_spread(s["mse_median"], s["mse_p10"], s["mse_p90"], n) for s in g["segments"]]
         segs += ["-"] * (nseg - len(segs))
         kinds = ", ".join(f"{v} {k}" for k, v in g["failures"].items() if v)
-        lines.append([g["label"], str(n), _spread(g["mse_median"], g["mse_p10"], g["mse_p90"], n), *segs,
+        when = [", ".join(f"{s['t0']:g}" for s in g["segments"])] if start_col else []
+        lines.append([g["label"], str(n), _spread(g["mse_median"], g["mse_p10"], g["mse_p90"], n), *when, *segs,
                       _fmt(g["mse_first20_median"]), f"{g['n_failed']}/{n}" + (f" ({kinds})" if kinds else "")])
     widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(cols)]
     text = [head] if head else []

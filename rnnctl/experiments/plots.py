@@ -18,7 +18,7 @@ import torch  # noqa: E402
 
 from ..robots import BipedModel, RobotModel  # noqa: E402
 from .io import atomic_path  # noqa: E402
-from ..sim.metrics import group_key  # noqa: E402
+from ..sim.metrics import fault_key, group_key  # noqa: E402
 
 COLORS = {"pd": "tab:red", "pd_rnn": "tab:blue", "ref": "k"}
 ONSET_STYLE = dict(color="0.55", ls=":", lw=0.9)
@@ -58,8 +58,23 @@ def shown_rollouts(res, specs) -> list[tuple[str, int]]:
     return out
 
 
+def fault_label(faults: list[dict]) -> str:
+    """A fault setting in a few words: 'friction, mass@1.7s factor=1.5, nonlinear@3.6s'."""
+    from .config import MAGNITUDE_PARAM
+
+    out = []
+    for f in faults:
+        word = f["type"] + (f"@{f['onset']:g}s" if f.get("onset") else "")
+        key = MAGNITUDE_PARAM.get(f["type"])
+        if key in f and f["type"] != "friction":
+            word += f" {key}={f[key]:g}" if isinstance(f[key], (int, float)) else f" {key}={f[key]}"
+        out.append(word)
+    return ", ".join(out) or "no faults"
+
+
 def caption(res, specs, shown) -> str:
-    """Which rollouts a figure shows, and why those."""
+    """Which rollouts a figure shows, and why those; and their fault setting, where the batch
+    has several."""
     parts = []
     for c, i in shown:
         sp = specs[i]
@@ -70,7 +85,11 @@ def caption(res, specs, shown) -> str:
         what = f"PD+RNN beta={sp.beta:g}, {sp.law}" + (f", rate_scale={sp.rate_scale:g}" if sp.rate_scale != 2 else "")
         parts.append(what + (f", seed {sp.seed} (the seed whose MSE is nearest the median of {n})" if n > 1
                              else f", seed {sp.seed}"))
-    return "shown: " + "; ".join(parts)
+    settings = {s.fault_key for s in specs}
+    tail = ""
+    if len(settings) > 1 and shown:
+        tail = f"; faults: {fault_label(specs[shown[-1][1]].faults)} (1 of {len(settings)} fault settings)"
+    return "shown: " + "; ".join(parts) + tail
 
 
 def _onset_lines(ax, specs, i, label: bool = False, t_end: float | None = None) -> None:
@@ -175,6 +194,30 @@ def fig_compensation(res, specs, out: Path, link: int = 4, model: RobotModel | N
     return _save(fig, out / "fig10_compensation.png")
 
 
+def fig_torques(res, specs, out: Path, model: RobotModel | None = None) -> Path | None:
+    """The torques per joint: PD's tau0 beside the PD+RNN rollout's tau0 and its network's
+    tauc = Mn Ts^-2 yhat (Eq. 13-14)."""
+    if not {"tau0", "tauc"} <= set(res.signals):
+        return None
+    shown = shown_rollouts(res, specs)
+    tau0, tauc = host(res.signals["tau0"]), host(res.signals["tauc"])
+
+    def draw(ax, t, j):
+        for c, i in shown:
+            ax.plot(t, tau0[:, i, j], color=COLORS[c], lw=0.9, label=f"{c}: tau0 (PD, Eq. 13)")
+            if c == "pd_rnn":
+                ax.plot(t, tauc[:, i, j], color="tab:green", lw=0.6, alpha=0.8, label="pd_rnn: tauc (RNN, Eq. 14)")
+
+    note = ""
+    rnn = [specs[i] for c, i in shown if c == "pd_rnn"]
+    if rnn and rnn[0].beta is not None and (rnn[0].rate_scale or 2.0) * rnn[0].beta > 1 and rnn[0].law != "fixed":
+        cb = (rnn[0].rate_scale or 2.0) * rnn[0].beta
+        note = (f"\nc beta = {cb:g} > 1: the training law overshoots (its one-step error factor 1 - c beta < 0),"
+                "\nso yhat and tauc with it alternate in sign every step: the green band is that chatter")
+    return _per_joint(res, specs, shown, out, "fig_torques.png", "Joint torques (N m)" + note, "torque (N m)", draw,
+                      model=model)
+
+
 def first_steps(res, n: int) -> list[int]:
     """Indices of the recorded samples of steps k = 1..n (those the first-n-step MSE averages),
     whatever the recording stride."""
@@ -184,11 +227,18 @@ def first_steps(res, n: int) -> list[int]:
 def beta_curves(groups: list[dict]) -> dict[float, dict]:
     """Per beta of the PD+RNN groups (first fault setting): first-20-step MSE median and
     p10/p90 over seeds, and the failures."""
-    rnn = [g for g in groups if g["controller"] == "pd_rnn"]
-    if not rnn:
-        return {}
-    key = rnn[0]["faults"]
-    return {g["beta"]: g for g in sorted((g for g in rnn if g["faults"] == key), key=lambda g: g["beta"])}
+    by = beta_curves_by_faults(groups)
+    return next(iter(by.values())) if by else {}
+
+
+def beta_curves_by_faults(groups: list[dict]) -> dict[str, dict[float, dict]]:
+    """beta_curves for each fault setting of the PD+RNN groups (fault_key -> beta -> group), in
+    order of first appearance."""
+    out: dict[str, dict[float, dict]] = {}
+    for g in groups:
+        if g["controller"] == "pd_rnn":
+            out.setdefault(fault_key(g["faults"]), {})[g["beta"]] = g
+    return {k: dict(sorted(v.items())) for k, v in out.items()}
 
 
 def draw_beta_panel(ax, curves: dict[float, dict], color, label: str) -> None:
@@ -217,8 +267,10 @@ def draw_beta_panel(ax, curves: dict[float, dict], color, label: str) -> None:
 
 def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 20) -> Path | None:
     """Fig. 11, only where the run has several beta: mean_j e_j^2 over the first n steps (the
-    median over seeds per beta), and the first-n-step MSE against beta (median, p10-p90)."""
-    curves = beta_curves(groups or [])
+    median over seeds per beta, for the first fault setting), and the first-n-step MSE against
+    beta (median, p10-p90), one curve per fault setting."""
+    by_faults = beta_curves_by_faults(groups or [])
+    curves = next(iter(by_faults.values())) if by_faults else {}
     if len(curves) < 2 or "e" not in res.signals:
         return None
     keep = first_steps(res, n)
@@ -240,12 +292,18 @@ def fig_beta(res, specs, out: Path, groups: list[dict] | None = None, n: int = 2
     a1.set_ylabel("mean_j e_j^2 (rad^2), median over seeds")
     if a1.get_legend_handles_labels()[0]:
         a1.legend(fontsize=7)
-    a1.set_title(f"first {n} steps", fontsize=9)
+    several = len(by_faults) > 1
+    a1.set_title(f"first {n} steps" + (f"; faults: {fault_label(next(iter(curves.values()))['faults'])}"
+                                       if several else ""), fontsize=8 if several else 9)
     rs = next(iter(curves.values()))["rate_scale"]
-    draw_beta_panel(a2, curves, COLORS["pd_rnn"], f"rate_scale c = {rs:g}")
+    for k, cs in enumerate(by_faults.values()):
+        label = f"rate_scale c = {rs:g}" + (f"; {fault_label(next(iter(cs.values()))['faults'])}" if several else "")
+        draw_beta_panel(a2, cs, COLORS["pd_rnn"] if not several else f"C{k % 10}", label)
     if a2.get_legend_handles_labels()[0]:
-        a2.legend(fontsize=7)
-    a2.set_title(f"{next(iter(curves.values()))['n']} seeds per beta", fontsize=9)
+        a2.legend(fontsize=6 if several else 7)
+    seeds = sorted({g["n"] for cs in by_faults.values() for g in cs.values()})
+    a2.set_title(f"{'/'.join(map(str, seeds))} seeds per beta" +
+                 (f" and fault setting ({len(by_faults)} settings, one curve each)" if several else ""), fontsize=9)
     fig.suptitle("Tracking error of RNN compensation with different beta (cf. paper Fig. 11)")
     fig.tight_layout()
     return _save(fig, out / "fig11_beta.png")
@@ -309,7 +367,8 @@ def make_all(res, specs, model, out: Path, groups: list[dict] | None = None) -> 
         paths.append(fig_tracking(res, specs, out, model))
     if "e" in res.signals:
         paths.append(fig_squared_error(res, specs, out, model))
-    for f in (fig_compensation(res, specs, out, model=model), fig_beta(res, specs, out, groups),
+    for f in (fig_compensation(res, specs, out, model=model), fig_torques(res, specs, out, model),
+              fig_beta(res, specs, out, groups),
               fig_posture(res, specs, model, out)):
         if f is not None:
             paths.append(f)
