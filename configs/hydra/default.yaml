@@ -8,3 +8,4 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+  name: rnnctl  # the same for python train_sim.py and the rnnctl command

@@ -15,9 +15,10 @@ import shutil
 import sys
 from pathlib import Path
 
-from .config import ConfigError, config_keys, register_configs, to_app_config
+from .config import ConfigError, config_keys, default_config_dir, register_configs, to_app_config
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CONFIG_DIR = default_config_dir()
+CONFIG_PATH = "pkg://rnnctl.configs"  # the same folder, as Hydra names a package's configs
 # Flags after which rnnctl does not second-guess Hydra (help, other configs, shell completion).
 HANDS_OFF = {"--help", "-h", "--hydra-help", "--version", "--info", "-i", "--shell-completion", "-sc",
              "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}
@@ -212,4 +213,39 @@ def remove_if_clutter(run_dir: str | Path, since: float) -> None:
 def fail(msg: str) -> None:
     print(f"rnnctl: configuration error: {msg}", file=sys.stderr)
     sys.exit(2)
+
+
+def task(cfg) -> float:
+    """The Hydra task of ``python train_sim.py`` and the ``rnnctl`` command: config -> run ->
+    the median MSE of the PD+RNN rollouts (diverged: inf), the number a sweeper optimizes."""
+    import time
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from ..sim.threads import concurrent_jobs_of
+    from .app import run
+
+    started = time.time()
+    hc = HydraConfig.get()
+    # Under multirun, each job's table is headed by its number and overrides.
+    job = f"#{hc.job.num}: {' '.join(hc.overrides.task) or '(defaults)'}" if hc.mode.name == "MULTIRUN" else None
+    try:
+        app_cfg = to_app_config(cfg)
+        summary = run(app_cfg, hc.runtime.output_dir, job=job, concurrent_jobs=concurrent_jobs_of(hc))
+    except ConfigError as err:  # found only once built (a trajectory file, a checkpoint, ...)
+        remove_if_clutter(hc.runtime.output_dir, started)
+        fail(str(err))
+    return summary["objective"]
+
+
+def main(config_path: str = CONFIG_PATH) -> None:
+    """The command line: check the arguments before Hydra makes a run directory, then run the
+    Hydra app on them (``rnnctl ...`` is ``python train_sim.py ...``)."""
+    import hydra
+
+    register_configs()
+    problem = precheck(sys.argv[1:])
+    if problem:
+        fail(problem)
+    hydra.main(version_base="1.3", config_path=config_path, config_name="config")(task)()
 

@@ -458,12 +458,19 @@ def to_app_config(cfg: DictConfig) -> AppConfig:
     return obj
 
 
+def default_config_dir():
+    """configs/, through the package rnnctl.configs (a checkout, an editable or a wheel install)."""
+    from importlib import resources
+    from pathlib import Path
+
+    return Path(str(resources.files("rnnctl.configs")))
+
+
 def compose(*overrides: str, config_dir: str | None = None) -> AppConfig:
     """The validated AppConfig of ``train_sim.py`` with these command-line overrides, for use
     from Python (a notebook, a script): ``compose("experiment=beta_sweep", "sim.steps=200")``.
 
-    config_dir: the configs/ folder (default: the one beside the rnnctl package, as in a
-    checkout or an editable install).
+    config_dir: the configs/ folder (default: the package's own, rnnctl.configs, as installed).
     """
     from pathlib import Path
 
@@ -471,7 +478,7 @@ def compose(*overrides: str, config_dir: str | None = None) -> AppConfig:
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    d = Path(config_dir) if config_dir else Path(__file__).resolve().parents[2] / "configs"
+    d = Path(config_dir) if config_dir else default_config_dir()
     if not (d / "config.yaml").is_file():
         raise ConfigError(f"no configs/config.yaml at {d}; pass config_dir= the project's configs folder")
     register_configs()

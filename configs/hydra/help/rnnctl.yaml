@@ -11,7 +11,7 @@ footer: |
   Units and ranges of every key: rnnctl/experiments/config.py. Hydra's own options: --hydra-help.
 template: |
   ${hydra.help.header}
-  Usage: python train_sim.py [key=value ...]      one job
+  Usage: python train_sim.py [key=value ...]      one job (an installed rnnctl: rnnctl [key=value ...])
          python train_sim.py -m key=a,b ...       one job per value (Hydra multirun)
 
   == Experiments (experiment=...) ==
