@@ -269,3 +269,13 @@ def test_a_sweep_over_onsets_names_segments_by_index_and_each_figure_its_fault_s
     cap = plots.caption(None, batch.specs, shown)
     assert "(1 of 2 fault settings)" in cap and "mass@0.1s factor=1.5" in cap
     assert _is_image(tmp_path / "fig11_beta.png") and _is_image(tmp_path / "fig_torques.png")
+
+
+def test_signals_are_recorded_in_float32_by_default_and_the_metrics_do_not_change(compose_cfg, tmp_path):
+    base = ("sim.steps=80", "sweep.seeds=2", "experiment.plots=false", "sim.progress=false")
+    run(compose_cfg(*base), tmp_path / "f32")
+    run(compose_cfg(*base, "sim.record_dtype=float64"), tmp_path / "f64")
+    with np.load(tmp_path / "f32" / "rollout.npz") as a, np.load(tmp_path / "f64" / "rollout.npz") as b:
+        assert a["theta"].dtype == np.float32 and b["theta"].dtype == np.float64
+        assert np.abs(a["theta"] - b["theta"]).max() < 1e-6 * np.abs(b["theta"]).max()
+    assert (tmp_path / "f32" / "metrics.json").read_bytes() == (tmp_path / "f64" / "metrics.json").read_bytes()

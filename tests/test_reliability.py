@@ -41,7 +41,7 @@ def _good_csv(T=6.0, dt=0.01):
 
 BAD_FILES = {
     "missing": (None, "does not exist"),
-    "columns": ("t,a,b\n0,1,2\n1,2,3\n", r"2 angle column\(s\); the robot has 6 joints"),
+    "columns": ("t,a,b\n0,1,2\n1,2,3\n", r"2 angle column\(s\) \(read as comma-separated\); the robot has 6 joints"),
     "nonfinite": ("0,1,1,1,1,1,1\n0.5,1,1,nan,1,1,1\n10,1,1,1,1,1,1\n", "non-finite"),
     "time": ("0,1,1,1,1,1,1\n2,1,1,1,1,1,1\n1,1,1,1,1,1,1\n10,1,1,1,1,1,1\n", "increase strictly"),
     "short": ("0,1,1,1,1,1,1\n1,1,1,1,1,1,1\n", "covers up to t = 1"),
@@ -163,7 +163,7 @@ CK = ("sim.steps=740", "sim.progress=false", "experiment.plots=false", "sweep.be
 def test_checkpoint_and_resume_reproduce_the_uninterrupted_run(compose_cfg, tmp_path):
     run(compose_cfg(*CK, "sim.checkpoint_every=200"), tmp_path / "full")
     ckpts = sorted(p.name for p in (tmp_path / "full" / "checkpoints").iterdir())
-    assert ckpts == ["step_200.pt", "step_400.pt", "step_600.pt"]
+    assert ckpts == ["step_200.pt", "step_400.pt", "step_600.pt", "step_740.pt"]  # and one at the end
     state = torch.load(tmp_path / "full" / "checkpoints" / "step_400.pt", weights_only=True)
     assert state["state"]["k"] == 400 and "V" in state["state"]["compensator"]
     run(compose_cfg(*CK, f"resume={tmp_path / 'full' / 'checkpoints' / 'step_400.pt'}"), tmp_path / "resumed")
@@ -213,9 +213,42 @@ def test_corrupt_or_mismatched_checkpoints_fail_clearly(compose_cfg, tmp_path):
             run(compose_cfg(*CK, f"resume={path}"), tmp_path / "x")
     with pytest.raises(ConfigError, match=r"another config.*rnn.beta"):
         run(compose_cfg(*CK, "rnn.beta=0.3", f"resume={good}"), tmp_path / "y")
-    with pytest.raises(ConfigError, match=r"sim.steps"):
-        run(compose_cfg(*CK[1:], "sim.steps=800", f"resume={good}"), tmp_path / "z")
+    with pytest.raises(ConfigError, match=r"is at step 300; sim.steps=200 must be larger"):
+        run(compose_cfg(*CK[1:], "sim.steps=200", f"resume={good}"), tmp_path / "z")
     assert not any((tmp_path / d).exists() for d in "xyz")
+
+
+def test_a_finished_run_extended_equals_the_longer_run_at_once(compose_cfg, tmp_path):
+    """From the last checkpoint of a 300-step run to 900 steps, through a fault that starts after
+    the short run's end (3.6 s is inside 900 steps, not 300): the same bytes as 900 steps at once."""
+    base = ("sim.progress=false", "experiment.plots=false", "sweep.seeds=2", "faults.items.1.onset=0.5")
+    run(compose_cfg(*base, "sim.steps=300", "sim.checkpoint_every=100"), tmp_path / "short")
+    assert (tmp_path / "short" / "checkpoints" / "step_300.pt").is_file()
+    run(compose_cfg(*base, "sim.steps=900", f"resume={tmp_path / 'short'}"), tmp_path / "extended",
+        overrides=["sim.steps=900", f"resume={tmp_path / 'short'}"])  # the run's config from its checkpoint
+    run(compose_cfg(*base, "sim.steps=900"), tmp_path / "long")
+    assert (tmp_path / "extended" / "metrics.json").read_bytes() == (tmp_path / "long" / "metrics.json").read_bytes()
+    assert _same_arrays(_npz(tmp_path / "extended" / "rollout.npz"), _npz(tmp_path / "long" / "rollout.npz"))
+
+
+@pytest.mark.slow
+def test_resume_from_a_run_directory_takes_its_config_and_refuses_other_settings(tmp_path):
+    env = dict(os.environ, MPLBACKEND="Agg")
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "train_sim.py", *args, "sim.progress=false", "experiment.plots=false"],
+                              cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+
+    p = cli("sim.steps=300", "rnn.beta=0.5", "sweep.seeds=2", "sim.checkpoint_every=150", f"hydra.run.dir={tmp_path / 'a'}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = cli(f"resume={tmp_path / 'a'}", "sim.steps=400", f"hydra.run.dir={tmp_path / 'b'}")  # nothing retyped
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "resuming at step 300" in p.stdout
+    rows = json.loads((tmp_path / "b" / "metrics.json").read_text())["rollouts"]
+    assert len(rows) == 3 and {r["beta"] for r in rows if r["controller"] == "pd_rnn"} == {0.5}
+    p = cli(f"resume={tmp_path / 'a'}", "sim.steps=400", "rnn.beta=0.8", f"hydra.run.dir={tmp_path / 'c'}")
+    assert p.returncode == 2 and "takes the run's own config, where rnn.beta is 0.5: drop rnn.beta=0.8" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ threads: auto  # one intra-op thread below 256 rollouts; see rnnctl/sim/threads.
 compile: auto  # torch.compile the step where it pays (long runs of small batches); see rnnctl/sim/compiled.py
 record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha, guard_count]
 record_every: 1
+record_dtype: float32  # of rollout.npz and checkpoints; the metrics are computed in sim.dtype
 angle_bound: 100.0
 velocity_bound: 1000.0
 recovery_tol: 0.01

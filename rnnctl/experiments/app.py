@@ -18,35 +18,46 @@ from omegaconf import OmegaConf
 from .batch import Batch, build
 from ..sim.compiled import choose_compile
 from .config import AppConfig, ConfigError, sampling_warning
-from .io import (CHECKPOINT_FORMAT, atomic_torch_save, claim_run_dir, config_fingerprint, load_checkpoint,
-                 provenance, save_signals, write_json, write_text)
+from .io import (CHECKPOINT_FORMAT, atomic_torch_save, checkpoint_path, claim_run_dir, config_fingerprint,
+                 provenance, read_checkpoint, resumed_config, save_signals, write_json, write_text)
 from ..sim.metrics import batch_summary, group_summary, label_failures
 from ..sim.threads import choose_threads
 
 
-def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_jobs: int = 1) -> dict:
+def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_jobs: int = 1,
+        overrides: list[str] | None = None) -> dict:
     """Simulate the configured batch and write the outputs into out_dir; returns the summary.
 
     job: a line naming the job (a multirun's overrides), printed above its table.
     concurrent_jobs: jobs running side by side on this machine (for sim.threads=auto).
+    overrides: the command line's explicit overrides; with ``resume``, the run then takes its
+    config from the checkpoint and only these may change it (io.resumed_config).
     Raises ConfigError (a ValueError) for inputs that only show their problem once built
     (a trajectory file, a fault parameter), and for a directory another run is writing into
     (io.claim_run_dir); nothing is written then.
     """
     with claim_run_dir(Path(out_dir)) as out:
-        return _run(cfg, out, job, concurrent_jobs)
+        return _run(cfg, out, job, concurrent_jobs, overrides)
 
 
-def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int) -> dict:
+def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overrides: list[str] | None) -> dict:
     if (out / "metrics.json").exists() and not cfg.overwrite:
         raise ConfigError(f"{out} already holds the results of a run; choose another hydra.run.dir or pass overwrite=true")
+    start_state, resumed_from = None, None
+    if cfg.resume:
+        resumed_from = checkpoint_path(cfg.resume)
+        ck = read_checkpoint(resumed_from, cfg.sim.device)
+        cfg = resumed_config(cfg, ck.get("config") or {}, resumed_from, overrides)
+        start_state = ck["state"]
+        if not start_state.get("k", 0) < cfg.sim.steps:
+            raise ConfigError(f"resume={resumed_from} is at step {start_state.get('k')}; sim.steps={cfg.sim.steps} "
+                              "must be larger to continue (a longer run extends it)")
     batch = build(cfg)
     # Per job (joblib reuses worker processes), from the batch size and the jobs beside this
     # one (rnnctl/sim/threads.py); simulate sets it for the run and restores it afterwards.
     threads = choose_threads(cfg.sim.threads, batch.size, concurrent_jobs)
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
-    start_state = load_checkpoint(cfg.resume, fingerprint, batch.model.device) if cfg.resume else None
     ckpt_dir = out / "checkpoints"
 
     def save_checkpoint(k: int, state: dict) -> None:
@@ -79,7 +90,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int) -> di
                "failure_tol": cfg.sim.failure_tol, "batch": batch_summary(rows), "groups": groups}
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
-    write_json(out / "provenance.json", {**provenance(), "resumed_from": cfg.resume,
+    write_json(out / "provenance.json", {**provenance(), "resumed_from": str(resumed_from) if resumed_from else None,
                                          "torch_threads": res.threads})
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
                                      "torch_threads": res.threads, "compiled": res.compiled,

@@ -178,7 +178,9 @@ class Batch:
         (progress, checkpoint_every, on_checkpoint, start_state, record, ...)."""
         c = self.cfg
         args = dict(plant_model=self.plant_model, seeds=[s.seed for s in self.specs], rnn_input=c.rnn.input,
-                    record=c.sim.record, record_every=c.sim.record_every, angle_bound=c.sim.angle_bound,
+                    record=c.sim.record, record_every=c.sim.record_every,
+                    record_dtype=None if c.sim.record_dtype == "same" else getattr(torch, c.sim.record_dtype),
+                    angle_bound=c.sim.angle_bound,
                     velocity_bound=c.sim.velocity_bound, recovery_tol=c.sim.recovery_tol, progress=c.sim.progress,
                     checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile, threads=c.sim.threads)
         args.update(kw)

@@ -231,7 +231,8 @@ def task(cfg) -> float:
     job = f"#{hc.job.num}: {' '.join(hc.overrides.task) or '(defaults)'}" if hc.mode.name == "MULTIRUN" else None
     try:
         app_cfg = to_app_config(cfg)
-        summary = run(app_cfg, hc.runtime.output_dir, job=job, concurrent_jobs=concurrent_jobs_of(hc))
+        summary = run(app_cfg, hc.runtime.output_dir, job=job, concurrent_jobs=concurrent_jobs_of(hc),
+                      overrides=list(hc.overrides.task))
     except ConfigError as err:  # found only once built (a trajectory file, a checkpoint, ...)
         remove_if_clutter(hc.runtime.output_dir, started)
         fail(str(err))

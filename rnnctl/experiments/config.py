@@ -274,6 +274,9 @@ class SimConfig:
     compile: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
+    # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
+    # for figures and inspection: every metric is computed in the run's dtype), float64 or same
+    record_dtype: str = "float32"
     angle_bound: float = 100.0  # rad; |theta| past it = diverged
     velocity_bound: float = 1000.0  # rad/s; |thd| past it = diverged
     recovery_tol: float = 0.01  # rad, max_j |e_j| threshold of the recovery time
@@ -307,6 +310,8 @@ class SimConfig:
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")
+        _need(self.record_dtype in ("float32", "float64", "same"),
+              f"sim.record_dtype must be float32, float64 or same (the run's dtype), got {self.record_dtype!r}")
         _need(_finite_pos(self.angle_bound) and _finite_pos(self.velocity_bound), "sim.angle_bound and sim.velocity_bound must be > 0")
         _need(_finite_pos(self.recovery_tol), f"sim.recovery_tol must be > 0 rad, got {self.recovery_tol}")
         _need(_finite_pos(self.failure_tol), f"sim.failure_tol must be > 0 rad, got {self.failure_tol}")
@@ -339,7 +344,9 @@ class AppConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     seed: int = 0  # base seed: RNN weights and measurement noise of rollout i use seed + (i's seed index)
-    resume: Optional[str] = None  # a checkpoints/step_<k>.pt to continue from (same config) to sim.steps
+    # a run directory (its last checkpoint) or a checkpoints/step_<k>.pt to continue from, to
+    # sim.steps (longer: extend a finished run); the run's config comes from the checkpoint
+    resume: Optional[str] = None
     overwrite: bool = False  # allow writing into a run dir that already holds results
 
     def __post_init__(self):
@@ -364,7 +371,7 @@ class AppConfig:
             except ValueError as err:
                 raise ConfigError(f"controller.omega_n={c.omega_n}, controller.zeta={c.zeta} at sim.dt={self.sim.dt}: "
                                   f"{err}") from None
-        _need(self.resume is None or bool(self.resume), "resume must be a path to a checkpoint file")
+        _need(self.resume is None or bool(self.resume), "resume must be a run directory or a checkpoint file")
         n = len(self.faults.items)
         if self.sweep.onset or self.sweep.magnitude:
             _need(n > 0 and -n <= self.sweep.fault < n,

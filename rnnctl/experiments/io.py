@@ -26,6 +26,10 @@ CHECKPOINT_FORMAT = "rnnctl-checkpoint-2"
 # Settings that may differ between a run and its resumption (they do not change the result).
 RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
                ("experiment", "plots")}
+# ... and those a resumption may change on purpose: a longer run (extending one), the compiled
+# or eager step (equal to 1e-12 rad where the loop is not chaotic; see the README).
+RESUME_CHANGES = {("sim", "steps"), ("sim", "compile")}
+GROUPS = ("robot", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
 
 
 @contextmanager
@@ -112,7 +116,8 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 
 def save_signals(path: Path, res, specs) -> None:
-    """rollout.npz: times (T,), each recorded signal (T, B, ...), labels, controllers, betas."""
+    """rollout.npz (compressed): times (T,), each recorded signal (T, B, ...) in sim.record_dtype,
+    labels, controllers, betas."""
     arrays = {"times": res.times.cpu().numpy()}
     arrays.update({name: s.cpu().numpy() for name, s in res.signals.items()})
     arrays["labels"] = np.array([s.label for s in specs])
@@ -121,7 +126,7 @@ def save_signals(path: Path, res, specs) -> None:
     arrays["diverged"] = res.diverged.cpu().numpy()
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:  # a file object, so numpy does not append ".npz" to the name
-            np.savez(f, **arrays)
+            np.savez_compressed(f, **arrays)
 
 
 def config_fingerprint(cfg: AppConfig) -> dict:
@@ -144,23 +149,99 @@ def _diff(a, b, prefix=""):
     return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r}, now {b!r}"]
 
 
-def load_checkpoint(path: str, fingerprint: dict, device) -> dict:
-    """The loop state of a checkpoint written by this config; ConfigError if it is not one."""
-    p = Path(path)
+def checkpoint_path(resume: str) -> Path:
+    """The checkpoint ``resume`` names: a file, or a run directory (its last checkpoint)."""
+    p = Path(resume)
+    if p.is_dir():
+        found = sorted((p / "checkpoints" if (p / "checkpoints").is_dir() else p).glob("step_*.pt"),
+                       key=lambda f: int(f.stem.split("_")[1]) if f.stem.split("_")[1].isdigit() else -1)
+        if not found:
+            raise ConfigError(f"resume={resume}: the directory holds no checkpoints/step_<k>.pt; run with "
+                              "sim.checkpoint_every=K to write them")
+        return found[-1]
     if not p.is_file():
-        raise ConfigError(f"resume={path}: no such checkpoint file")
+        raise ConfigError(f"resume={resume}: no such checkpoint file or run directory")
+    return p
+
+
+def read_checkpoint(path: Path, device) -> dict:
+    """A checkpoint's contents ({format, config, state}); ConfigError if it is not one."""
     try:
-        ck = torch.load(p, map_location=device, weights_only=True)
-    except Exception as err:  # a truncated, corrupt or foreign file
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception as err:  # a truncated, corrupt or foreign file: say what torch said, whole
+        why = " ".join(str(err).split()) or type(err).__name__
         raise ConfigError(f"resume={path}: not a readable rnnctl checkpoint ({type(err).__name__}: "
-                          f"{str(err).splitlines()[0][:200]})") from None
+                          f"{why if len(why) <= 300 else why[:300].rsplit(' ', 1)[0] + ' ...'})") from None
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or "state" not in ck:
         raise ConfigError(f"resume={path}: not an rnnctl checkpoint (expected format {CHECKPOINT_FORMAT})")
-    diffs = _diff(ck.get("config"), fingerprint)
-    if diffs:
-        raise ConfigError(f"resume={path}: the checkpoint was written with another config; resume with the same "
-                          f"settings. Differences: " + "; ".join(diffs[:8]))
-    return ck["state"]
+    return ck
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def resumed_config(cfg: AppConfig, ck_config: dict, path: Path, overrides: list[str] | None) -> AppConfig:
+    """The config to resume with: the checkpoint's own, with what may change on top.
+
+    overrides: the command line's explicit overrides (Hydra's task overrides). Given, the run's
+    config comes from the checkpoint and only RESUME_FREE and RESUME_CHANGES settings may be
+    overridden (others only to the value they had). None (a call from Python, where cfg is the
+    whole config): cfg must equal the checkpoint's config but for those settings.
+    """
+    free = {".".join(p) for p in RESUME_FREE}
+    change = {".".join(p) for p in RESUME_CHANGES}
+    current = OmegaConf.to_container(OmegaConf.structured(cfg))
+    ck_flat, cur_flat = _flat(ck_config), _flat(current)
+    if overrides is None:
+        diffs = [f"{k}: checkpoint {ck_flat.get(k)!r}, now {cur_flat.get(k)!r}"
+                 for k in sorted(set(ck_flat) | set(cur_flat) - free)
+                 if k not in free and k not in change and ck_flat.get(k) != cur_flat.get(k)]
+        if diffs:
+            raise ConfigError(f"resume={path}: the checkpoint was written with another config; resume with the same "
+                              f"settings (or from the command line, which takes the run's own). Differences: "
+                              + "; ".join(diffs[:8]))
+        return cfg
+    explicit = {}
+    for o in overrides:
+        key, _, val = o.lstrip("+~").partition("=")
+        if not key.startswith("hydra"):
+            explicit[key] = val
+    merged = dict(ck_flat)
+    for key in explicit:
+        if key in GROUPS:
+            raise ConfigError(f"resume={path} takes the run's own config: drop {key}={explicit[key]} (on resume only "
+                              f"{', '.join(sorted(change | free - {'resume'}))} may change)")
+        if key in free or key in change:
+            continue
+        if key not in cur_flat:  # inside a list (faults.items.1.onset): compare the list
+            key = next((p for p in cur_flat if key.startswith(p + ".")), key)
+        if key in cur_flat and cur_flat[key] != ck_flat.get(key):
+            raise ConfigError(f"resume={path} takes the run's own config, where {key} is {ck_flat.get(key)!r}: drop "
+                              f"{key}={explicit[key]} (on resume only {', '.join(sorted(change | free - {'resume'}))} "
+                              "may change)")
+    for key in free | change:
+        if key in free or key in explicit:
+            merged[key] = cur_flat.get(key)
+    nested: dict = {}
+    for key, v in merged.items():
+        node = nested
+        *head, last = key.split(".")
+        for h in head:
+            node = node.setdefault(h, {})
+        node[last] = v
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(AppConfig), nested))
+    except ConfigError:
+        raise
+    except Exception as err:
+        raise ConfigError(f"resume={path}: its config does not fit this rnnctl ({str(err).splitlines()[0]})") from None
 
 
 def provenance() -> dict:

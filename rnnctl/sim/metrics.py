@@ -102,21 +102,34 @@ class TrackingMetrics:
         return out
 
     def load_state_dict(self, state: dict) -> None:
+        """Take over a state_dict. A longer run's accumulator may have more segments (a fault that
+        starts after the end of the run the state comes from): those have had no sample yet and
+        start at zero, as they would have in the longer run."""
         missing = [k for k in self._STATE if k not in state]
         if missing:
             raise ValueError(f"metrics state lacks {missing}")
         n = state["n"]
         for k in self._STATE:
             cur, new = getattr(self, k), state[k]
+            if k in ("sum_seg", "n_seg", "_hot") and isinstance(new, Tensor) and isinstance(cur, Tensor) \
+                    and new.ndim == cur.ndim and new.shape[0] == cur.shape[0] and new.shape[1] < cur.shape[1] \
+                    and new.shape[2:] == cur.shape[2:]:
+                pad = torch.zeros((new.shape[0], cur.shape[1] - new.shape[1], *new.shape[2:]), dtype=new.dtype,
+                                  device=new.device)
+                new = torch.cat((new, pad), 1)  # the later segments, empty so far
             want = (n, *cur.shape[1:]) if k == "emax" else getattr(cur, "shape", None)
             if isinstance(cur, Tensor) and (not isinstance(new, Tensor) or new.shape != want):
-                raise ValueError(f"metrics state {k!r} has the wrong shape for this run")
+                if not (k == "_hot" and new is None):
+                    raise ValueError(f"metrics state {k!r} has the wrong shape for this run")
             if k == "emax":
                 if n > cur.shape[0]:
                     raise ValueError("metrics state holds more samples than this run has steps")
                 cur[:n] = new.to(cur.device)
             else:
                 setattr(self, k, new.clone() if isinstance(new, Tensor) else (list(new) if isinstance(new, list) else new))
+        segs = self.sum_seg.shape[1]
+        if self._hot is not None and self._hot.shape[1] < segs:  # (still None at init: pad what was loaded)
+            self._hot = torch.cat((self._hot, self._hot.new_zeros(self._hot.shape[0], segs - self._hot.shape[1])), 1)
 
     def _recovery(self) -> tuple[Tensor, Tensor]:
         """Per (rollout, onset): the last time max|e| exceeded tol in the onset's segment, and

@@ -71,14 +71,15 @@ class RolloutResult:
 class _Recorder:
     """Preallocated (T, B, ...) buffers for the recorded signals, every ``every``-th step."""
 
-    def __init__(self, names: tuple[str, ...], steps: int, every: int, batch: int, fk: dict, joints: int = 6):
+    def __init__(self, names: tuple[str, ...], steps: int, every: int, batch: int, fk: dict, joints: int = 6,
+                 dtype: torch.dtype | None = None):
         self.every, self.count = every, 0
         n = (steps + every - 1) // every
         self.buf = {}
         for name in names:
             shape = (n, batch) if name in ("alpha", "guard_count") else (n, batch, joints)
-            dtype = torch.int64 if name == "guard_count" else fk["dtype"]
-            self.buf[name] = torch.zeros(shape, dtype=dtype, device=fk["device"])
+            dt_ = torch.int64 if name == "guard_count" else (dtype or fk["dtype"])
+            self.buf[name] = torch.zeros(shape, dtype=dt_, device=fk["device"])
 
     def __call__(self, k: int, sig: StepSignals, compensator: RNNCompensator | None) -> None:
         if k % self.every or not self.buf:
@@ -128,6 +129,7 @@ def simulate(
     theta0: Tensor | None = None,
     record: Iterable[str] = DEFAULT_RECORD,
     record_every: int = 1,
+    record_dtype: torch.dtype | None = None,
     recovery_tol: float = 0.01,
     progress: bool | None = False,
     checkpoint_every: int = 0,
@@ -154,15 +156,17 @@ def simulate(
         trajectory: a Trajectory, or a (steps + 2, n) table of theta_d at k = -1..steps (rad).
         steps: the number of steps.
         theta0: (n,) or (B, n) initial angles (rad), at rest; default: the trajectory's start.
-        record: names from SIGNALS to keep; record_every: keep every k-th step.
+        record: names from SIGNALS to keep; record_every: keep every k-th step; record_dtype:
+            the recorded signals' dtype (None: the run's; the app records float32, sim.record_dtype).
         recovery_tol: rad, for the recovery time metric.
         progress: draw a progress bar (None: when stderr is a terminal).
-        checkpoint_every: every this many steps (0: never) call ``on_checkpoint(k, state)``
-            with the run's state after k steps: the loop state, the compensator, the metrics
-            and the samples recorded so far (tensors, numbers and lists only, so that
-            ``torch.save`` / ``torch.load(weights_only=True)`` round-trip it).
-        start_state: such a state: continue from it (same arguments otherwise) to ``steps``;
-            the result equals the uninterrupted run's bit for bit.
+        checkpoint_every: every this many steps, and after the last (0: never), call
+            ``on_checkpoint(k, state)`` with the run's state after k steps: the loop state, the
+            compensator, the metrics and the samples recorded so far (tensors, numbers and
+            lists only, so that ``torch.save`` / ``torch.load(weights_only=True)`` round-trip it).
+        start_state: such a state: continue from it (same arguments otherwise) to ``steps``,
+            which may be more than the run it came from had (extending a finished run); the
+            result equals the uninterrupted run's bit for bit.
         compile: "auto" (default), "true"/True or "false"/False: run the step compiled by
             torch.compile (rnnctl.sim.compiled; "auto" only where that is estimated to pay, see
             choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
@@ -215,18 +219,18 @@ def simulate(
         torch.set_num_threads(choose_threads(threads if threads == "auto" else int(threads), B))
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile)
+                      on_checkpoint, start_state, compile, record_dtype)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-           on_checkpoint, start_state, compile) -> RolloutResult:
+           on_checkpoint, start_state, compile, record_dtype=None) -> RolloutResult:
     """simulate's loop over the steps, with the thread count set."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
     state = loop.init_state(theta0)
-    rec = _Recorder(record, steps, record_every, B, fk, n)
+    rec = _Recorder(record, steps, record_every, B, fk, n, record_dtype)
     metrics = TrackingMetrics(loop.faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol, n=n)
     k0, wall0 = 0, 0.0
     if start_state is not None:
@@ -251,8 +255,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
             bar.update(1)
             if (k + 1) % 50 == 0:
                 bar.set_postfix(diverged=int((~state.alive).sum()), refresh=False)
-        if checkpoint_every and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 and k + 1 < steps:
-            on_checkpoint(k + 1, checkpoint(k + 1))
+        if checkpoint_every and on_checkpoint is not None and ((k + 1) % checkpoint_every == 0 or k + 1 == steps):
+            on_checkpoint(k + 1, checkpoint(k + 1))  # and at the end: a finished run can be extended
     bar.close()
     wall = wall0 + time.perf_counter() - t_start
 
@@ -272,9 +276,9 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,
             compensator: RNNCompensator | None) -> tuple[int, float]:
     """Load a checkpoint dict into the run's pieces; returns (k, wall time so far)."""
-    if st.get("batch") != B or st.get("steps_total") != steps or not 0 < st.get("k", -1) < steps:
-        raise ValueError(f"start_state is for batch {st.get('batch')} and {st.get('steps_total')} steps at "
-                         f"step {st.get('k')}; this run has batch {B} and {steps} steps")
+    if st.get("batch") != B or not 0 < st.get("k", -1) < steps:
+        raise ValueError(f"start_state is for batch {st.get('batch')} at step {st.get('k')}; this run has batch {B} "
+                         f"and {steps} steps (more than the state's step: a longer run extends it)")
     k = int(st["k"])
     state.load_state_dict(st["loop"])
     rec.load_state_dict(st["signals"], k)
