@@ -40,6 +40,11 @@ JOBS: dict[str, list[str]] = {
     **{f"bracket{b}": [f"rnn.bracket_max={b}", *NOPLOT] for b in ("1.0", "1.2", "1.5", "2.0")},
     "float32": ["sim.dtype=float32", *NOPLOT],
     "paper_init": ["experiment=beta_sweep", "rnn.init=paper", "sim.steps=200", *NOPLOT],
+    # The compiled step against the eager one, angles recorded in float64: where they agree to
+    # rounding (beta = 0.5, 200 steps) and where the chaotic regime (c beta = 1.6) amplifies it.
+    **{f"{mode}_b{b}": ["sweep.beta=[" + b + "]", f"sim.compile={mode == 'compiled'}", "sim.record_dtype=float64",
+                        f"sim.steps={steps}", "sweep.seeds=8", *NOPLOT]
+       for mode in ("eager", "compiled") for b, steps in (("0.5", 200), ("0.8", 1000))},
     "arm_case2": ["experiment=arm_case2"],  # the Franka Panda (robots beyond the paper)
     "arm_case2_nlms": ["experiment=arm_case2", "rnn=nlms", *NOPLOT],
 }
@@ -197,6 +202,15 @@ def make_tables(times: dict[str, float]) -> str:
     parts.append("**The paper's initialization** (`rnn.init=paper`: V, W ~ U(-1, 1)), case 2, 200 steps:\n\n" + table(
         ["beta", "diverged", "median step of divergence"], lines))
 
+    cmp = compiled_vs_eager()
+    if cmp:
+        parts.append("**Compiled against eager** (`sim.compile=true|false`, 8 seeds, case 2, angles recorded in "
+                     "float64): " + "; ".join(
+                         f"beta = {b} over {c['steps']} steps: theta within {c['theta']:.1e} rad, per-rollout MSE "
+                         f"within {c['mse_rel']:.1e} relative (largest), {c['div']} diverged compiled / {c['div_e']} eager"
+                         for b, c in cmp.items()) + ". The two sum in different orders (ulps); below c beta = 1 "
+                     "that stays at rounding, at the paper's beta the chaotic regime amplifies it.")
+
     ch = chatter("paper_case2")
     if ch:
         parts.append("**The chatter at the paper's beta** (default run, `outputs/reference/paper_case2/rollout.npz`): "
@@ -229,6 +243,24 @@ def make_tables(times: dict[str, float]) -> str:
                     f"{runs[len(runs) // 2]:.1f} s end to end (median of {len(runs)}: {runs[0]:.1f}-{runs[-1]:.1f} s)"
                     if runs else "") + ".")
     return "\n\n".join(parts) + "\n"
+
+
+def compiled_vs_eager() -> dict | None:
+    """Largest |theta| and relative per-rollout MSE differences, compiled against eager."""
+    import numpy as np
+
+    out = {}
+    for b, steps in (("0.5", 200), ("0.8", 1000)):
+        fe, fc = OUT / f"eager_b{b}" / "rollout.npz", OUT / f"compiled_b{b}" / "rollout.npz"
+        if not (fe.is_file() and fc.is_file()):
+            return None
+        te, tc = np.load(fe)["theta"], np.load(fc)["theta"]
+        me, mc = rows(f"eager_b{b}"), rows(f"compiled_b{b}")
+        both = [(x["mse"], y["mse"]) for x, y in zip(me, mc) if x["mse"] is not None and y["mse"] is not None]
+        out[b] = {"steps": steps, "theta": float(np.abs(te - tc).max()),
+                  "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan"),
+                  "div": sum(1 for y in mc if y["diverged"]), "div_e": sum(1 for x in me if x["diverged"])}
+    return out
 
 
 def chatter(name: str) -> dict | None:

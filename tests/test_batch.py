@@ -22,7 +22,7 @@ def test_pd_rows_of_a_mixed_batch_apply_no_network_torque(compose_cfg):
     """With rnn.init=paper the networks output radians per step from the first step: the PD row
     must still see tauc = 0 exactly and run as if it had no compensator."""
     batch = build(compose_cfg("sweep.seeds=2", "rnn.init=paper", "sim.steps=60", "faults=paper_case1"))
-    res = batch.simulate(record=("theta", "tauc", "y_hat"), progress=False)
+    res = batch.simulate(record=("theta", "tauc", "y_hat"), progress=False, record_dtype=None)  # float64, as run
     pd = [i for i, s in enumerate(batch.specs) if s.controller == "pd"]
     assert pd == [0]
     assert torch.equal(res.signals["tauc"][:, 0], torch.zeros_like(res.signals["tauc"][:, 0]))

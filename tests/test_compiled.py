@@ -198,7 +198,7 @@ def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
 
     saved = {}
     full, comp_full = go(checkpoint_every=30, on_checkpoint=lambda k, st: saved.setdefault(k, st))
-    assert sorted(saved) == [30, 60]
+    assert sorted(saved) == [30, 60, 80]  # and after the last step
     resumed, comp_res = go(start_state=saved[30])
     assert full.compiled and resumed.compiled
     assert torch.equal(full.final_state.theta, resumed.final_state.theta)

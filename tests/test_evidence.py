@@ -1,6 +1,5 @@
 """Evidence over seeds: failure labels, group statistics, both readings of Eq. 23, the bounded
 bracket, and Theorem 2 counted over teachers instead of pinned to one (float64)."""
-import json
 import math
 
 import numpy as np

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import rnnctl
 from tests.conftest import ROOT
 
 LAYERS = ["robots", "control", "sim", "experiments"]
@@ -43,3 +44,26 @@ def test_importing_rnnctl_loads_no_app_or_engine_modules():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_no_import_cycle_inside_rnnctl():
+    root = Path(rnnctl.__file__).parent
+    mods = {p.stem: p for p in root.glob("*.py")}
+    graph = {}
+    for m, p in mods.items():
+        deps = set()
+        for n in ast.parse(p.read_text()).body:
+            if isinstance(n, ast.ImportFrom) and n.level == 1:
+                deps |= {n.module.split(".")[0]} if n.module else {a.name for a in n.names}
+        graph[m] = deps & set(mods)
+
+    def reach(start):
+        seen, todo = set(), list(graph[start])
+        while todo:
+            d = todo.pop()
+            if d not in seen:
+                seen.add(d)
+                todo += graph[d]
+        return seen
+
+    assert [m for m in graph if m != "__init__" and m in reach(m)] == []

@@ -1,5 +1,5 @@
 """The closed loop (rnnctl.sim.loop) and the app on robots other than the biped: every piece
-sized by the robot's n joints and L links, checked against one plain loop written here."""
+sized by the robot's n joints and L links, checked against the plain loop of tests/reference_loop.py."""
 from __future__ import annotations
 
 import json
@@ -12,41 +12,11 @@ from rnnctl import (ActuatorLoss, ClosedLoop, ComputedTorquePD, FaultSet, Fricti
                     NonlinearFault, RNNCompensator, SensorFault, TorqueBias, load_mjcf, simulate)
 from rnnctl.experiments.app import run
 from rnnctl.experiments.config import ConfigError
+from tests.reference_loop import PlainFaults, plain_rollout
 
 pytest.importorskip("mujoco")
 
 DT = 0.005
-
-
-def plain_loop(model, kp, kd, ref, steps, net, faults):
-    """Eq. 10-15 written out for one rollout, no batching tricks: friction (coulomb, viscous,
-    per joint), a mass fault (link index, factor, onset) and the nonlinear fault (i, j, onset)."""
-    (cou, vis), (link, factor, t_mass), (i, j, t_nl) = faults
-    theta = theta_prev = ref[1].clone()
-    e = e_prev = ref[1] - theta
-    out = []
-    for k in range(steps):
-        t = k * DT
-        thd = (theta - theta_prev) / DT
-        Mn, bn = model.terms(theta, thd)
-        incr = ref[k + 2] - 2 * ref[k + 1] + ref[k] + kp * e + kd * (e - e_prev)
-        y = net(theta.unsqueeze(0))[0]
-        tau = Mn @ (incr + y) / DT**2 + bn
-        scale = torch.ones(model.n_links, dtype=theta.dtype)
-        if t + 1e-9 >= t_mass:
-            scale[link] = factor
-        M, b = model.terms(theta, thd, scale)
-        ext = cou * torch.sign(thd) + vis * thd
-        if t + 1e-9 >= t_nl:
-            v = torch.zeros_like(theta)
-            v[i], v[j] = 0.6 * (theta[i] * thd[j]) ** 2, 0.5 * thd[i] * theta[j]
-            ext = ext + M @ v
-        theta_next = 2 * theta - theta_prev + DT**2 * torch.linalg.solve(M, tau - b - ext)
-        e_next = ref[k + 2] - theta_next
-        net.adapt((e_next + (kp + kd - 2) * e + (1 - kd) * e_prev).unsqueeze(0))
-        theta_prev, theta, e_prev, e = theta, theta_next, e, e_next
-        out.append(theta)
-    return torch.stack(out)
 
 
 @pytest.mark.parametrize("name", ["panda", "two_link"])
@@ -67,10 +37,11 @@ def test_closed_loop_on_an_mjcf_robot_equals_a_plain_loop(name):
 
     res = simulate(model, ComputedTorquePD(model, DT, kp, kd), ref, steps, 1, FaultSet(faults, 1, robot=model), net(),
                    record=("theta",))
-    want = plain_loop(model, kp, kd, ref, steps, net(), ((0.0, vis), (model.n_links - 1, 2.0, 0.5), (i, j, 1.0)))
-    err = (res.signals["theta"][1:, 0] - want[:-1]).abs().max()
+    want = plain_rollout(model, kp, kd, ref, steps, net(),
+                         PlainFaults(viscous=vis, mass=(model.n_links - 1, 2.0, 0.5), nonlinear=(i, j, 1.0, 1.0)))
+    err = (res.signals["theta"][:, 0] - want["theta"]).abs().max()
     assert err < 1e-10, err
-    assert (res.final_state.theta[0] - want[-1]).abs().max() < 1e-10
+    assert (res.final_state.theta[0] - want["theta_final"]).abs().max() < 1e-10
 
 
 def test_every_fault_type_binds_to_joint_and_link_names_and_numbers():

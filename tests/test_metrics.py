@@ -1,5 +1,7 @@
 """The metrics report what they name (rnnctl.sim.metrics): the true tracking error, the
 failure labels at their boundaries, several PD baselines by their median."""
+import math
+
 import pytest
 import torch
 
@@ -57,3 +59,24 @@ def test_a_swept_noise_level_runs_pd_once_per_seed(compose_cfg):
                       "sweep.magnitude=[0.001,0.002]", "sweep.seeds=3")
     pd = [s for s in expand_sweep(cfg) if s.controller == "pd"]
     assert len(pd) == 6 and len({(s.seed, s.faults[1]["noise_std"]) for s in pd}) == 6
+
+
+def test_recovery_times_against_a_hand_computation():
+    from rnnctl.sim.metrics import TrackingMetrics
+
+    dt = 0.01
+    onsets = torch.tensor([[0.05, 0.12], [0.05, math.inf]])
+    m = TrackingMetrics(onsets, dt, 0.2, 20, recovery_tol=0.1)
+    # max |e| per sample at t = 0.01 .. 0.20; rollout 0: out of tolerance at 0.06, 0.07 then
+    # fine (recovers: last bad 0.07 -> 0.07 + dt - 0.05 = 0.03 s); after 0.12 bad to the end
+    # (None). Rollout 1: never out of tolerance after 0.05 (0.0).
+    bad0 = {0.06, 0.07, 0.12, 0.13, 0.14, 0.15, 0.16, 0.17, 0.18, 0.19, 0.20}
+    for k in range(1, 21):
+        t = round(k * dt, 10)
+        e = torch.zeros(2, 6)
+        e[0, 2] = 0.5 if t in bad0 else 0.01
+        e[1, 0] = 0.05
+        m.update(t, e)
+    r = m.results(torch.tensor([False, False]))
+    assert r[0]["recovery_time"][0] == pytest.approx(0.03, abs=1e-12) and r[0]["recovery_time"][1] is None
+    assert r[1]["recovery_time"] == [0.0]

@@ -44,37 +44,18 @@ def test_gains_and_jury(model):
 
 
 def test_hand_stepped_three_steps(model, ctl):
-    """simulate() against an explicit re-derivation of Steps 1-6 for 3 steps (PD + RNN, case 2)."""
+    """simulate() against the plain reference loop for 3 steps (PD + RNN, friction and F)."""
+    from tests.reference_loop import PlainFaults, plain_rollout
+
     traj = GaitTrajectory()
     faults = FaultSet([Friction(), NonlinearFault(onset=0.0, magnitude=50.0)], 1)
     res = simulate(model, ctl, traj, 3, 1, faults, rnn(1, beta=0.7))
-    ref = traj.table(3, DT)
-    net = rnn(1, beta=0.7)
-    th_prev = th = ref[1].clone()[None]
-    e_prev = e = ref[1][None] - th
-    net.reset(u_prev=th)  # simulate starts the network at rest: u(-1) = theta(0)
-    for k in range(3):
-        assert torch.allclose(res.signals["theta"][k], th, rtol=0, atol=1e-13)
-        y = net(th)
-        thd = (th - th_prev) / DT
-        Mn = model.mass_matrix(th)
-        a = ref[k + 2] - 2 * ref[k + 1] + ref[k] + KP * e + KD * (e - e_prev)
-        tau0 = (Mn @ a[..., None])[..., 0] / DT**2 + model.coriolis(th, thd) + model.gravity(th)
-        tauc = (Mn @ y[..., None])[..., 0] / DT**2
-        D = 0.5 * torch.sign(thd) + 2 * thd
-        f = torch.zeros(1, 6)
-        f[:, 3] = 0.6 * th[:, 3] ** 2 * thd[:, 4] ** 2
-        f[:, 4] = 0.5 * thd[:, 3] * th[:, 4]
-        F = 50.0 * (Mn @ f[..., None])[..., 0]
-        acc = torch.linalg.solve(Mn, tau0 + tauc - model.coriolis(th, thd) - model.gravity(th) - D - F)
-        th_next = 2 * th - th_prev + DT**2 * acc
-        e_next = ref[k + 2][None] - th_next
-        r = e_next + (KP + KD - 2) * e + (1 - KD) * e_prev
-        alpha = net.adapt(r)
-        for name, want in (("tau0", tau0), ("tauc", tauc), ("y_hat", y), ("r", r)):
-            assert torch.allclose(res.signals[name][k], want, rtol=1e-11, atol=1e-12), name
-        assert torch.allclose(res.signals["alpha"][k], alpha, rtol=1e-12, atol=0)
-        th_prev, th, e_prev, e = th, th_next, e, e_next
+    want = plain_rollout(model, KP, KD, traj.table(3, DT), 3, rnn(1, beta=0.7),
+                         PlainFaults(coulomb=0.5, viscous=2.0, nonlinear=(3, 4, 50.0, 0.0)))
+    for name in ("theta", "tau0", "tauc", "y_hat", "r"):
+        got = res.signals[name][:, 0]
+        assert torch.allclose(got, want[name], rtol=1e-11, atol=1e-12), (name, (got - want[name]).abs().max())
+    assert torch.allclose(res.signals["alpha"][:, 0], want["alpha"], rtol=1e-12, atol=0)
     # r(0) = 0 (at rest sign(0) = 0, so d(0) = 0); by k = 2 the RNN compensates.
     assert (res.signals["y_hat"][2].abs() > 0).all(), "the RNN must have started to compensate"
 

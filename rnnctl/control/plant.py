@@ -15,7 +15,6 @@ positive definite, so the step solves with its Cholesky factor instead of invert
 """
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from .. import ops
