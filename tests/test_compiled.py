@@ -13,21 +13,19 @@ from rnnctl.robots.biped import BipedModel
 from rnnctl.control.compensator import RNNCompensator
 from rnnctl.sim.compiled import choose_compile, compiler_problem, normalize_setting
 from rnnctl.experiments.config import ConfigError, SimConfig
-from rnnctl.control.controller import ComputedTorquePD, gains_from_frequency
+from rnnctl.control.controller import ComputedTorquePD
 from rnnctl.sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearFault, SensorFault,
                            TorqueBias)
 from rnnctl.sim.rollout import simulate
 from rnnctl.sim.trajectory import GaitTrajectory
+from tests.common import DT, KD, KP, biped_and_pd
 
-DT = 0.005
-KP, KD = gains_from_frequency(20.0, 1.0, DT)
 HAVE_COMPILER = compiler_problem() is None
 needs_compiler = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor here")
 
 
 def run(B, faults, compile, steps=200, beta=0.5, use_rnn=True, **comp_kw):
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     comp = RNNCompensator(6, 6, 50, batch=B, beta=beta, generator=[torch.Generator().manual_seed(s) for s in range(B)],
                           **comp_kw)
     res = simulate(model, ctl, GaitTrajectory(), steps, B, FaultSet(faults, B), comp, use_rnn=use_rnn,
@@ -186,8 +184,7 @@ def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
     uninterrupted compiled run ends: the compensator's state crosses the compiled boundary."""
     B, steps = 4, 80
     use = torch.tensor([True, True, True, False])
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
 
     def go(**kw):
         comp = RNNCompensator(6, 6, 50, batch=B, beta=0.5,
@@ -239,8 +236,7 @@ def test_compiled_float32_follows_the_eager_loop_across_the_mass_onset():
 def test_compiled_step_refuses_a_foreign_state_before_compiling():
     from rnnctl import ClosedLoop, CompiledStep
 
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 2)
     other = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 3)
     step = CompiledStep(loop)

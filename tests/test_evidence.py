@@ -6,16 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from rnnctl.robots.biped import BipedModel
 from rnnctl.control.compensator import RNNCompensator
-from rnnctl.control.controller import ComputedTorquePD, gains_from_frequency
 from rnnctl.sim.faults import FaultSet, Friction, MassFault, NonlinearFault
 from rnnctl.sim.metrics import group_summary, label_failures
 from rnnctl.sim.rollout import simulate
 from rnnctl.sim.trajectory import GaitTrajectory
+from tests.common import DT, biped_and_pd
 
-DT = 0.005
-KP, KD = gains_from_frequency(20.0, 1.0, DT)
 CASE2 = [{"type": "friction"}, {"type": "mass", "onset": 0.3}]
 
 
@@ -34,8 +31,7 @@ def test_failure_labels_on_constructed_rollouts():
     adds a constant offset on link 4, small (worse than PD, within the tolerance) and large
     (past it); one started so far off that it diverges; a healthy PD+RNN. Then the tolerance
     is lowered below PD's own worst error."""
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     B = 5
     net = RNNCompensator(6, 6, 50, batch=B, beta=0.5, law="fixed", lr=1e-9, generator=gens(range(B)))
     net.V[1, 3] = -1e-3 / 50  # yhat_4 = sum_j V_4j h_j, h in (0, 1): about -5e-4 rad per step
@@ -62,8 +58,7 @@ def test_failure_labels_on_constructed_rollouts():
 
 
 def test_max_abs_error_is_the_largest_recorded_error():
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     res = simulate(model, ctl, GaitTrajectory(), 150, 1, FaultSet.paper_case(1, 1), record=("e",))
     e_last = GaitTrajectory().table(150, DT)[151] - res.final_state.theta
     e = torch.cat((res.signals["e"][1:, 0], e_last))  # e(1)..e(150), the samples the metrics take
@@ -145,8 +140,7 @@ def test_rate_scale_2_is_the_printed_law_bit_for_bit():
 
 
 def test_rate_scale_c_with_beta_equals_printed_with_beta_c_over_2_in_the_loop():
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     B, steps = 3, 50
     beta = torch.tensor([0.4, 0.8, 1.0])
     fs = [Friction(), NonlinearFault(onset=0.05, magnitude=30.0)]

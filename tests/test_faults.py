@@ -3,10 +3,10 @@ signs, refusals."""
 import pytest
 import torch
 
-from rnnctl import (ActuatorLoss, BipedModel, ComputedTorquePD, FaultSet, Friction, GaitTrajectory, MassFault,
+from rnnctl import (ActuatorLoss, FaultSet, Friction, GaitTrajectory, MassFault,
                     SensorFault, TorqueBias, simulate)
 from rnnctl.sim.faults import counter_normal, id_salt
-from tests.common import DT, KD, KP
+from tests.common import DT, biped_and_pd
 
 
 def test_binding_a_fault_does_not_change_it():
@@ -39,8 +39,7 @@ def test_actuator_loss_and_torque_bias_have_the_right_size_and_sign():
     assert tb.tolist() == [[0, 0, 0, 0, 4.0, 0]]  # N m, added to D + F: it opposes the actuators
     # In the loop: the applied torque is the gain times the command, so at the first step
     # (robot at rest) theta(1) moves by Ts^2 M^-1 (gain tau - C thd - G - bias).
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     res = simulate(model, ctl, GaitTrajectory(), 2, 1, fs, record=("theta", "tau0"))
     th0, tau0 = res.signals["theta"][0], res.signals["tau0"][0]
     gain = fs.actuator_gain(0.0)
