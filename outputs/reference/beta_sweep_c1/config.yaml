@@ -112,6 +112,7 @@ sim:
   - alpha
   - guard_count
   record_every: 1
+  record_dtype: float32
   angle_bound: 100.0
   velocity_bound: 1000.0
   recovery_tol: 0.01

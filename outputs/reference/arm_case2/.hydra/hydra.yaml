@@ -2,7 +2,7 @@ hydra:
   run:
     dir: outputs/reference/arm_case2
   sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}
   launcher:
     _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
@@ -33,23 +33,23 @@ hydra:
 
       '
     template: "${hydra.help.header}\nUsage: python train_sim.py [key=value ...]  \
-      \    one job\n       python train_sim.py -m key=a,b ...       one job per value\
-      \ (Hydra multirun)\n\n== Experiments (experiment=...) ==\n  paper_case2   (default)\
-      \ friction, links 2 and 4 1.5x heavier from 1.7 s, the fault F of\n        \
-      \        Eq. 36 from 3.6 s; PD once, PD+RNN over 32 weight seeds\n  paper_case1\
-      \   friction only (Eq. 35)\n  beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32\
-      \ seeds each, in one batch\n  arm_case2     the Franka Panda under the case-2\
-      \ faults carried over (faults/arm_case2)\n\n== Robots (robot=...; MJCF robots\
-      \ need pip install -e \".[mujoco]\") ==\n  biped (default; the paper's, closed\
-      \ form)   two_link   panda   iiwa14\n  biped_mjcf (the biped through the generic\
-      \ rigid-body algorithm)\n  mjcf robot.path=my_arm.xml (any MJCF or URDF of hinge\
-      \ and slide joints)\n  menagerie robot.name=universal_robots_ur5e (needs mujoco-menagerie\
-      \ and the network)\n  per robot: robot.home, robot.gait_amplitude, robot.omega_n,\
-      \ robot.mass_scale, robot.damping\n\n== Main keys (key=default) ==\n  rnn.beta=0.8\
-      \             scaling factor of Eq. 22, in (0, 1]\n  rnn.law=conic         \
-      \   conic (Eq. 23) | nlms (no bracket) | fixed (rate rnn.lr)\n  rnn=nlms   \
-      \              the nlms group\n  rnn.rate_scale=2         the constant c of\
-      \ Eq. 23, in (0, 2]; 1: the proof's reading\n  rnn.bracket_max=null     cap\
+      \    one job (an installed rnnctl: rnnctl [key=value ...])\n       python train_sim.py\
+      \ -m key=a,b ...       one job per value (Hydra multirun)\n\n== Experiments\
+      \ (experiment=...) ==\n  paper_case2   (default) friction, links 2 and 4 1.5x\
+      \ heavier from 1.7 s, the fault F of\n                Eq. 36 from 3.6 s; PD\
+      \ once, PD+RNN over 32 weight seeds\n  paper_case1   friction only (Eq. 35)\n\
+      \  beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32 seeds each, in one batch\n\
+      \  arm_case2     the Franka Panda under the case-2 faults carried over (faults/arm_case2)\n\
+      \n== Robots (robot=...; MJCF robots need pip install -e \".[mujoco]\") ==\n\
+      \  biped (default; the paper's, closed form)   two_link   panda   iiwa14\n \
+      \ biped_mjcf (the biped through the generic rigid-body algorithm)\n  mjcf robot.path=my_arm.xml\
+      \ (any MJCF or URDF of hinge and slide joints)\n  menagerie robot.name=universal_robots_ur5e\
+      \ (needs mujoco-menagerie and the network)\n  per robot: robot.home, robot.gait_amplitude,\
+      \ robot.omega_n, robot.mass_scale, robot.damping\n\n== Main keys (key=default)\
+      \ ==\n  rnn.beta=0.8             scaling factor of Eq. 22, in (0, 1]\n  rnn.law=conic\
+      \            conic (Eq. 23) | nlms (no bracket) | fixed (rate rnn.lr)\n  rnn=nlms\
+      \                 the nlms group\n  rnn.rate_scale=2         the constant c\
+      \ of Eq. 23, in (0, 2]; 1: the proof's reading\n  rnn.bracket_max=null     cap\
       \ on Eq. 23's bracket (>= 1; 1: rnnctl's robust setting)\n  rnn.hidden=50  \
       \          hidden units; rnn.init=zero_output | paper\n  controller.omega_n=20\
       \    closed-loop natural frequency, rad/s (robot.omega_n; controller.zeta=1),\n\
@@ -144,7 +144,7 @@ hydra:
     - sim.progress=false
     - overwrite=true
   job:
-    name: train_sim
+    name: rnnctl
     chdir: false
     override_dirname: experiment=arm_case2,overwrite=true,sim.progress=false
     id: ???
@@ -165,8 +165,8 @@ hydra:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/configs
-      schema: file
+    - path: rnnctl.configs
+      schema: pkg
       provider: main
     - path: ''
       schema: structured

@@ -1,0 +1,8 @@
+- sweep.beta=[0.5]
+- sim.compile=True
+- sim.record_dtype=float64
+- sim.steps=200
+- sweep.seeds=8
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

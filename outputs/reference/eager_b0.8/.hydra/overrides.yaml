@@ -1,0 +1,8 @@
+- sweep.beta=[0.8]
+- sim.compile=False
+- sim.record_dtype=float64
+- sim.steps=1000
+- sweep.seeds=8
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true
