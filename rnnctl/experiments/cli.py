@@ -1,11 +1,13 @@
-"""The command line's checks, made before Hydra creates a run directory.
+"""The command line: its checks, made before Hydra creates a run directory, and the app.
 
-``train_sim.py`` calls :func:`precheck` with its arguments first: every override is composed
+:func:`main` is ``python train_sim.py`` and the ``rnnctl`` command alike: :func:`precheck` with
+the arguments first, then the Hydra app (:func:`task`: config -> run). Every override is composed
 into the config and validated (types, ranges, unknown keys and group options), so that a
 mistake prints one line naming the key and the fix (``did you mean rnn.beta?``), exits 2, and
 leaves no directory behind. Hydra's own syntax (``+key``, ``~key``, ``hydra/launcher=...``,
 ``-m``, ``--cfg``) is left to Hydra; sweep overrides (``rnn.beta=0.2,0.5``) are checked element
-by element. Where the check itself cannot judge an argument it stays silent and Hydra decides.
+by element, and a sweep without ``-m`` gets one line instead of Hydra's "Ambiguous value".
+Where the check itself cannot judge an argument it stays silent and Hydra decides.
 """
 from __future__ import annotations
 
