@@ -15,25 +15,7 @@ import numpy as np
 import torch
 
 from rnnctl import BipedModel, load_mjcf
-from rnnctl.robots.mjcf import compile_mjcf
-
-
-def mujoco_terms(m, q, qd):
-    import mujoco
-
-    d = mujoco.MjData(m)
-    Ms, bs = [], []
-    for qi, qdi in zip(q, qd):
-        d.qpos[:], d.qvel[:] = qi, qdi
-        mujoco.mj_forward(m, d)
-        M = np.zeros((m.nv, m.nv))
-        try:
-            mujoco.mj_fullM(m, d, M)  # mujoco >= 4
-        except TypeError:
-            mujoco.mj_fullM(m, M, d.qM)  # mujoco 3.x
-        Ms.append(M)
-        bs.append(d.qfrc_bias.copy())
-    return np.stack(Ms), np.stack(bs)
+from rnnctl.robots.mjcf import mujoco_terms
 
 
 def main(argv=None) -> int:
@@ -49,7 +31,7 @@ def main(argv=None) -> int:
         q = 4 * torch.rand(a.states, model.n, generator=g, dtype=torch.float64) - 2
         qd = 6 * torch.rand(a.states, model.n, generator=g, dtype=torch.float64) - 3
         M, b = (x.numpy() for x in model.terms(q, qd))
-        M_ref, b_ref = mujoco_terms(compile_mjcf(name), q.numpy(), qd.numpy())
+        M_ref, b_ref = mujoco_terms(name, q.numpy(), qd.numpy())
         eM, eb = np.abs(M - M_ref).max(), np.abs(b - b_ref).max()
         print(f"{name:<10} {model.n:>2}  {eM:9.1e} {eM / np.abs(M_ref).max():9.1e}  {eb:9.1e} "
               f"{eb / np.abs(b_ref).max():9.1e}")

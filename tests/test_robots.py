@@ -14,7 +14,7 @@ import torch
 
 from rnnctl import BipedModel, RigidBodyModel, RobotModel, load_mjcf
 from rnnctl.robots import make_robot
-from rnnctl.robots.mjcf import compile_mjcf
+from rnnctl.robots.mjcf import compile_mjcf, mujoco_terms
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -47,23 +47,6 @@ def random_states(model: RobotModel, B: int, seed: int = 0):
     q = 4 * torch.rand(B, model.n, generator=g, dtype=torch.float64) - 2
     qd = 6 * torch.rand(B, model.n, generator=g, dtype=torch.float64) - 3
     return q, qd
-
-
-def mujoco_terms(m, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """MuJoCo's M (mj_fullM) and qfrc_bias at each state."""
-    d = mujoco.MjData(m)
-    Ms, bs = [], []
-    for qi, qdi in zip(q, qd):
-        d.qpos[:], d.qvel[:] = qi, qdi
-        mujoco.mj_forward(m, d)
-        M = np.zeros((m.nv, m.nv))
-        try:
-            mujoco.mj_fullM(m, d, M)  # mujoco >= 4
-        except TypeError:
-            mujoco.mj_fullM(m, M, d.qM)  # mujoco 3.x
-        Ms.append(M)
-        bs.append(d.qfrc_bias.copy())
-    return np.stack(Ms), np.stack(bs)
 
 
 def rel_err(a, b) -> float:

@@ -159,6 +159,27 @@ def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device:
         name=model_name, range_=t(rng) if limited.any() else None, home_=t(home_q), include_damping=damping)
 
 
+def mujoco_terms(source, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo's own M (``mj_fullM``) and bias (``qfrc_bias``) of a model at states q, qd (T, n),
+    float64: the independent oracle RigidBodyModel is checked against (tests/test_robots.py,
+    scripts/robot_oracles.py)."""
+    mujoco = _import_mujoco()
+    m = compile_mjcf(source)
+    d = mujoco.MjData(m)
+    Ms, bs = [], []
+    for qi, qdi in zip(np.atleast_2d(q), np.atleast_2d(qd)):
+        d.qpos[:], d.qvel[:] = qi, qdi
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        try:
+            mujoco.mj_fullM(m, d, M)  # mujoco >= 4
+        except TypeError:
+            mujoco.mj_fullM(m, M, d.qM)  # mujoco 3.x
+        Ms.append(M)
+        bs.append(d.qfrc_bias.copy())
+    return np.stack(Ms), np.stack(bs)
+
+
 def _model_name(m) -> str | None:
     """The <mujoco model="..."> name of a compiled model (MuJoCo keeps it in m.names at 0)."""
     try:
