@@ -363,16 +363,21 @@ def make_fault(type: str, **params) -> Fault:
 class FaultSet:
     """Compose faults for a batch of B rollouts of a robot (see the module docstring).
 
-    robot: the RobotModel whose joints and links the faults name (None: the paper's biped).
+    robot: the RobotModel whose joints and links the faults name (None: the paper's biped);
+    dtype and device default to the robot's (float64 on the CPU without one).
     """
 
     faults: list[Fault] = field(default_factory=list)
     batch: int = 1
-    dtype: torch.dtype = torch.float64
+    dtype: torch.dtype | None = None
     device: torch.device | str | None = None
     robot: object = None
 
     def __post_init__(self) -> None:
+        if self.dtype is None:
+            self.dtype = self.robot.dtype if self.robot is not None else torch.float64
+        if self.device is None and self.robot is not None:
+            self.device = self.robot.device
         fk = {"dtype": self.dtype, "device": self.device}
         self.spec = RobotSpec.of(self.robot)
         for f in self.faults:
