@@ -80,7 +80,25 @@ MISTAKES = [
 ]
 
 
-@pytest.mark.parametrize("args, names", MISTAKES, ids=[" ".join(a) for a, _ in MISTAKES])
+# The whole command line, in a subprocess, for a few of them (each costs a Python start): exit 2,
+# one line, nothing left behind; the check itself for every one in-process below.
+ON_THE_COMMAND_LINE = [m for m in MISTAKES if m[0] in (["rnn.betta=0.5"], ["-m", "rnn.beta=0.5,1.5"],
+                                                        ["rnn.beta=0.2,0.5,0.8"], ["faults.items.0.colomb=1"],
+                                                        ["trajectory=file", "trajectory.path=/no/such.csv"])]
+
+
+@pytest.mark.parametrize("args, names", [m for m in MISTAKES if m[0][0] != "trajectory=file"],
+                         ids=[" ".join(a) for a, _ in MISTAKES if a[0] != "trajectory=file"])
+def test_every_mistake_is_caught_before_hydra_naming_the_key_and_the_fix(args, names):
+    from rnnctl.experiments.cli import precheck
+
+    line = "rnnctl: configuration error: " + (precheck(args) or "")
+    for n in names:
+        assert n in line, (n, line)
+    assert "\n" not in line
+
+
+@pytest.mark.parametrize("args, names", ON_THE_COMMAND_LINE, ids=[" ".join(a) for a, _ in ON_THE_COMMAND_LINE])
 def test_a_mistake_gets_one_line_naming_the_key_and_the_fix_and_leaves_nothing(tmp_path, args, names):
     run_dir = tmp_path / "run"
     p = cli(*args, f"hydra.run.dir={run_dir}", f"hydra.sweep.dir={tmp_path / 'sweep'}")
