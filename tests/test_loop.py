@@ -4,14 +4,13 @@ network's inputs, and a step that reads nothing back."""
 import pytest
 import torch
 
-from rnnctl import (ActuatorLoss, BipedModel, ClosedLoop, ComputedTorquePD, FaultSet, Friction, GaitTrajectory,
+from rnnctl import (ActuatorLoss, ClosedLoop, FaultSet, Friction, GaitTrajectory,
                     MassFault, NonlinearFault, RNNCompensator, SensorFault, TorqueBias, simulate)
 from tests.common import DT, KD, KP, biped_and_pd
 
 
 def test_closed_loop_step_by_hand_equals_simulate_and_state_round_trips():
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     B, steps = 3, 120
     ref = GaitTrajectory().table(steps, DT)
 
@@ -38,8 +37,7 @@ def test_closed_loop_step_by_hand_equals_simulate_and_state_round_trips():
 
 
 def test_one_compensator_runs_two_episodes_starting_clean():
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     c = RNNCompensator(6, 6, 50, generator=torch.Generator().manual_seed(0))
     first = simulate(model, ctl, GaitTrajectory(), 100, 1, FaultSet.paper_case(1, 1), c, record=("y_hat",))
     V_after = c.V.clone()
@@ -54,8 +52,7 @@ def test_one_compensator_runs_two_episodes_starting_clean():
 
 def test_batched_plant_model():
     """A per-rollout true robot (B, ...) parameters: each rollout equals its own single run."""
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     scales = torch.tensor([[1.0] * 6, [1.2, 1, 1, 0.8, 1, 1]])
     plant = model.with_mass_scale(scales)
     both = simulate(model, ctl, GaitTrajectory(), 100, 2, FaultSet.paper_case(2, 2), plant_model=plant,
@@ -70,8 +67,7 @@ def test_batched_plant_model():
 def test_fault_end_inside_simulate():
     """A mass fault from 0.1 s to 0.2 s: the rollout matches the fault-free one before, differs
     during, and after the end the robot is nominal again (the dynamics, not the state, match)."""
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD(model, DT, KP, KD)
+    model, ctl = biped_and_pd()
     base = simulate(model, ctl, GaitTrajectory(), 80, 1, FaultSet([Friction()], 1), record=("theta",))
     hit = simulate(model, ctl, GaitTrajectory(), 80, 1,
                    FaultSet([Friction(), MassFault(onset=0.1, end=0.2, factor=3.0)], 1), record=("theta",))

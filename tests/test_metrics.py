@@ -5,8 +5,9 @@ import math
 import pytest
 import torch
 
-from rnnctl import BipedModel, ComputedTorquePD, FaultSet, Friction, GaitTrajectory, SensorFault, simulate
+from rnnctl import FaultSet, Friction, GaitTrajectory, SensorFault, simulate
 from rnnctl.sim.metrics import label_failures
+from tests.common import biped_and_pd
 
 DT = 0.005
 
@@ -14,8 +15,7 @@ DT = 0.005
 def test_the_mse_is_of_the_true_error_even_when_the_sensor_lies():
     """With a 0.02 rad sensor bias the controller tracks the measured angles; the reported MSE must
     be recomputed from the recorded true angles and the reference, not from what was measured."""
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD.from_frequency(model, DT, 20.0)
+    model, ctl = biped_and_pd()
     steps = 300
     ref = GaitTrajectory().table(steps, DT)
     faults = FaultSet([Friction(), SensorFault(bias=0.02, joints=(2, 4))], 2)

@@ -5,6 +5,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from rnnctl.sim.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of
+from tests.common import biped_and_pd
 
 
 def test_small_batches_take_one_thread_and_large_ones_the_free_cores():
@@ -62,10 +63,9 @@ def test_simulate_applies_the_thread_policy_and_restores_the_callers_setting():
     """The library's run is as fast as the CLI's: simulate takes sim.threads' policy itself."""
     import torch
 
-    from rnnctl import BipedModel, ComputedTorquePD, FaultSet, GaitTrajectory, simulate
+    from rnnctl import FaultSet, GaitTrajectory, simulate
 
-    model = BipedModel.paper()
-    ctl = ComputedTorquePD.from_frequency(model, 0.005, 20.0)
+    model, ctl = biped_and_pd()
     seen = []
     before = torch.get_num_threads()
     torch.set_num_threads(2)
