@@ -60,7 +60,7 @@ def _group_options(group: str) -> list[str]:
 
 
 def _groups() -> list[str]:
-    return sorted(p.name for p in CONFIG_DIR.iterdir() if p.is_dir() and p.name != "hydra")
+    return sorted(p.name for p in CONFIG_DIR.iterdir() if p.is_dir() and p.name != "hydra" and p.name[0] not in "_.")
 
 
 def sibling_keys(key: str, cfg) -> list[str]:

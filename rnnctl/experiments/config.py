@@ -89,7 +89,7 @@ class RobotConfig:
               "robot.friction_coulomb and robot.friction_viscous must be >= 0")
 
     def spec(self) -> "RobotSpecInfo":
-        """The robot's joints, links, home posture and limits (loaded once per process)."""
+        """The robot's joints, links and home posture (loaded once per process)."""
         try:
             return _robot_info(self.kind, self.name, self.path, self.damping)
         except (ValueError, ImportError) as err:
@@ -102,7 +102,6 @@ class RobotSpecInfo:
 
     faults: RobotSpec
     home: tuple[float, ...] | None
-    joint_range: tuple[tuple[float, float], ...] | None
 
     @property
     def n(self) -> int:
@@ -112,9 +111,8 @@ class RobotSpecInfo:
 @functools.lru_cache(maxsize=16)
 def _robot_info(kind: str, name: str, path: str, damping: bool) -> RobotSpecInfo:
     m = make_robot(name, path, kind=kind, damping=damping)
-    home, rng = m.home(), m.joint_range()
-    return RobotSpecInfo(RobotSpec.of(m), None if home is None else tuple(home.tolist()),
-                         None if rng is None else tuple(map(tuple, rng.tolist())))
+    home = m.home()
+    return RobotSpecInfo(RobotSpec.of(m), None if home is None else tuple(home.tolist()))
 
 
 @dataclass

@@ -140,15 +140,6 @@ def config_fingerprint(cfg: AppConfig) -> dict:
     return d
 
 
-def _diff(a, b, prefix=""):
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
-        return out
-    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r}, now {b!r}"]
-
-
 def checkpoint_path(resume: str) -> Path:
     """The checkpoint ``resume`` names: a file, or a run directory (its last checkpoint)."""
     p = Path(resume)
