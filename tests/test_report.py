@@ -39,3 +39,12 @@ def test_jobs_that_differ_only_by_seed_pool_into_one_group(compose_cfg, tmp_path
 
     groups = group_summary([r for _, _, r in raw])
     assert [(g["controller"], g["n"]) for g in groups] == [("pd", 2), ("pd_rnn", 4)]
+
+
+def test_jobs_that_differ_in_beta_print_it_once_and_pool_pd(compose_cfg, tmp_path, capsys):
+    jobs(compose_cfg, tmp_path, [["rnn.beta=0.5"], ["rnn.beta=0.8"]])
+    assert report.main([str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "the jobs differ in rnn.beta" in text
+    assert "  pd: n=2," in text and "  pd_rnn beta=0.5: n=2," in text and "  pd_rnn beta=0.8: n=2," in text
+    assert "None" not in text

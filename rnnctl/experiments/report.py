@@ -120,8 +120,15 @@ def write_csv(rows: list[dict], path: Path, fields: list[str] = FIELDS) -> None:
 
 
 def axes_label(g: dict, axes: list[str]) -> str:
-    """'omega_n=10 rate_scale=2' for a group's values of the axes (last key part only)."""
-    return " ".join(f"{a.rsplit('.', 1)[-1]}={g.get(a)}" for a in axes)
+    """'omega_n=10 rate_scale=2' for a group's values of the axes (last key part only), less
+    those that do not apply to it (None) and those its own columns show already (rnn.beta)."""
+    out = []
+    for a in axes:
+        short, v = a.rsplit(".", 1)[-1], g.get(a)
+        if v is None or (short in g and g[short] is not None and str(g[short]) == str(v)):
+            continue
+        out.append(f"{short}={v}")
+    return " ".join(out)
 
 
 def plot(groups: list[dict], path: Path, n_rollouts: int, axes: list[str] = ()) -> None:
