@@ -17,6 +17,10 @@ peak resident memory. What is measured:
   gives each measurement an empty inductor cache (what a first run on a machine pays);
   otherwise the user's cache serves what an earlier run compiled.
 * plant: Eq. 11 alone (rnnctl.control.plant.plant_step), zero torque.
+* closed_loop_mujoco, plant_mujoco: the closed loop, and the plant alone, with MuJoCo as the
+  true robot (rnnctl.MujocoPlant, implicitfast, the file's damping; MJCF robots only, e.g.
+  ``--robot panda``), stepped on ``--plant-threads`` MuJoCo threads (default 1); torch's
+  threads are ``--threads`` as for the other rows.
 * numpy_baseline: the same closed loop written as a per-rollout NumPy loop, the way a
   straightforward reproduction would (full P tensor, np.linalg.solve, one rollout at a time).
 * autograd_baseline: the closed loop with the sensitivity computed by torch.func (vmap of
@@ -46,6 +50,7 @@ def _peak_rss_mb() -> float:
 
 
 ROBOT = "biped"  # set by --robot (passed on to each worker)
+PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
 
 
 def _setup(B, dtype_name, threads):
@@ -94,6 +99,37 @@ def bench_closed_loop_compiled(B, steps, dtype_name, threads):
     # compiler check, the first step, which traces and compiles).
     return res.wall_time - res.compile_s, B * (steps - 1), {"diverged": int(res.diverged.sum()),
                                                            "compile_s": res.compile_s}
+
+
+def _mujoco_plant(B, dtype):
+    from rnnctl import MujocoPlant
+    from rnnctl.robots import robot_source
+
+    return MujocoPlant(robot_source(ROBOT), B, 0.005, integrator="implicitfast", threads=PLANT_THREADS, dtype=dtype)
+
+
+def bench_closed_loop_mujoco(B, steps, dtype_name, threads):
+    torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
+    from rnnctl import simulate
+
+    plant = _mujoco_plant(B, model.dtype)
+    t = time.perf_counter()
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False, plant=plant)
+    el = time.perf_counter() - t
+    return el, B * steps, {"diverged": int(res.diverged.sum()), "plant_threads": PLANT_THREADS}
+
+
+def bench_plant_mujoco(B, steps, dtype_name, threads):
+    torch, model, *_ = _setup(1, dtype_name, threads)
+    plant = _mujoco_plant(B, model.dtype)
+    plant.reset(model.home().expand(B, model.n))
+    tau = torch.zeros(B, model.n, dtype=model.dtype)
+    t = time.perf_counter()
+    for _ in range(steps):
+        plant.step(tau)
+        plant.commit()
+    el = time.perf_counter() - t
+    return el, B * steps, {"plant_threads": PLANT_THREADS}
 
 
 def bench_plant(B, steps, dtype_name, threads):
@@ -200,6 +236,8 @@ KINDS = {
     "closed_loop": bench_closed_loop,
     "closed_loop_compiled": bench_closed_loop_compiled,
     "plant": bench_plant,
+    "closed_loop_mujoco": bench_closed_loop_mujoco,
+    "plant_mujoco": bench_plant_mujoco,
     "numpy_baseline": bench_numpy,
     "autograd_baseline": bench_autograd,
 }
@@ -220,7 +258,7 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     """One measurement in a fresh process. cold: an empty inductor cache; cache_dir: this
     inductor cache (to measure a second run against the first's); else the user's."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
-           "--robot", ROBOT]
+           "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)]
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
@@ -247,10 +285,11 @@ def main(argv=None):
                     help="compiled rows: an empty inductor cache for each measurement (a first run)")
     ap.add_argument("--robot", default="biped",
                     help="robot: biped (default, closed form), two_link, panda, iiwa14, biped_mjcf (rigid-body models)")
+    ap.add_argument("--plant-threads", type=int, default=1, help="MuJoCo threads of the mujoco rows (default 1)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT
-    ROBOT = a.robot
+    global ROBOT, PLANT_THREADS
+    ROBOT, PLANT_THREADS = a.robot, a.plant_threads
     if a._worker:
         what, B, steps, dtype, threads = a._worker
         print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))
@@ -258,7 +297,8 @@ def main(argv=None):
     if any(b < 1 for b in a.batch) or a.steps < 1:
         ap.error("--batch values and --steps must be positive")
     if not a.json:
-        print(f"# robot {a.robot}; {os.cpu_count()} CPU cores, torch threads {a.threads}, {a.busy} busy process(es), "
+        print(f"# robot {a.robot}; {os.cpu_count()} CPU cores, torch threads {a.threads}, MuJoCo threads "
+              f"{a.plant_threads} (mujoco rows), {a.busy} busy process(es), "
               f"{'cold' if a.cold else 'warm'} inductor cache; rollout-steps/s (higher is better)")
         print(f"{'what':<20} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
               f"{'peak MB':>9} {'compile s':>9}")
@@ -274,6 +314,10 @@ def main(argv=None):
 def _measure_all(a):
     for dtype in a.dtype:
         for what in a.what:
+            if what.endswith("mujoco") and a.robot in ("biped", "paper"):
+                if what in sys.argv:  # asked for by name: say why it is not there
+                    print(f"{what:<20} skipped: the MuJoCo plant needs an MJCF robot (--robot panda, biped_mjcf, ...)")
+                continue
             for B in a.batch:
                 steps = a.steps
                 if what == "numpy_baseline":  # a Python loop per rollout: time a slice, cost is linear

@@ -2,6 +2,7 @@
 defaults:
   - base_config
   - robot: biped
+  - plant: torch
   - controller: pd
   - rnn: conic
   - trajectory: gait

@@ -4,7 +4,7 @@ The pieces, in the order data flows through them (one subpackage each):
 
     robots       the robot: the RobotModel protocol, BipedModel (the paper's biped in closed
                  form, Eq. 1), RigidBodyModel (any tree of hinges and slides; load_mjcf)
-    control      plant (Eq. 10-11), computed-torque PD and r(k) (Eq. 12-16), the
+    control      plant (Eq. 10-11; MujocoPlant: MuJoCo as the true robot), computed-torque PD and r(k) (Eq. 12-16), the
                  RNNCompensator and its conic-sector training law (Eq. 6-8, 20-23)
     sim          faults (Eq. 35-36), trajectories, ClosedLoop.step (Steps 1-6), simulate()
                  (the driver), CompiledStep (sim.compile), metrics, the thread policy
@@ -21,6 +21,7 @@ from .sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, NonlinearF
                      make_fault)
 from .sim.loop import ClosedLoop, LoopState, StepSignals
 from .control.plant import BipedPlant, Plant, plant_step
+from .control.mujoco_plant import MujocoPlant
 from .sim.rollout import RolloutResult, simulate
 from .sim.trajectory import FileTrajectory, GaitTrajectory, HoldTrajectory, Trajectory
 
@@ -42,7 +43,7 @@ def compose(*overrides: str, config_dir: str | None = None):
 
 __all__ = [
     "ActuatorLoss", "BipedModel", "BipedPlant", "ClosedLoop", "CompiledStep", "ComputedTorquePD", "FaultSet", "FileTrajectory",
-    "Friction", "GaitTrajectory", "HoldTrajectory", "LoopState", "MassFault", "NonlinearFault", "Plant", "RNNCompensator",
+    "Friction", "GaitTrajectory", "HoldTrajectory", "LoopState", "MassFault", "MujocoPlant", "NonlinearFault", "Plant", "RNNCompensator",
     "RigidBodyModel", "RobotModel", "RolloutResult", "SensorFault", "StepSignals", "TorqueBias", "Trajectory", "build",
     "check_jury", "compose", "filtered_error", "gains_from_frequency", "load_mjcf", "make_fault", "make_robot",
     "plant_step", "simulate",

@@ -1,5 +1,5 @@
 """The package's layers import one way: robots <- control <- sim <- experiments, and only the
-experiment app imports Hydra, OmegaConf and matplotlib (mujoco only where a file is loaded)."""
+experiment app imports Hydra, OmegaConf and matplotlib (mujoco only where a file is loaded or stepped)."""
 import ast
 import subprocess
 import sys
@@ -35,7 +35,7 @@ def test_layers_import_one_way_and_only_the_app_imports_hydra_and_matplotlib():
                 heavy = {n.split(".")[0] for n in names} & APP_ONLY
                 assert not heavy, f"{path.relative_to(ROOT)} imports {heavy}"
             if "mujoco" in {n.split(".")[0] for n in names}:
-                assert path.name == "mjcf.py", f"{path.relative_to(ROOT)} imports mujoco"
+                assert path.name in ("mjcf.py", "mujoco_plant.py"), f"{path.relative_to(ROOT)} imports mujoco"
 
 
 def test_importing_rnnctl_loads_no_app_or_engine_modules():

@@ -4,3 +4,5 @@ kp: null
 kd: null
 omega_n: ${robot.omega_n}  # rad/s, the robot's default (configs/robot/*.yaml)
 zeta: 1.0
+# The controller's nominal model: an MJCF or URDF file with the robot's joints ("": the robot's own).
+model_path: ""

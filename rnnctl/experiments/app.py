@@ -68,7 +68,10 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     steps, dt = cfg.sim.steps, cfg.sim.dt
     compiling = choose_compile(cfg.sim.compile, batch.size, steps, batch.model.device.type)[0]
     head = (f"rnnctl: job {job}\n" if job else "")
-    print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}): {batch.size} rollout(s) x {steps} steps of "
+    plant = "" if batch.plant is None else (f", plant: MuJoCo {batch.plant.integrator}"
+                                            + (" exact" if batch.plant.exact else "")
+                                            + f" on {batch.plant.threads} thread(s)")
+    print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}{plant}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
           f"{'compiled' if compiling else 'eager'} step); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
@@ -93,6 +96,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     write_json(out / "provenance.json", {**provenance(), "resumed_from": str(resumed_from) if resumed_from else None,
                                          "torch_threads": res.threads})
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
+                                     "plant": cfg.plant.kind,
                                      "torch_threads": res.threads, "compiled": res.compiled,
                                      "compile_s": res.compile_s,
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None,

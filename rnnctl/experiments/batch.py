@@ -19,7 +19,8 @@ from torch import Tensor
 
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
-from ..robots import RobotModel, make_robot
+from ..control.mujoco_plant import MujocoPlant
+from ..robots import RobotModel, load_mjcf, make_robot, robot_source
 from .config import MAGNITUDE_PARAM, AppConfig, ConfigError
 from ..sim.faults import FAULT_TYPES, FaultSet, make_fault
 from ..sim.metrics import fault_key, group_key
@@ -147,7 +148,8 @@ class Batch:
     """Everything one job simulates, built from a config by :func:`build`.
 
     specs: one RolloutSpec per rollout (B); model: the nominal robot; plant_model: the true
-    robot before faults (None: the nominal one); controller, faults, compensator (None when
+    robot before faults for the torch plant (None: the nominal one); plant: the MuJoCo plant
+    (plant=mujoco; None: Eq. 11); controller, faults, compensator (None when
     no rollout uses the RNN); reference: (steps + 2, n) theta_d (rad); use_rnn: (B,) bool;
     acting: (B, F) bool, which fault acts in which rollout within the run; late: the
     "type@onset" of the faults that act in no rollout (their onset is past the run's end).
@@ -164,6 +166,7 @@ class Batch:
     use_rnn: Tensor
     acting: Tensor
     late: list[str] = field(default_factory=list)
+    plant: MujocoPlant | None = None
 
     @property
     def size(self) -> int:
@@ -177,7 +180,7 @@ class Batch:
         """rnnctl.simulate with the config's settings; keyword arguments override them
         (progress, checkpoint_every, on_checkpoint, start_state, record, ...)."""
         c = self.cfg
-        args = dict(plant_model=self.plant_model, seeds=[s.seed for s in self.specs], rnn_input=c.rnn.input,
+        args = dict(plant_model=self.plant_model, plant=self.plant, seeds=[s.seed for s in self.specs], rnn_input=c.rnn.input,
                     record=c.sim.record, record_every=c.sim.record_every,
                     record_dtype=None if c.sim.record_dtype == "same" else getattr(torch, c.sim.record_dtype),
                     angle_bound=c.sim.angle_bound,
@@ -197,8 +200,10 @@ def build(cfg: AppConfig) -> Batch:
     specs = expand_sweep(cfg)
     B = len(specs)
     try:
-        nominal = make_robot(cfg.robot.name, cfg.robot.path, kind=cfg.robot.kind, dtype=dtype, device=device,
-                             damping=cfg.robot.damping)
+        robot = make_robot(cfg.robot.name, cfg.robot.path, kind=cfg.robot.kind, dtype=dtype, device=device,
+                           damping=cfg.robot.damping)
+        nominal = robot if not cfg.controller.model_path else load_mjcf(
+            cfg.controller.model_path, dtype=dtype, device=device, damping=cfg.robot.damping, name=robot.name)
         ref = build_trajectory(cfg).table(steps, dt, dtype=dtype, device=device)
         faults = build_faults(specs, dtype, device, nominal)
     except (ValueError, ImportError) as err:
@@ -207,9 +212,22 @@ def build(cfg: AppConfig) -> Batch:
     acting = faults.acting_by((steps - 1) * dt)
     late = [f"{s['type']}@{o:g}s" for f_i, (s, o) in enumerate(zip(specs[0].faults, fault_onsets(specs[0].faults)))
             if not bool(acting[:, f_i].any())] if specs[0].faults else []
-    plant_model = None  # the true robot is the nominal one unless robot.mass_scale says otherwise
+    # The true robot: the robot's own model (the nominal one unless controller.model_path or
+    # robot.mass_scale says otherwise), or its file in MuJoCo.
+    plant_model = robot if robot is not nominal else None
     if any(x != 1.0 for x in cfg.robot.mass_scale):
-        plant_model = nominal.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
+        plant_model = robot.with_mass_scale(torch.tensor(cfg.robot.mass_scale, dtype=dtype, device=device))
+    plant = None
+    if cfg.plant.kind == "mujoco":
+        p = cfg.plant
+        try:
+            plant = MujocoPlant(robot_source(cfg.robot.name, cfg.robot.path, kind=cfg.robot.kind), B, dt,
+                                integrator=p.integrator, exact=p.exact, joint_limits=p.joint_limits,
+                                torque_limits=p.torque_limits, threads=p.threads, dtype=dtype, device=device,
+                                name=robot.name)
+        except (ValueError, ImportError) as err:
+            raise ConfigError(f"plant=mujoco: {err}") from None
+        plant_model = None
     kp, kd = cfg.controller.gains(dt)
     controller = ComputedTorquePD(nominal, dt, kp, kd)
     use_rnn = torch.tensor([s.controller == "pd_rnn" for s in specs], device=device)
@@ -222,4 +240,4 @@ def build(cfg: AppConfig) -> Batch:
             device=device, generator=[torch.Generator().manual_seed(s.seed) for s in specs], lr=r.lr,
             truncate=r.truncate, train_w=r.train_w, lr_w=r.lr_w, guard_tol=r.guard_tol, rate_scale=r.rate_scale,
             bracket_max=r.bracket_max)
-    return Batch(cfg, specs, nominal, plant_model, controller, faults, compensator, ref, use_rnn, acting, late)
+    return Batch(cfg, specs, nominal, plant_model, controller, faults, compensator, ref, use_rnn, acting, late, plant)

@@ -122,6 +122,9 @@ class ControllerConfig:
 
     kp: Optional[float] = None
     kd: Optional[float] = None
+    # The controller's own nominal model: an MJCF or URDF file with the robot's joints (empty:
+    # the robot's model). A model error of the user's choosing: the plant stays the robot's.
+    model_path: str = ""
     # rad/s (configs/controller/pd.yaml takes the robot's robot.omega_n); the biped's 20 rad/s
     # with zeta = 1 and Ts = 5 ms gives KP = 0.00906, KD = 0.181.
     omega_n: float = 20.0
@@ -142,6 +145,37 @@ class ControllerConfig:
             kp, kd = self.kp, self.kd
             _need(bool(in_jury_region(kp, kd)),
                   f"controller.kp={kp}, controller.kd={kd} lie outside the Jury stability region {JURY_REGION}")
+
+
+@dataclass
+class PlantConfig:
+    """The true robot the controller drives (configs/plant/).
+
+    torch: Eq. 11 on the robot's own model (with robot.mass_scale and the faults) | mujoco: the
+    robot's MJCF file stepped by MuJoCo (rnnctl.MujocoPlant; robot=panda, biped_mjcf, mjcf, ...)."""
+
+    kind: str = "torch"
+    integrator: str = "implicitfast"  # mujoco: euler | implicitfast | implicit | rk4
+    # mujoco: the setting under which MuJoCo's step is Eq. 11 (Euler, eulerdamp, constraints and
+    # springs off, no torque clipping): the cross-check against plant=torch
+    exact: bool = False
+    joint_limits: bool = True  # mujoco: the file's joint limits act (as MuJoCo constraints)
+    torque_limits: bool = True  # mujoco: commanded torques clipped to the file's limits
+    threads: int = 1  # mujoco: MuJoCo threads stepping the batch (a result does not depend on it)
+
+    def __post_init__(self):
+        from ..control.mujoco_plant import INTEGRATORS
+
+        _need(self.kind in ("torch", "mujoco"), f"plant.kind must be torch or mujoco, got {self.kind!r}")
+        _need(self.integrator in INTEGRATORS, f"plant.integrator must be one of {list(INTEGRATORS)}, got "
+              f"{self.integrator!r}")
+        _need(isinstance(self.threads, int) and self.threads >= 1, f"plant.threads must be an integer >= 1, got "
+              f"{self.threads!r}")
+        if self.kind == "mujoco":
+            from ..control.mujoco_plant import mujoco_problem
+
+            problem = mujoco_problem()
+            _need(problem is None, f"plant=mujoco: {problem}")
 
 
 @dataclass
@@ -334,6 +368,7 @@ class ExperimentConfig:
 @dataclass
 class AppConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     rnn: RNNConfig = field(default_factory=RNNConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
@@ -362,6 +397,24 @@ class AppConfig:
                   f"trajectory.amplitude has {len(amp)} angles; {robot.faults.name} has {n} joints (set "
                   "robot.gait_amplitude or trajectory.amplitude)")
         self.faults.check(robot.faults)
+        if self.plant.kind == "mujoco":
+            _need(self.robot.kind in ("mjcf", "menagerie"),
+                  "plant=mujoco steps the robot's MJCF file; robot=biped is the closed form and has none: use "
+                  "robot=biped_mjcf (the same biped as an MJCF tree), robot=panda or robot=mjcf robot.path=<file>")
+            _need(not any(x != 1.0 for x in self.robot.mass_scale),
+                  "robot.mass_scale scales the torch plant's links; with plant=mujoco edit the masses in the robot's "
+                  "file, or add a mass fault with onset 0")
+            _need(self.sim.compile != "true", "sim.compile=true: the MuJoCo plant steps outside torch, so the step "
+                  "runs eagerly; use sim.compile=auto or false with plant=mujoco")
+        if self.controller.model_path:
+            try:
+                nominal = _robot_info("mjcf", "nominal", self.controller.model_path, self.robot.damping).faults
+            except (ValueError, ImportError) as err:
+                raise ConfigError(f"controller.model_path: {err}") from None
+            _need(nominal.joint_names == robot.faults.joint_names and nominal.link_names == robot.faults.link_names,
+                  f"controller.model_path={self.controller.model_path} has joints {list(nominal.joint_names)} and "
+                  f"links {list(nominal.link_names)}; the robot {robot.faults.name} has {list(robot.faults.joint_names)} "
+                  f"and {list(robot.faults.link_names)}: the nominal model must describe the same robot")
         if self.controller.kp is None:  # explicit gains were checked by ControllerConfig
             c = self.controller
             try:

@@ -25,11 +25,11 @@ from .config import AppConfig, ConfigError
 CHECKPOINT_FORMAT = "rnnctl-checkpoint-2"
 # Settings that may differ between a run and its resumption (they do not change the result).
 RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
-               ("experiment", "plots")}
+               ("experiment", "plots"), ("plant", "threads")}
 # ... and those a resumption may change on purpose: a longer run (extending one), the compiled
 # or eager step (equal to 1e-12 rad where the loop is not chaotic; see the README).
 RESUME_CHANGES = {("sim", "steps"), ("sim", "compile")}
-GROUPS = ("robot", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
+GROUPS = ("robot", "plant", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
 
 
 @contextmanager

@@ -38,12 +38,23 @@ def make_robot(name: str = "biped", path: str = "", *, kind: str | None = None, 
         raise ValueError(f"unknown robot kind {kind!r}; choose one of {list(KINDS)}")
     if kind == "biped":
         return BipedModel.paper(dtype=dtype, device=device)
+    label = name if kind == "menagerie" or not path or name != "mjcf" else None
+    return load_mjcf(robot_source(name, path, kind=kind), dtype=dtype, device=device, damping=damping, name=label)
+
+
+def robot_source(name: str = "biped", path: str = "", *, kind: str | None = None):
+    """What MuJoCo compiles for the robot ``name`` (a file path, or a Menagerie MjModel): the
+    file behind make_robot's model, which the MuJoCo plant steps. ValueError for the biped in
+    closed form, which has no file (its MJCF twin is ``biped_mjcf``)."""
+    kind = kind or ("biped" if name in ("biped", "paper") else "mjcf")
+    if kind == "biped":
+        raise ValueError("the biped in closed form has no MJCF file; its MJCF twin is robot biped_mjcf")
     if kind == "menagerie":
-        return load_mjcf(menagerie_model(name), dtype=dtype, device=device, damping=damping, name=name)
+        return menagerie_model(name)
     if path:
-        return load_mjcf(path, dtype=dtype, device=device, damping=damping, name=name if name != "mjcf" else None)
+        return path
     if name in ROBOTS[2:]:
-        return load_mjcf(data_path(name.replace("_mjcf", "")), dtype=dtype, device=device, damping=damping, name=name)
+        return str(data_path(name.replace("_mjcf", "")))
     raise ValueError(f"unknown robot {name!r}: choose one of {list(ROBOTS)}, or give an MJCF or URDF file "
                      "(robot=mjcf robot.path=...)")
 
@@ -66,4 +77,4 @@ def menagerie_model(name: str):
                          f"{str(err).strip().splitlines()[0] if str(err).strip() else ''}") from None
 
 
-__all__ = ["BipedModel", "KINDS", "RigidBodyModel", "RobotModel", "ROBOTS", "SHIPPED", "load_mjcf", "make_robot"]
+__all__ = ["BipedModel", "KINDS", "RigidBodyModel", "RobotModel", "ROBOTS", "SHIPPED", "load_mjcf", "make_robot", "robot_source"]

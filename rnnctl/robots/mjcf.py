@@ -34,7 +34,7 @@ def _import_mujoco():
         import mujoco
     except ImportError:
         raise ImportError("loading an MJCF robot needs the mujoco package: pip install -e \".[mujoco]\" "
-                          "(or pip install 'mujoco>=3.2')") from None
+                          "(or pip install 'mujoco>=3.3')") from None
     return mujoco
 
 
@@ -106,10 +106,7 @@ def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device:
     # and drop out (their pose is folded into their moving children's offsets).
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)  # at qpos0: the world poses of the welded bodies
-    moving = [False] * m.nbody
-    for b in range(1, m.nbody):
-        moving[b] = m.body_jntnum[b] > 0 or moving[m.body_parentid[b]]
-    keep = [b for b in range(1, m.nbody) if moving[b]]
+    keep = moving_bodies(m)
     index = {b: i for i, b in enumerate(keep)}
     parent, pos, quat, joint = [], [], [], []
     for b in keep:
@@ -157,6 +154,16 @@ def load_mjcf(source: str | Path, *, dtype: torch.dtype = torch.float64, device:
         damping=t(m.dof_damping[dof]), gravity_vec=t(gravity),
         joint_names=tuple(nm(JOINT, j) for j in range(m.njnt)), link_names=tuple(nm(BODY, b) for b in keep),
         name=model_name, range_=t(rng) if limited.any() else None, home_=t(home_q), include_damping=damping)
+
+
+def moving_bodies(m) -> list[int]:
+    """The MuJoCo body ids of a compiled model's links as RigidBodyModel numbers them: the
+    bodies with a joint in them or above them, in MuJoCo's order (the others are welded to
+    the world and drop out)."""
+    moving = [False] * m.nbody
+    for b in range(1, m.nbody):
+        moving[b] = bool(m.body_jntnum[b] > 0) or moving[m.body_parentid[b]]
+    return [b for b in range(1, m.nbody) if moving[b]]
 
 
 def mujoco_terms(source, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -202,6 +202,10 @@ class Stepper:
         self.loop, self._compiled, self._setup_s = loop, None, 0.0
         device = loop.model.device.type
         on, why = choose_compile(setting, loop.batch, steps, device)
+        if on and loop.plant is not None:  # MuJoCo steps outside torch: nothing to compile around it
+            if normalize_setting(setting) == "true":
+                warn("sim.compile: the MuJoCo plant steps outside torch; running eagerly")
+            return
         if not on:
             return
         problem = compiler_problem() if device == "cpu" else None

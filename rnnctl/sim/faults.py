@@ -60,6 +60,8 @@ class Fault:
     onset: Num = 0.0
     end: float | None = None
     kind: ClassVar[str] = "fault"
+    # Whether torque() reads the true M (a plant that has no M at hand computes it only then).
+    needs_inertia: ClassVar[bool] = True
 
     def bind(self, batch: int, fk: dict, robot: RobotSpec | None = None) -> None:
         """Turn parameters into tensors for a batch of B rollouts of a robot (None: the biped).
@@ -184,6 +186,7 @@ class Friction(Fault):
     coulomb: Num = 0.5
     viscous: Num = 2.0
     kind: ClassVar[str] = "friction"
+    needs_inertia: ClassVar[bool] = False
 
     def bind(self, batch, fk, robot=None):
         super().bind(batch, fk, robot)
@@ -292,6 +295,7 @@ class TorqueBias(Fault):
     joints: tuple[int | str, ...] = (4,)
     bias: Num = 5.0
     kind: ClassVar[str] = "bias"
+    needs_inertia: ClassVar[bool] = False
 
     def bind(self, batch, fk, robot=None):
         super().bind(batch, fk, robot)
@@ -431,6 +435,10 @@ class FaultSet:
     def external_torque(self, t: float, theta: Tensor, thd: Tensor, M: Tensor) -> Tensor | None:
         """D + F + biases at time t (B, n), N m; None if no fault adds torque now."""
         return _combine((f.torque(t, theta, thd, M) for f in self._torque_faults), torch.add)
+
+    def torque_needs_inertia(self, t: float) -> bool:
+        """Whether a fault acting at time t (s) needs the true M in external_torque."""
+        return any(f.needs_inertia and f.phase(t) != "off" for f in self._torque_faults)
 
     def mass_scale(self, t: float) -> Tensor | None:
         """The true robot's per-link mass and inertia factors (B, L); None if no mass fault acts."""

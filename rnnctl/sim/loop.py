@@ -34,6 +34,7 @@ from torch import Tensor
 
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
+from ..control.mujoco_plant import MujocoPlant
 from ..control.plant import backward_velocity, plant_step
 from ..robots.base import RobotModel
 from .faults import FaultSet
@@ -134,7 +135,11 @@ class ClosedLoop:
         faults: a FaultSet built for this batch and robot (None: no faults).
         compensator: an RNNCompensator with n_u = n_y = n and batch B (None: PD alone).
         use_rnn: (B,) bool or a bool: which rollouts apply tauc and train their network.
-        plant_model: the true robot before faults (None: the nominal one).
+        plant_model: the true robot before faults (None: the nominal one), stepped by Eq. 11.
+        plant: a :class:`~rnnctl.control.mujoco_plant.MujocoPlant` of batch B to step instead
+            of Eq. 11 (MuJoCo as the true robot; then plant_model must be None). The faults act
+            on it as on the torch plant: friction and the nonlinear fault as applied torques at
+            MuJoCo's joint velocities, the mass fault as a per-rollout model edit.
         seeds: (B,) integer seeds of the rollouts' measurement noise (default 0..B-1).
         rnn_input: "theta" (u = measured angles, docs/model.md §5) or "error" (u = e).
         angle_bound, velocity_bound: |theta| (rad) and |thd| (rad/s) past which a rollout
@@ -153,6 +158,7 @@ class ClosedLoop:
         *,
         use_rnn: Tensor | bool = True,
         plant_model: RobotModel | None = None,
+        plant: MujocoPlant | None = None,
         seeds: Tensor | None = None,
         rnn_input: str = "theta",
         angle_bound: float = 100.0,
@@ -171,7 +177,19 @@ class ClosedLoop:
             raise ValueError(f"rnn_input must be 'theta' or 'error', got {rnn_input!r}")
         if controller.model.n != n:
             raise ValueError(f"the controller's model has {controller.model.n} joints, the loop's {n}")
-        base = plant_model if plant_model is not None else model
+        if plant is not None:
+            if not isinstance(plant, MujocoPlant):
+                raise ValueError(f"plant must be an rnnctl.MujocoPlant (or None: Eq. 11), got {type(plant).__name__}")
+            if plant_model is not None:
+                raise ValueError("give plant_model (the torch plant's true robot) or plant (MuJoCo), not both: the "
+                                 "MuJoCo plant's true robot is its own file")
+            if plant.batch != B or plant.n != n or plant.model.n_links != model.n_links:
+                raise ValueError(f"the MuJoCo plant has batch {plant.batch}, {plant.n} joints and "
+                                 f"{plant.model.n_links} links; the loop has batch {B} and {model.name}'s {n} joints "
+                                 f"and {model.n_links} links")
+            if plant.fk["dtype"] != model.dtype:
+                raise ValueError(f"the MuJoCo plant returns {plant.fk['dtype']}, the model is {model.dtype}; build both alike")
+        base = plant.model if plant is not None else plant_model if plant_model is not None else model
         if base.n != n or base.n_links != model.n_links:
             raise ValueError(f"plant_model has {base.n} joints and {base.n_links} links, the nominal model {n} and "
                              f"{model.n_links}: they must describe the same robot")
@@ -209,8 +227,9 @@ class ClosedLoop:
         self.rnn_on = rnn_on
         self.rnn_input, self.need_d = rnn_input, bool(need_d)
         self.angle_bound, self.dtheta_max = float(angle_bound), float(velocity_bound) * self.dt  # rad, rad per step
-        self.base = base
-        self.plant_is_nominal = plant_model is None
+        self.base = base  # the true robot in torch (with a MuJoCo plant: its file's model, for the faults' M)
+        self.plant = plant
+        self.plant_is_nominal = plant_model is None and plant is None
         self.sensed = faults.has_sensor_faults  # else theta_m is theta and the nominal terms are the true ones
         self._change_times = faults.change_times("model")
         self._phases: dict[int, _Phase] = {}
@@ -226,6 +245,8 @@ class ClosedLoop:
         theta = theta0.expand(self.batch, self.n).clone()
         if not bool(torch.isfinite(theta).all()):
             raise ValueError("theta0 contains non-finite values")
+        if self.plant is not None:
+            self.plant.reset(theta)
         theta_m = self._measure(0, theta)
         e = self.ref[1] - theta_m
         e_true = self.ref[1] - theta
@@ -291,19 +312,24 @@ class ClosedLoop:
         tau0, tauc = ctl.torques(s.theta_m, s.theta_m_prev, ref_next, ref_now, ref_prev, s.e, s.e_prev,
                                  y_used if comp is not None else None, terms=nominal)
         tau = tau0 + tauc if ph.gain is None else ph.gain * (tau0 + tauc)
-        # ---- Step 5: the true plant (Eq. 11) with the faults active now
-        if ph.nominal_plant and not self.sensed:
-            true = nominal  # the same robot at the same state: reuse, bit for bit
+        # ---- Step 5: the true plant (Eq. 11, or MuJoCo) with the faults active now
+        if self.plant is not None:
+            theta_next = self._engine_step(s, t, tau, ph)
         else:
-            true = self.base.loop_terms(s.theta, thd, ph.link_scale)
-        ext = self.faults.external_torque(t, s.theta, thd, true[0])  # the nonlinear fault needs the true M
-        theta_next = plant_step(self.base, s.theta, s.theta_prev, tau, dt, ext, terms=true)
+            if ph.nominal_plant and not self.sensed:
+                true = nominal  # the same robot at the same state: reuse, bit for bit
+            else:
+                true = self.base.loop_terms(s.theta, thd, ph.link_scale)
+            ext = self.faults.external_torque(t, s.theta, thd, true[0])  # the nonlinear fault needs the true M
+            theta_next = plant_step(self.base, s.theta, s.theta_prev, tau, dt, ext, terms=true)
         # Divergence: non-finite (NaN fails every comparison) or past the bounds; such rollouts
         # freeze at theta(k).
         ok = ((theta_next.abs() <= self.angle_bound) & ((theta_next - s.theta).abs() <= self.dtheta_max)).all(-1)
         div_step = torch.where(s.alive & ~ok, k, s.div_step)
         alive = s.alive & ok
         theta_next = torch.where(alive[:, None], theta_next, s.theta)
+        if self.plant is not None:
+            self.plant.commit(alive)  # MuJoCo keeps the step of the rollouts still alive
         theta_m_next = self._measure(k + 1, theta_next)
         e_next = ref_next - theta_m_next
         e_true_next = ref_next - theta_next if self.sensed else e_next
@@ -314,3 +340,11 @@ class ClosedLoop:
         new = LoopState(theta_next, s.theta, theta_m_next, s.theta_m, e_next, s.e, e_true_next, s.e_true,
                         alive, div_step, k + 1)
         return new, StepSignals(s.theta, ref_now, s.e_true, s.theta_m, tau0, tauc, y_hat, r, d, alpha, e_true_next)
+
+    def _engine_step(self, s: LoopState, t: float, tau: Tensor, ph: _Phase) -> Tensor:
+        """theta(k+1) from the MuJoCo plant: the fault torques at MuJoCo's joint velocities (and
+        the true M, from the torch model of the plant's file, only while a fault needs it)."""
+        thd = self.plant.velocity()
+        M = self.base.terms(s.theta, thd, ph.link_scale)[0] if self.faults.torque_needs_inertia(t) else None
+        ext = self.faults.external_torque(t, s.theta, thd, M)
+        return self.plant.step(tau, ext, ph.link_scale, s.alive)

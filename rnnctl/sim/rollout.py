@@ -162,7 +162,7 @@ def simulate(
         progress: draw a progress bar (None: when stderr is a terminal).
         checkpoint_every: every this many steps, and after the last (0: never), call
             ``on_checkpoint(k, state)`` with the run's state after k steps: the loop state, the
-            compensator, the metrics and the samples recorded so far (tensors, numbers and
+            compensator, the MuJoCo plant's state (where there is one), the metrics and the samples recorded so far (tensors, numbers and
             lists only, so that ``torch.save`` / ``torch.load(weights_only=True)`` round-trip it).
         start_state: such a state: continue from it (same arguments otherwise) to ``steps``,
             which may be more than the run it came from had (extending a finished run); the
@@ -234,7 +234,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     metrics = TrackingMetrics(loop.faults.onsets(steps * dt), dt, steps * dt, steps, recovery_tol, n=n)
     k0, wall0 = 0, 0.0
     if start_state is not None:
-        k0, wall0 = _resume(start_state, B, steps, state, rec, metrics, compensator)
+        k0, wall0 = _resume(start_state, B, steps, state, rec, metrics, compensator, loop.plant)
     elif compensator is not None:
         compensator.reset(u_prev=loop.rnn_input_of(state))
 
@@ -242,7 +242,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         return {"k": k, "batch": B, "steps_total": steps, "wall_time": wall0 + time.perf_counter() - t_start,
                 "loop": state.state_dict(), "signals": rec.state_dict(), "metrics": metrics.state_dict(),
                 "compensator": {n: v.detach().clone() for n, v in compensator.state_dict().items()}
-                if compensator is not None else {}}
+                if compensator is not None else {},
+                "plant": loop.plant.state_dict() if loop.plant is not None else {}}
 
     bar = _progress_bar(steps, k0, progress)
     t_start = time.perf_counter()
@@ -274,7 +275,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,
-            compensator: RNNCompensator | None) -> tuple[int, float]:
+            compensator: RNNCompensator | None, plant=None) -> tuple[int, float]:
     """Load a checkpoint dict into the run's pieces; returns (k, wall time so far)."""
     if st.get("batch") != B or not 0 < st.get("k", -1) < steps:
         raise ValueError(f"start_state is for batch {st.get('batch')} at step {st.get('k')}; this run has batch {B} "
@@ -285,4 +286,8 @@ def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metr
     metrics.load_state_dict(st["metrics"])
     if compensator is not None:
         compensator.load_state_dict(st["compensator"])
+    if plant is not None:  # MuJoCo's own state (velocities, warm starts) is not in the loop state
+        if not st.get("plant"):
+            raise ValueError("start_state holds no MuJoCo plant state: it comes from a run on the torch plant")
+        plant.load_state_dict(st["plant"])
     return k, float(st["wall_time"])

@@ -20,6 +20,7 @@ template: |
     paper_case1   friction only (Eq. 35)
     beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32 seeds each, in one batch
     arm_case2     the Franka Panda under the case-2 faults carried over (faults/arm_case2)
+    arm_sim2sim   the same, with MuJoCo as the true robot (its damping unknown to the controller)
 
   == Robots (robot=...; MJCF robots need pip install -e ".[mujoco]") ==
     biped (default; the paper's, closed form)   two_link   panda   iiwa14
@@ -27,6 +28,12 @@ template: |
     mjcf robot.path=my_arm.xml (any MJCF or URDF of hinge and slide joints)
     menagerie robot.name=universal_robots_ur5e (needs mujoco-menagerie and the network)
     per robot: robot.home, robot.gait_amplitude, robot.omega_n, robot.mass_scale, robot.damping
+    controller.model_path=nominal.xml: the controller's own model of the robot (a model error)
+
+  == The true robot (plant=...) ==
+    torch (default) Eq. 11 on the robot's model | mujoco: the robot's MJCF file in MuJoCo
+    plant.integrator=implicitfast (euler | implicit | rk4), plant.exact=false (true: Eq. 11
+    exactly), plant.joint_limits=true, plant.torque_limits=true, plant.threads=1
 
   == Main keys (key=default) ==
     rnn.beta=0.8             scaling factor of Eq. 22, in (0, 1]

@@ -2,12 +2,14 @@
      damping and joint ranges of panda_nohand.xml in MuJoCo Menagerie
      (google-deepmind/mujoco_menagerie, franka_emika_panda/), whose models are distributed under
      the Apache License 2.0; only the dynamics data are kept here (no meshes, geoms, materials
-     or actuators). Menagerie's own source is Franka Robotics' published description. -->
+     or actuators). Menagerie's own source is Franka Robotics' published description. The joints'
+     actuatorfrcrange are the force ranges of Menagerie's actuators (87 N m on joints 1-4, 12 N m
+     on 5-7): the torque limits of the MuJoCo plant (plant=mujoco); rnnctl's torch model ignores them. -->
 <mujoco model="panda">
   <compiler angle="radian" autolimits="true"/>
   <option gravity="0 0 -9.81"/>
   <default>
-    <joint armature="0.1" damping="1" axis="0 0 1" range="-2.8973 2.8973"/>
+    <joint armature="0.1" damping="1" axis="0 0 1" range="-2.8973 2.8973" actuatorfrcrange="-87 87"/>
   </default>
   <worldbody>
     <body name="link0">
@@ -32,15 +34,15 @@
               <body name="link5" pos="-0.0825 0.384 0" quat="1 -1 0 0">
                 <inertial mass="1.225946" pos="-1.1953e-2 4.1065e-2 -3.8437e-2"
                           fullinertia="3.5549e-2 2.9474e-2 8.627e-3 -2.117e-3 -4.037e-3 2.29e-4"/>
-                <joint name="joint5"/>
+                <joint name="joint5" actuatorfrcrange="-12 12"/>
                 <body name="link6" quat="1 1 0 0">
                   <inertial mass="1.666555" pos="6.0149e-2 -1.4117e-2 -1.0517e-2"
                             fullinertia="1.964e-3 4.354e-3 5.433e-3 1.09e-4 -1.158e-3 3.41e-4"/>
-                  <joint name="joint6" range="-0.0175 3.7525"/>
+                  <joint name="joint6" actuatorfrcrange="-12 12" range="-0.0175 3.7525"/>
                   <body name="link7" pos="0.088 0 0" quat="1 1 0 0">
                     <inertial mass="7.35522e-01" pos="1.0517e-2 -4.252e-3 6.1597e-2"
                               fullinertia="1.2516e-2 1.0027e-2 4.815e-3 -4.28e-4 -1.196e-3 -7.41e-4"/>
-                    <joint name="joint7"/>
+                    <joint name="joint7" actuatorfrcrange="-12 12"/>
                   </body>
                 </body>
               </body>
