@@ -3,12 +3,17 @@
     python benchmarks/speed_table.py            # measure (about 15 minutes on 2 cores) and paste
     python benchmarks/speed_table.py --print    # measure and print, README untouched
     python benchmarks/speed_table.py --paste    # paste the last measurement (outputs/reference/speed.md)
+    python benchmarks/speed_table.py --mujoco   # the MuJoCo plant's table (the Panda; about 5 minutes)
 
 Measures, each in its own process (bench_rollout's workers): the closed loop eager with 1 and
 2 intra-op threads and compiled with 1 thread, float64 and float32, B = 1..4096 x 1000
 steps; the compile time with an empty inductor cache (a first run) and with the cache that
 run left (a second run); and the same loop while two other processes keep both cores busy.
 Keep the machine otherwise idle while it runs.
+
+``--mujoco`` measures instead, on the Franka Panda (``--robot panda``), the closed loop with the
+torch plant (Eq. 11) and with MuJoCo as the plant, and each plant alone, B = 1, 16, 1024 x 1000
+steps, one torch thread, MuJoCo on 1 and 2 threads; it pastes between the mujoco-speed markers.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BATCHES = (1, 16, 256, 1024, 4096)
 STEPS = 1000
 BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
+MJ_BEGIN, MJ_END = "<!-- mujoco-speed:begin -->", "<!-- mujoco-speed:end -->"
 # An independent JAX/XLA implementation of the same loop on the same machine (issue #12):
 # rollout-steps/s, compile time (6-9 s) excluded.
 ANCHOR = {"float64": {1: 45_000, 16: 171_000, 256: 264_000, 1024: 277_000, 4096: 261_000},
@@ -52,12 +58,22 @@ def main(argv=None) -> int:
     ap.add_argument("--print", action="store_true", help="print the tables instead of pasting them")
     ap.add_argument("--paste", action="store_true", help="paste the last measurement without measuring")
     ap.add_argument("--batch", type=int, nargs="+", default=list(BATCHES))
+    ap.add_argument("--mujoco", action="store_true", help="the MuJoCo plant's table (the Panda) instead")
     a = ap.parse_args(argv)
-    out = ROOT / "outputs" / "reference" / "speed.md"
+    out = ROOT / "outputs" / "reference" / ("speed_mujoco.md" if a.mujoco else "speed.md")
+    markers = (MJ_BEGIN, MJ_END) if a.mujoco else (BEGIN, END)
     if a.paste:
         if not out.exists():
             raise SystemExit(f"{out.relative_to(ROOT)} does not exist yet: run without --paste to measure")
-        return paste(out.read_text(), out)
+        return paste(out.read_text(), out, markers)
+    if a.mujoco:
+        text = mujoco_table()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        if a.print:
+            print(text)
+            return 0
+        return paste(text, out, markers)
 
     lines = []
     # --- compile times: a first run (empty cache) and a second one (the cache it left)
@@ -133,13 +149,52 @@ def main(argv=None) -> int:
     return paste(text, out)
 
 
-def paste(text: str, out: Path) -> int:
+def mujoco_table() -> str:
+    """The Panda's closed loop and plant, torch (Eq. 11) against MuJoCo (implicitfast)."""
+    import bench_rollout
+
+    bench_rollout.ROBOT = "panda"
+    batches = (1, 16, 1024)
+    res = {}
+    for B in batches:
+        res["loop", "torch", B] = measure("closed_loop", B, STEPS, "float64", 1)
+        res["plant", "torch", B] = measure("plant", B, STEPS, "float64", 1)
+        for pt in (1, 2):
+            bench_rollout.PLANT_THREADS = pt
+            res["loop", "mujoco", pt, B] = measure("closed_loop_mujoco", B, STEPS, "float64", 1)
+            res["plant", "mujoco", pt, B] = measure("plant_mujoco", B, STEPS, "float64", 1)
+
+    def rate(r):
+        return r["rollout_steps_per_s"]
+
+    lines = [f"Measured by `python benchmarks/speed_table.py --mujoco` on {datetime.date.today().isoformat()}: "
+             f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}, mujoco {_mujoco_version()}; the "
+             "Franka Panda, float64, rollout-steps per second over 1000 steps, 1 torch thread, each in its own "
+             "process. Closed loop: PD+RNN under the case-2 faults carried over (benchmarks/bench_rollout.py); "
+             "MuJoCo: implicitfast with the file's damping and limits.", "",
+             "| B | closed loop, torch plant | closed loop, MuJoCo plant (1 / 2 MuJoCo threads) | "
+             "plant alone, Eq. 11 in torch | plant alone, MuJoCo (1 / 2 threads) |", "|---|---|---|---|---|"]
+    for B in batches:
+        lines.append(f"| {B} | {fmt(rate(res['loop', 'torch', B]))} | {fmt(rate(res['loop', 'mujoco', 1, B]))} / "
+                     f"{fmt(rate(res['loop', 'mujoco', 2, B]))} | {fmt(rate(res['plant', 'torch', B]))} | "
+                     f"{fmt(rate(res['plant', 'mujoco', 1, B]))} / {fmt(rate(res['plant', 'mujoco', 2, B]))} |")
+    return "\n".join(lines) + "\n"
+
+
+def _mujoco_version() -> str:
+    import mujoco
+
+    return mujoco.__version__
+
+
+def paste(text: str, out: Path, markers: tuple[str, str] = (BEGIN, END)) -> int:
+    begin, end = markers
     readme = ROOT / "README.md"
     s = readme.read_text()
-    if BEGIN not in s or END not in s:
-        raise SystemExit("README.md lacks the speed:begin / speed:end markers")
-    head, rest = s.split(BEGIN, 1)
-    readme.write_text(head + BEGIN + "\n" + text + END + rest.split(END, 1)[1])
+    if begin not in s or end not in s:
+        raise SystemExit(f"README.md lacks the {begin} / {end} markers")
+    head, rest = s.split(begin, 1)
+    readme.write_text(head + begin + "\n" + text + end + rest.split(end, 1)[1])
     print(f"pasted into README.md (and {out.relative_to(ROOT)})")
     return 0
 

@@ -47,6 +47,14 @@ JOBS: dict[str, list[str]] = {
        for mode in ("eager", "compiled") for b, steps in (("0.5", 200), ("0.8", 1000))},
     "arm_case2": ["experiment=arm_case2"],  # the Franka Panda (robots beyond the paper)
     "arm_case2_nlms": ["experiment=arm_case2", "rnn=nlms", *NOPLOT],
+    # MuJoCo as the true robot (sim-to-sim): its damping, armature, integrator and limits
+    "arm_sim2sim": ["experiment=arm_sim2sim"],
+    "arm_sim2sim_nlms": ["experiment=arm_sim2sim", "rnn=nlms", *NOPLOT],
+    "arm_sim2sim_nofaults": ["experiment=arm_sim2sim", "faults=none", *NOPLOT],  # the mismatch alone
+    # plant.exact=true against the torch plant with the same damping, angles in float64
+    **{f"exact_{p}": ["experiment=arm_case2", "robot.damping=true", "sweep.seeds=4", "sim.record_dtype=float64",
+                      *(["plant=mujoco", "plant.exact=true"] if p == "mujoco" else []), *NOPLOT]
+       for p in ("torch", "mujoco")},
 }
 
 
@@ -234,6 +242,32 @@ def make_tables(times: dict[str, float]) -> str:
                  + table(["rollouts", "n", "whole run", "0-1.7 s", "1.7-3.6 s (mass fault)", "3.6-5 s (+ F)", "failed"],
                          lines))
 
+    s2s, s2s_nlms, s2s_none = groups("arm_sim2sim"), groups("arm_sim2sim_nlms"), groups("arm_sim2sim_nofaults")
+    lines = [["PD", "1", mse(pick(s2s, "pd")), *seg_cells(pick(s2s, "pd")), fails(pick(s2s, "pd"))]]
+    for label, g in (("PD+RNN, conic, beta = 0.8", pick(s2s, "pd_rnn", 0.8)),
+                     ("PD+RNN, conic, beta = 0.5", pick(s2s, "pd_rnn", 0.5)),
+                     ("PD+RNN, nlms, beta = 0.8", pick(s2s_nlms, "pd_rnn", 0.8)),
+                     ("PD+RNN, nlms, beta = 0.5", pick(s2s_nlms, "pd_rnn", 0.5))):
+        lines.append([label, str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    none = [[label, str(g["n"]), mse(g), fails(g)] for label, g in (
+        ("PD", pick(s2s_none, "pd")), ("PD+RNN, conic, beta = 0.8", pick(s2s_none, "pd_rnn", 0.8)),
+        ("PD+RNN, conic, beta = 0.5", pick(s2s_none, "pd_rnn", 0.5)))]
+    t_s2s = times.get("arm_sim2sim")
+    ex = exact_agreement()
+    parts.append("**MuJoCo as the true robot** (`experiment=arm_sim2sim`: the Panda stepped by MuJoCo, implicitfast, "
+                 "with the file's joint damping of 1 N m s/rad, armature, joint and torque limits; the controller's "
+                 "model leaves the damping out; the faults of `arm_case2` as applied torques and a model edit). MSE of "
+                 "the true tracking error (rad^2)" + (f"; the conic job ran in {t_s2s:.0f} s" if t_s2s else "") + ":\n\n"
+                 + table(["rollouts", "n", "whole run", "0-1.7 s", "1.7-3.6 s (mass fault)", "3.6-5 s (+ F)",
+                          "failed"], lines)
+                 + "\n\nThe mismatch alone (`faults=none`: only the unmodelled damping and MuJoCo's integrator):\n\n"
+                 + table(["rollouts", "n", "whole run", "failed"], none)
+                 + ("" if ex is None else
+                    f"\n\n`plant.exact=true` (Euler, eulerdamp, constraints and springs off) against the torch plant "
+                    f"with the same damping (`experiment=arm_case2 robot.damping=true`, {ex['n']} rollouts x 1000 steps "
+                    f"with the RNN learning and all three faults): theta within {ex['theta']:.1e} rad, per-rollout MSE "
+                    f"within {ex['mse_rel']:.1e} relative."))
+
     runs = sorted(times.get("default_runs") or [])
     threads = json.loads((OUT / "paper_case2" / "timing.json").read_text()).get("torch_threads")
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
@@ -260,6 +294,23 @@ def compiled_vs_eager() -> dict | None:
         out[b] = {"steps": steps, "theta": float(np.abs(te - tc).max()),
                   "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan"),
                   "div": sum(1 for y in mc if y["diverged"]), "div_e": sum(1 for x in me if x["diverged"])}
+    return out
+
+
+def exact_agreement() -> dict | None:
+    """Largest |theta| and relative MSE differences, MuJoCo in exact mode against the torch plant."""
+    import numpy as np
+
+    ft, fm = OUT / "exact_torch" / "rollout.npz", OUT / "exact_mujoco" / "rollout.npz"
+    saved = OUT / "exact_agreement.json"  # rollout.npz stays out of git; the agreement does not
+    if not (ft.is_file() and fm.is_file()):
+        return json.loads(saved.read_text()) if saved.is_file() else None
+    tt, tm = np.load(ft)["theta"], np.load(fm)["theta"]
+    mt, mm = rows("exact_torch"), rows("exact_mujoco")
+    both = [(x["mse"], y["mse"]) for x, y in zip(mt, mm) if x["mse"] is not None and y["mse"] is not None]
+    out = {"n": len(mt), "theta": float(np.abs(tt - tm).max()),
+           "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan")}
+    saved.write_text(json.dumps(out, indent=1))
     return out
 
 

@@ -68,6 +68,16 @@ def test_exact_mujoco_plant_equals_eq11_over_1000_steps_with_the_rnn_and_all_cas
         assert a["mse"] == pytest.approx(b["mse"], rel=1e-8)
 
 
+def test_exact_mode_equals_eq11_under_actuator_loss_and_sensor_noise():
+    """The faults that act on the controller's side (measurement) and on the drive (gain)."""
+    items = [{"type": "actuator", "joints": [2, 5], "effectiveness": 0.6, "onset": 0.3},
+             {"type": "sensor", "noise_std": 1e-3, "onset": 0.0}]
+    ref = run("panda", 2, 200, items=items)
+    got = run("panda", 2, 200, plant=MujocoPlant("panda", 2, DT, exact=True), items=items)
+    assert (ref.signals["theta"] - got.signals["theta"]).abs().max() < 1e-10
+    assert not bool(ref.diverged.any())
+
+
 def test_exact_mode_is_not_the_realistic_one():
     """The default setting (implicitfast, eulerdamp, limits) is a different plant: the check above
     would fail for it, so it is not passing by construction."""

@@ -1,0 +1,3 @@
+- experiment=arm_sim2sim
+- sim.progress=false
+- overwrite=true

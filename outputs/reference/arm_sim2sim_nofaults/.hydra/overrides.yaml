@@ -1,0 +1,5 @@
+- experiment=arm_sim2sim
+- faults=none
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,9 @@
+- experiment=arm_case2
+- robot.damping=true
+- sweep.seeds=4
+- sim.record_dtype=float64
+- plant=mujoco
+- plant.exact=true
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true

@@ -1,0 +1,7 @@
+- experiment=arm_case2
+- robot.damping=true
+- sweep.seeds=4
+- sim.record_dtype=float64
+- experiment.plots=false
+- sim.progress=false
+- overwrite=true
