@@ -146,7 +146,8 @@ def test_torque_range_reads_joint_limits_motors_and_servos():
     assert torque_range(compile_mjcf(xml)).tolist() == [[-5, 7], [-2, 6], [-4, 4], [-np.inf, np.inf]]
 
 
-def test_a_diverging_mujoco_rollout_is_frozen_and_labelled_while_the_others_go_on(tmp_path, monkeypatch):
+@pytest.mark.parametrize("threads", [1, 2])  # 2: MuJoCo's worker threads call the warning handler
+def test_a_diverging_mujoco_rollout_is_frozen_and_labelled_while_the_others_go_on(tmp_path, monkeypatch, threads):
     """A feather-light wrist takes a 1e4 N m bias to MuJoCo's "huge value" warning (rollout 1),
     a 1e12 N m one never reaches MuJoCo (rollout 2); rollout 0 tracks on. MuJoCo's warnings are
     counted, not written to MUJOCO_LOG.TXT in the working directory."""
@@ -159,7 +160,7 @@ def test_a_diverging_mujoco_rollout_is_frozen_and_labelled_while_the_others_go_o
     B, steps = 3, 40
     bias = torch.tensor([0.0, 1e4, 1e12], dtype=torch.float64)
     faults = FaultSet([make_fault("bias", bias=bias, joints=[2], onset=0.05)], B, robot=model)
-    plant = MujocoPlant(xml, B, DT)
+    plant = MujocoPlant(xml, B, DT, threads=threads)
     res = simulate(model, ComputedTorquePD(model, DT, KP, KD), torch.zeros(steps + 2, 2, dtype=torch.float64),
                    steps, B, faults, compile=False, record=("theta",), plant=plant)
     assert res.diverged.tolist() == [False, True, True]
@@ -239,3 +240,30 @@ def test_controller_model_path_gives_the_controller_its_own_nominal_model(tmp_pa
     (tmp_path / "two.xml").write_text(data_path("two_link").read_text())
     with pytest.raises(ConfigError, match="same robot"):
         rnnctl.compose("robot=panda", "faults=none", f"controller.model_path={tmp_path / 'two.xml'}")
+
+
+def test_app_checkpoint_of_a_mujoco_run_resumes_to_the_same_bytes(tmp_path):
+    from rnnctl.experiments.app import run as app_run
+
+    common = ("experiment=arm_sim2sim", "sim.steps=120", "sweep.seeds=2", "sweep.beta=[0.8]", "experiment.plots=false",
+              "sim.progress=false")
+    app_run(rnnctl.compose(*common, "sim.checkpoint_every=50"), tmp_path / "full")
+    ck = tmp_path / "full" / "checkpoints" / "step_50.pt"
+    app_run(rnnctl.compose(*common, f"resume={ck}"), tmp_path / "resumed")
+    assert (tmp_path / "full" / "metrics.json").read_bytes() == (tmp_path / "resumed" / "metrics.json").read_bytes()
+
+
+def test_a_checkpoint_written_before_the_plant_keys_existed_still_resumes(tmp_path):
+    """Keys a checkpoint lacks (plant.*, controller.model_path: added with the MuJoCo plant) take
+    their defaults, the behaviour of the rnnctl that wrote it."""
+    from rnnctl.experiments.app import run as app_run
+
+    common = ("sim.steps=60", "sweep.seeds=2", "experiment.plots=false", "sim.progress=false")
+    app_run(rnnctl.compose(*common, "sim.checkpoint_every=30"), tmp_path / "full")
+    ck = tmp_path / "full" / "checkpoints" / "step_30.pt"
+    old = torch.load(ck, weights_only=True)
+    old["config"].pop("plant")
+    old["config"]["controller"].pop("model_path")
+    torch.save(old, tmp_path / "old.pt")
+    app_run(rnnctl.compose(*common, f"resume={tmp_path / 'old.pt'}"), tmp_path / "resumed")
+    assert (tmp_path / "full" / "metrics.json").read_bytes() == (tmp_path / "resumed" / "metrics.json").read_bytes()

@@ -82,6 +82,9 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
         print(f"rnnctl: warning: fault(s) {', '.join(batch.late)} start after the run ends at {steps * dt:g} s "
               "and do not act (lengthen sim.steps to see them)", file=sys.stderr)
     res = batch.simulate(on_checkpoint=save_checkpoint, start_state=start_state, threads=threads)
+    if batch.plant is not None and batch.plant.warnings:
+        said = ", ".join(f"{kind} ({count}x)" for kind, count in batch.plant.warnings.items())
+        print(f"rnnctl: warning: MuJoCo warned: {said}; the rollouts concerned are labelled diverged", file=sys.stderr)
 
     rows = rollout_rows(batch, res.metrics)
     label_failures(rows, cfg.sim.failure_tol)

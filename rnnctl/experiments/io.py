@@ -189,7 +189,9 @@ def resumed_config(cfg: AppConfig, ck_config: dict, path: Path, overrides: list[
     free = {".".join(p) for p in RESUME_FREE}
     change = {".".join(p) for p in RESUME_CHANGES}
     current = OmegaConf.to_container(OmegaConf.structured(cfg))
-    ck_flat, cur_flat = _flat(ck_config), _flat(current)
+    # A key the checkpoint lacks came after it was written: it ran with that key's default.
+    ck_flat = {**_flat(OmegaConf.to_container(OmegaConf.structured(AppConfig))), **_flat(ck_config)}
+    cur_flat = _flat(current)
     if overrides is None:
         diffs = [f"{k}: checkpoint {ck_flat.get(k)!r}, now {cur_flat.get(k)!r}"
                  for k in sorted(set(ck_flat) | set(cur_flat) - free)
