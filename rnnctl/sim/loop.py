@@ -293,11 +293,14 @@ class ClosedLoop:
         return self.advance(s, k, self.phase(k))
 
     def advance(self, s: LoopState, k: int | Tensor, ph: _Phase,
-                rows: Tensor | None = None) -> tuple[LoopState, StepSignals]:
+                rows: Tensor | None = None, comp=None) -> tuple[LoopState, StepSignals]:
         """The step's body, given the phase of step k. k is an int (eager) or a 0-d int64
         tensor (compiled: then nothing here depends on its value but tensors, and ``rows``,
-        the (3, n) reference rows theta_d(k-1..k+1), must be given; None: from the table)."""
-        dt, ctl, comp = self.dt, self.controller, self.compensator
+        the (3, n) reference rows theta_d(k-1..k+1), must be given; None: from the table).
+        comp: a stand-in for the compensator with the same methods (the scan's, whose body may
+        not change objects made outside it; rnnctl.sim.scan); None: the loop's own."""
+        dt, ctl = self.dt, self.controller
+        comp = self.compensator if comp is None else comp
         t = self.time_of(k)
         # theta_d(k-1), theta_d(k), theta_d(k+1)
         ref_prev, ref_now, ref_next = self.reference_rows(k) if rows is None else rows.unbind(0)

@@ -1,0 +1,199 @@
+"""rnnctl's closed loop side by side with the JAX/XLA anchor, alternating, on this machine.
+
+    source ../shared/anchor/jax/env.sh                  # once: a jax venv, $ANCHOR_PY
+    python benchmarks/vs_anchor.py                      # B = 1, 16, 1024 float64 and 1024 float32
+    python benchmarks/vs_anchor.py --batch 16 --dtype float64 --rounds 3 --json
+    python benchmarks/vs_anchor.py --json > m.jsonl; python benchmarks/vs_anchor.py --from-json m.jsonl --paste
+
+The anchor (``../shared/anchor/jax/``, an independent JAX program of exactly the loop that
+bench_rollout.py times as ``closed_loop``; not part of rnnctl, never imported) runs through its
+own ``bench.py`` in its own venv. For each (dtype, B), round by round, this script runs the
+anchor and then each rnnctl row (eager on 1 and 2 torch threads, compiled step and compiled scan on 1), every one in
+a fresh process, so that the two see the same machine at nearly the same time; it prints each
+measurement and then, per (dtype, B), the median over rounds of the anchor, of rnnctl's best
+row, and their ratio (rnnctl / anchor: 1.0 or more is at or above the anchor). Rates are
+rollout-steps per second over ``--steps`` steps, compile times excluded from both (the
+anchor's best of 3 runs after a warm-up; rnnctl's compiled rate over the steps after the
+first). Keep the machine otherwise idle.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_rollout import _run_isolated  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_ANCHOR = ROOT.parent / "shared" / "anchor" / "jax"
+CASES = (("float64", 1), ("float64", 16), ("float64", 1024), ("float32", 1024))
+# rnnctl's rows: (bench_rollout kind, torch threads); two eager threads only pay from B = 256
+# (rnnctl/sim/threads.py), the compiled step only up to B of about 64 (rnnctl/sim/compiled.py).
+BEGIN, END = "<!-- anchor:begin -->", "<!-- anchor:end -->"
+ROWS = (("closed_loop", 1), ("closed_loop", 2), ("closed_loop_compiled", 1), ("closed_loop_scan", 1))
+
+
+def anchor_python() -> str:
+    py = os.environ.get("ANCHOR_PY") or str(Path.home() / ".cache" / "rnnctl-jax-anchor" / "bin" / "python")
+    if not Path(py).is_file():
+        raise SystemExit("no anchor python: run `source ../shared/anchor/jax/env.sh` first (it builds the jax venv "
+                         "and sets $ANCHOR_PY)")
+    return py
+
+
+def run_anchor(py: str, anchor_dir: Path, B: int, dtype: str, steps: int, timeout: float) -> dict:
+    cmd = [py, str(anchor_dir / "bench.py"), "--batch", str(B), "--dtype", dtype, "--steps", str(steps)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    lines = [ln for ln in p.stdout.splitlines() if ln.strip().startswith("{")]
+    if p.returncode != 0 or not lines:
+        return {"what": "anchor", "batch": B, "dtype": dtype, "error": (p.stderr.strip().splitlines() or ["?"])[-1]}
+    r = json.loads(lines[-1])
+    r["what"] = "anchor"
+    return r
+
+
+def measure(cases, a, py) -> list[dict]:
+    """Every measurement, anchor and rnnctl alternating, round by round."""
+    records = []
+    for dtype, B in cases:
+        for rnd in range(a.rounds):
+            r = run_anchor(py, a.anchor_dir, B, dtype, a.steps, a.timeout)
+            r["round"] = rnd
+            _show(r, a.json)
+            records.append(r)
+            for what, threads in ROWS:
+                r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
+                r.update(rnnctl_threads=threads, round=rnd)
+                _show(r, a.json)
+                records.append(r)
+    return records
+
+
+def summarize(records: list[dict]) -> list[dict]:
+    """Per (dtype, B): medians over rounds of the anchor and of each rnnctl row, and the ratios
+    of rnnctl's best row without the scan ("before") and with it ("now") to the anchor."""
+    out = []
+    for dtype, B in dict.fromkeys((r["dtype"], r["batch"]) for r in records):
+        mine = [r for r in records if r["dtype"] == dtype and r["batch"] == B and "error" not in r]
+
+        def med(what, threads=None):
+            xs = [r["rollout_steps_per_s"] for r in mine if r["what"] == what
+                  and (threads is None or r.get("rnnctl_threads") == threads)]
+            return statistics.median(xs) if xs else None
+
+        def comp(what):
+            xs = [r["compile_s"] for r in mine if r["what"] == what and r.get("compile_s") is not None]
+            return statistics.median(xs) if xs else None
+
+        row = {"dtype": dtype, "batch": B, "anchor": med("anchor"), "eager_1": med("closed_loop", 1),
+               "eager_2": med("closed_loop", 2), "compiled": med("closed_loop_compiled"), "scan": med("closed_loop_scan"),
+               "compiled_s": comp("closed_loop_compiled"), "scan_s": comp("closed_loop_scan"),
+               "rounds": len({r.get("round") for r in mine})}
+        before = max(x for x in (row["eager_1"], row["eager_2"], row["compiled"]) if x is not None)
+        now = max(x for x in (before, row["scan"]) if x is not None)
+        row.update(before=before, now=now, ratio_before=before / row["anchor"] if row["anchor"] else None,
+                   ratio_now=now / row["anchor"] if row["anchor"] else None)
+        out.append(row)
+    return out
+
+
+def markdown(rows: list[dict], steps: int) -> str:
+    def f(x):
+        return "-" if x is None else f"{x:,.0f}"
+
+    lines = [f"Measured by `python benchmarks/vs_anchor.py` on {datetime.date.today().isoformat()}: "
+             f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}; paper case 2, PD+RNN on every "
+             f"rollout, {steps} steps, rollout-steps/s (compile times excluded), each measurement in its own process, "
+             "the anchor and rnnctl alternating; rnnctl's rows on the torch threads shown, the anchor as its "
+             "bench.py runs it (one device per core, chunks of 16/32 rollouts). Compile s: the compiled step's first "
+             "step, the scan's first block of 100 steps (inductor's cache warm where the configuration ran before).",
+             "",
+             "| dtype | B | XLA anchor | eager, 1 thread | eager, 2 threads | compiled step, 1 thread (compile s) | "
+             "compiled scan, 1 thread (compile s) | best before the scan / anchor | best now / anchor |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cs = f" ({r['compiled_s']:.0f})" if r["compiled_s"] is not None else ""
+        ss = f" ({r['scan_s']:.0f})" if r["scan_s"] is not None else ""
+        lines.append(f"| {r['dtype']} | {r['batch']} | {f(r['anchor'])} | {f(r['eager_1'])} | {f(r['eager_2'])} | "
+                     f"{f(r['compiled'])}{cs} | {f(r['scan'])}{ss} | {r['ratio_before']:.2f}x | {r['ratio_now']:.2f}x |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, nargs="+", help="batch sizes (default: the issue's cases)")
+    ap.add_argument("--dtype", nargs="+", choices=("float64", "float32"), help="dtypes (default: the issue's cases)")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--rounds", type=int, default=1, help="alternations of anchor and rnnctl per case")
+    ap.add_argument("--anchor-dir", type=Path, default=DEFAULT_ANCHOR)
+    ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
+    ap.add_argument("--json", action="store_true", help="one JSON object per measurement and per summary line")
+    ap.add_argument("--from-json", type=Path, help="summarize the measurements of an earlier --json run instead")
+    ap.add_argument("--paste", action="store_true", help="write outputs/reference/vs_anchor.md and paste it into "
+                    "README.md between the anchor markers")
+    a = ap.parse_args(argv)
+    if a.from_json:
+        records = [json.loads(ln) for ln in a.from_json.read_text().splitlines()
+                   if ln.startswith("{") and '"summary"' not in ln]
+    else:
+        if not (a.anchor_dir / "bench.py").is_file():
+            raise SystemExit(f"no anchor at {a.anchor_dir} (its bench.py); pass --anchor-dir")
+        py = anchor_python()
+        cases = [(d, B) for d in (a.dtype or ("float64", "float32")) for B in (a.batch or (1, 16, 1024))]
+        if not (a.batch or a.dtype):
+            cases = list(CASES)
+        print(f"# {platform.machine()}, {os.cpu_count()} cores; {a.steps} steps; rollout-steps/s (higher is better); "
+              "rnnctl rows each in a fresh process with the torch threads shown; the anchor as its bench.py runs it",
+              flush=True)
+        records = measure(cases, a, py)
+    rows = summarize(records)
+    print("", flush=True)
+    print(f"{'dtype':<8} {'B':>6} {'anchor':>10} {'best before':>12} {'now':>10} {'before':>7} {'now':>7}")
+    for row in rows:
+        if a.json:
+            print(json.dumps({"summary": row}))
+        print(f"{row['dtype']:<8} {row['batch']:>6} {row['anchor']:>10,.0f} {row['before']:>12,.0f} {row['now']:>10,.0f} "
+              f"{row['ratio_before']:>6.2f}x {row['ratio_now']:>6.2f}x", flush=True)
+    if a.paste:
+        steps = next((r["steps"] for r in records if "steps" in r), a.steps)
+        text = markdown(rows, steps)
+        out = ROOT / "outputs" / "reference" / "vs_anchor.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        readme = ROOT / "README.md"
+        s = readme.read_text()
+        if BEGIN not in s or END not in s:
+            raise SystemExit(f"README.md lacks the {BEGIN} / {END} markers")
+        head, rest = s.split(BEGIN, 1)
+        readme.write_text(head + BEGIN + "\n" + text + END + rest.split(END, 1)[1])
+        print(f"pasted into README.md (and {out.relative_to(ROOT)})")
+    return 0
+
+
+def _torch_version() -> str:
+    import torch
+
+    return torch.__version__
+
+
+def _show(r: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(r), flush=True)
+        return
+    name = r["what"] + (f" ({r.get('rnnctl_threads')} thread(s))" if "rnnctl_threads" in r else "")
+    if "error" in r:
+        print(f"  {name:<32} {r['dtype']} B={r['batch']:<5} failed: {r['error']}", flush=True)
+        return
+    extra = f" compile {r['compile_s']:.1f} s" if r.get("compile_s") is not None else ""
+    print(f"  {name:<32} {r['dtype']} B={r['batch']:<5} {r['rollout_steps_per_s']:>10,.0f}/s{extra}", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

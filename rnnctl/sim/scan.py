@@ -1,0 +1,139 @@
+"""The closed loop as one compiled program per block of K steps: a torch scan over steps.
+
+Experimental (issue 18, step 1): :class:`ScanBlock` runs K steps of ``ClosedLoop.advance`` inside
+one ``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the
+compiled step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid
+once per block. The carry is the loop state and the compensator's changing tensors; the
+stacked outputs are the step signals (what the driver records and what the metrics take).
+The eager step stays the reference: tests/test_scan.py checks the scan against it.
+
+A scan body may not change objects made outside it, and the compensator is a stateful
+``nn.Module``; so the body runs the compensator's own methods on a stand-in
+(:class:`_CompensatorView`), a plain object holding its constants and, as attributes, the
+carried tensors, which the body reads back at its end.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import fields
+
+import torch
+from torch import Tensor
+
+from ..control.compensator import RNNCompensator
+from .compiled import _UNSENSED_ALIASES, _fresh_function
+from .loop import ClosedLoop, LoopState, StepSignals
+
+# The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
+CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
+           "guard_count")
+# Its settings the methods read (plain Python values).
+SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
+            "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
+
+
+class _CompensatorView:
+    """RNNCompensator's methods on plain attributes (see the module docstring)."""
+
+    def __call__(self, u: Tensor) -> Tensor:
+        return self.forward(u)
+
+
+for _name, _fn in vars(RNNCompensator).items():
+    if callable(_fn) and not _name.startswith("__") and _name not in ("select", "reset", "extra_repr"):
+        # undecorated (adapt's no_grad wrapper is not traceable here; nothing in the scan needs grad)
+        setattr(_CompensatorView, _name, getattr(_fn, "__wrapped__", _fn))
+
+
+def _view(comp: RNNCompensator, carried: tuple[Tensor, ...]) -> _CompensatorView:
+    v = _CompensatorView()
+    for name in SETTINGS:
+        setattr(v, name, getattr(comp, name))
+    v.beta = comp.beta
+    for name, t in zip(CARRIED, carried):
+        setattr(v, name, t.clone() if name == "guard_count" else t)  # adapt adds into it in place
+    v._pending = False
+    v.pending = torch.zeros((), dtype=torch.bool, device=comp.V.device)
+    v._P_spare = None  # the fused recursion (the traced one) does not use it
+    return v
+
+
+class ScanBlock:
+    """``state, signals = ScanBlock(loop, K)(state, k0)``: steps k0 .. k0 + K - 1 in one call.
+
+    signals: name -> (K, B, ...) stacked StepSignals fields (those that are tensors, or the
+    ``signals`` asked for at construction: fewer outputs, less memory traffic). The
+    loop's compensator is updated in place after the block (so that an eager step, a
+    checkpoint or another block can follow). The first call compiles (``compile_s``).
+    """
+
+    def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None):
+        if not isinstance(block, int) or block < 1:
+            raise ValueError(f"block must be a positive integer, got {block!r}")
+        if loop.plant is not None:
+            raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
+        self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
+        comp = loop.compensator
+        self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
+        self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
+        # theta_d(k-1..k+1) of every step, so that a block slices its rows: (steps, 3, n)
+        self._rows = loop.ref.unfold(0, 3, 1).transpose(1, 2).contiguous()[: loop.steps]
+        self._ks = torch.arange(loop.steps, device=loop.model.device)
+        sig_names = [f.name for f in fields(StepSignals)]
+
+        def body(carry, xs):
+            state_t, comp_t = carry
+            k_t, rows = xs
+            s = self._unpack(state_t)
+            view = _view(comp, comp_t) if comp is not None else None
+            new, sig = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
+            out_state = tuple(getattr(new, n).clone() for n in self._names)  # a carry may not alias its input
+            out_comp = tuple(getattr(view, n).clone() for n in CARRIED) if view is not None else ()
+            ys = tuple(getattr(sig, n).clone() for n in self._sig)  # outputs may not alias either
+            return (out_state, out_comp), ys
+
+        have = [n for n in sig_names if n not in ("d", "alpha")] + (["d"] if loop.need_d else []) + \
+               (["alpha"] if comp is not None else [])
+        if signals is not None and set(signals) - set(have):
+            raise ValueError(f"signals {sorted(set(signals) - set(have))} are not produced by this loop; choose from {have}")
+        self._sig = list(have if signals is None else signals)
+
+        from torch._higher_order_ops.scan import scan
+
+        def run(state_t, comp_t, ks, rows):
+            return scan(body, (state_t, comp_t), (ks, rows))
+
+        self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+
+    def _unpack(self, tensors) -> LoopState:
+        d = dict(zip(self._names, tensors))
+        d.update({alias: d[name] for alias, name in self._aliases.items()})
+        return LoopState(**d, k=0)
+
+    def __call__(self, s: LoopState, k0: int) -> tuple[LoopState, dict[str, Tensor]]:
+        loop, K, comp = self.loop, self.block, self.loop.compensator
+        if not 0 <= k0 <= loop.steps - K:
+            raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
+        seen, state_t = set(), []
+        for n in self._names:  # the eager initial state may alias (theta_m is theta)
+            t = getattr(s, n)
+            state_t.append(t.clone() if id(t) in seen else t)
+            seen.add(id(t))
+        comp_t = tuple(getattr(comp, n) for n in CARRIED) if comp is not None else ()
+        args = (tuple(state_t), comp_t, self._ks[k0:k0 + K], self._rows[k0:k0 + K])
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\\.")
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\\.")
+            (state_out, comp_out), ys = self._fn(*args)
+        if not self.warm:
+            self.compile_s, self.warm = time.perf_counter() - t0, True
+        new = self._unpack(state_out)
+        new.k = k0 + K
+        if comp is not None:
+            for n, t in zip(CARRIED, comp_out):
+                setattr(comp, n, t)
+            comp._P_spare = torch.zeros_like(comp.dy_dV)
+            comp._set_pending(False)
+        return new, dict(zip(self._sig, ys))
