@@ -17,9 +17,9 @@ peak resident memory. What is measured:
   gives each measurement an empty inductor cache (what a first run on a machine pays);
   otherwise the user's cache serves what an earlier run compiled.
 * plant: Eq. 11 alone (rnnctl.control.plant.plant_step), zero torque.
-* closed_loop_scan: the same loop as one compiled scan per block of 100 steps (rnnctl.sim.scan,
-  experimental); ``compile_s`` is the first block (compile + its steps), the rate over the
-  rest; the metrics are the whole-run squared-error sums only.
+* closed_loop_scan: the same with compile="scan", one compiled scan per block of 100 steps
+  (rnnctl.sim.scan, experimental); ``compile_s`` is the first block (compile + its 100 steps),
+  the rate is over the rest.
 * closed_loop_mujoco, plant_mujoco: the closed loop, and the plant alone, with MuJoCo as the
   true robot (rnnctl.MujocoPlant, implicitfast, the file's damping; MJCF robots only, e.g.
   ``--robot panda``), stepped on ``--plant-threads`` MuJoCo threads (default 1); torch's
@@ -105,36 +105,22 @@ def bench_closed_loop_compiled(B, steps, dtype_name, threads):
 
 
 def bench_closed_loop_scan(B, steps, dtype_name, threads):
-    """The same loop as one compiled scan per block of SCAN_BLOCK steps (rnnctl.sim.scan, issue
-    18 step 1): the first block traces and compiles (compile_s, its steps excluded from the
-    rate); the blocks stack e(k+1), whose squares are summed per block (the whole-run MSE;
-    not yet the segment metrics of closed_loop)."""
+    """The same run with compile="scan" (rnnctl.sim.scan: one compiled scan per block of 100
+    steps, experimental): compile_s is the first block (tracing, compiling and its 100 steps),
+    the rate is over the other steps; metrics as in closed_loop, nothing recorded."""
     torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
-    from rnnctl import ClosedLoop
-    from rnnctl.sim.scan import ScanBlock
+    from rnnctl import simulate
+    from rnnctl.sim.scan import SCAN_BLOCK
 
-    K = min(SCAN_BLOCK, steps)
-    steps = steps - steps % K
-    loop = ClosedLoop(model, ctl, traj.table(steps, 0.005, dtype=model.dtype), B, faults, comp)
-    s = loop.init_state()
-    comp.reset(u_prev=loop.rnn_input_of(s))
-    scan = ScanBlock(loop, K, signals=("e_next",))
-    sq = torch.zeros(B, dtype=model.dtype)
-    t0 = time.perf_counter()
-    s, ys = scan(s, 0)
-    first = time.perf_counter() - t0
-    sq += ys["e_next"].square().sum((0, 2))
-    t = time.perf_counter()
-    for k0 in range(K, steps, K):
-        s, ys = scan(s, k0)
-        sq += ys["e_next"].square().sum((0, 2))
-    el = time.perf_counter() - t
-    if steps == K:
-        raise RuntimeError("closed_loop_scan needs more than one block of steps (--steps > 100)")
-    return el, B * (steps - K), {"diverged": int((~s.alive).sum()), "compile_s": first, "block": K}
+    if steps <= SCAN_BLOCK:
+        raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan")
+    if not res.compiled:
+        raise RuntimeError("the scan fell back to eager (see the warning above)")
+    return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {"diverged": int(res.diverged.sum()),
+                                                                     "compile_s": res.compile_s}
 
 
-SCAN_BLOCK = 100  # steps per scan call in closed_loop_scan
 
 
 def _mujoco_plant(B, dtype):

@@ -127,7 +127,8 @@ def test_auto_never_compiles_the_projects_runs():
 
 def test_config_key():
     assert SimConfig().compile == "auto" and SimConfig(compile=True).compile == "true"
-    with pytest.raises(ConfigError, match="sim.compile must be auto, true or false"):
+    assert SimConfig(compile="scan").compile == "scan"
+    with pytest.raises(ConfigError, match="sim.compile must be auto, true, false or scan"):
         SimConfig(compile="fast")
 
 

@@ -1,64 +1,69 @@
-"""The closed loop as a compiled scan over blocks of steps (rnnctl.sim.scan, experimental)
-against the eager step, the reference (float64). The scan sums in other orders than the
-eager step (fused kernels), so the two agree to rounding: measured 1e-15 rad over 200 steps
-at beta = 0.5; 1e-12 rad is the issue's tolerance."""
+"""The closed loop as a compiled scan over blocks of steps (rnnctl.sim.scan, experimental;
+``simulate(compile="scan")``, ``sim.compile=scan``) against the eager step, the reference
+(float64). The scan sums in other orders than the eager step (fused kernels), so the two agree
+to rounding: measured 1e-15 rad over 250 steps at beta = 0.5; 1e-12 rad is the issue's tolerance."""
 import pytest
 import torch
 
-from rnnctl import ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, load_mjcf, make_fault
-from rnnctl.sim.scan import ScanBlock
-from tests.common import DT, KD, KP, biped_and_pd, seeded_net
+from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, make_fault, simulate
+from rnnctl.sim import compiled
+from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
+from tests.common import DT, biped_and_pd, seeded_net
 
 pytest.importorskip("torch._higher_order_ops.scan")
-pytestmark = pytest.mark.slow  # a test that scans compiles (about 50 s with an empty inductor cache)
+HAVE_COMPILER = compiled.compiler_problem() is None
+STEPS, B = 250, 4  # two blocks of 100 and 50 eager steps; a checkpoint at 100
 
 
-def eager_and_scan(model, ctl, ref, faults_fn, B, steps, block, beta):
-    runs = []
-    for scanned in (False, True):
-        net = seeded_net(B, model.n, model.n, 50, init="zero_output", beta=beta)
-        loop = ClosedLoop(model, ctl, ref, B, faults_fn(), net, use_rnn=torch.arange(B) > 0)
-        s = loop.init_state()
-        net.reset(u_prev=loop.rnn_input_of(s))
-        thetas = []
-        if scanned:
-            scan = ScanBlock(loop, block)
-            for k0 in range(0, steps, block):
-                s, ys = scan(s, k0)
-                thetas.append(ys["theta"])
-            assert scan.warm and scan.compile_s > 1.0  # it compiled (an eager path would take ms)
-        else:
-            for k in range(steps):
-                s, sig = loop.step(s, k)
-                thetas.append(sig.theta[None])
-        runs.append((torch.cat(thetas), s, net))
-    return runs
+def faults():  # case 2 early enough to act in 250 steps, and noisy angles from t = 0
+    return FaultSet([make_fault("friction"), make_fault("mass", onset=0.3), make_fault("nonlinear", onset=0.6),
+                     make_fault("sensor", noise_std=1e-3)], B)
 
 
-def check(runs):
-    (th_e, s_e, n_e), (th_s, s_s, n_s) = runs
-    assert (th_e - th_s).abs().max() < 1e-12
-    assert (s_e.theta - s_s.theta).abs().max() < 1e-12 and s_s.k == s_e.k
-    assert torch.equal(s_e.div_step, s_s.div_step) and torch.equal(s_e.alive, s_s.alive)
-    assert (n_e.V - n_s.V).abs().max() < 1e-12 and torch.equal(n_e.guard_count, n_s.guard_count)
-
-
-def test_biped_scan_equals_eager_with_the_case2_faults_and_sensor_noise():
+def run(compile, **kw):
     model, ctl = biped_and_pd()
-    steps, B = 200, 3
-
-    def faults():  # case 2 early enough to act in 200 steps, and noisy angles from t = 0
-        return FaultSet([make_fault("friction"), make_fault("mass", onset=0.3), make_fault("nonlinear", onset=0.6),
-                         make_fault("sensor", noise_std=1e-3)], B)
-
-    runs = eager_and_scan(model, ctl, GaitTrajectory().table(steps, DT), faults, B, steps, 50, beta=0.5)
-    check(runs)
-    # The scanned network kept learning, and its state continues eagerly where the block left it.
-    (_, _, n_e), (_, _, n_s) = runs
-    assert n_s.V.abs().max() > 0 and not n_s._pending
+    # c beta <= 1 (beyond it the training law amplifies ulps: 3e-8 rad in 250 steps at beta = 1)
+    net = seeded_net(B, 6, 6, 50, init="zero_output", beta=torch.tensor([0.5, 0.5, 0.4, 0.3], dtype=torch.float64))
+    return simulate(model, ctl, GaitTrajectory(), STEPS, B, faults(), net, compile=compile,
+                    use_rnn=torch.tensor([False, True, True, True]), record_dtype=torch.float64, **kw)
 
 
-def test_scan_refuses_a_block_past_the_run_and_the_mujoco_plant():
+@pytest.mark.slow  # compiles (about 50 s with an empty inductor cache)
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
+def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one():
+    saved = {}
+    eager = run(False)
+    scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
+    assert not eager.compiled
+    for name in ("theta", "e"):  # rad
+        assert (eager.signals[name] - scanned.signals[name]).abs().max() < 1e-12, name
+    for name in ("tau0", "tauc", "y_hat", "r", "alpha"):  # tauc is M yhat / Ts^2: 4e4 times the rounding of yhat
+        ref = eager.signals[name]
+        assert (ref - scanned.signals[name]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item()), name
+    assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
+    assert torch.equal(eager.diverged_step, scanned.diverged_step)
+    for a, b in zip(eager.metrics, scanned.metrics):
+        assert (a["mse"] is None) == (b["mse"] is None)
+        if a["mse"] is not None:
+            assert b["mse"] == pytest.approx(a["mse"], rel=1e-9)
+    # resumed inside the run at a block boundary: the same blocks, the same bits
+    resumed = run("scan", checkpoint_every=100, start_state=saved[100])
+    for name, v in scanned.signals.items():
+        assert torch.equal(v, resumed.signals[name]), name
+    assert scanned.metrics == resumed.metrics
+
+
+def test_scan_without_a_compiler_runs_eagerly_after_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    res = run("scan")
+    assert not res.compiled
+    assert "sim.compile=scan: no usable C++ compiler" in capsys.readouterr().err
+    eager = run(False)
+    assert torch.equal(res.signals["theta"], eager.signals["theta"]) and res.metrics == eager.metrics
+
+
+def test_scan_refuses_a_block_past_the_run_and_bad_sizes():
     model, ctl = biped_and_pd()
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
     scan = ScanBlock(loop, 8)
@@ -66,3 +71,4 @@ def test_scan_refuses_a_block_past_the_run_and_the_mujoco_plant():
         scan(loop.init_state(), 4)
     with pytest.raises(ValueError, match="block"):
         ScanBlock(loop, 0)
+    assert SCAN_BLOCK == 100

@@ -302,7 +302,8 @@ class SimConfig:
     # shared among concurrent jobs; rnnctl/sim/threads.py has the measurements), 0 (all cores) or n.
     threads: str = "auto"
     # torch.compile the closed-loop step: auto (only where it pays: long runs of small
-    # batches; rnnctl/sim/compiled.py has the measurements), true or false.
+    # batches; rnnctl/sim/compiled.py has the measurements), true or false; scan
+    # (experimental): blocks of 100 steps as one compiled scan each (rnnctl/sim/scan.py).
     compile: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
@@ -336,8 +337,8 @@ class SimConfig:
               f"sim.threads must be auto or an integer >= 0 (0: all cores), got {self.threads!r}")
         if isinstance(self.compile, bool):
             self.compile = "true" if self.compile else "false"
-        _need(str(self.compile).lower() in ("auto", "true", "false"),
-              f"sim.compile must be auto, true or false, got {self.compile!r}")
+        _need(str(self.compile).lower() in ("auto", "true", "false", "scan"),
+              f"sim.compile must be auto, true, false or scan, got {self.compile!r}")
         self.compile = str(self.compile).lower()
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
@@ -404,8 +405,8 @@ class AppConfig:
             _need(not any(x != 1.0 for x in self.robot.mass_scale),
                   "robot.mass_scale scales the torch plant's links; with plant=mujoco edit the masses in the robot's "
                   "file, or add a mass fault with onset 0")
-            _need(self.sim.compile != "true", "sim.compile=true: the MuJoCo plant steps outside torch, so the step "
-                  "runs eagerly; use sim.compile=auto or false with plant=mujoco")
+            _need(self.sim.compile not in ("true", "scan"), f"sim.compile={self.sim.compile}: the MuJoCo plant steps "
+                  "outside torch, so the step runs eagerly; use sim.compile=auto or false with plant=mujoco")
         if self.controller.model_path:
             try:
                 nominal = _robot_info("mjcf", "nominal", self.controller.model_path, self.robot.damping).faults

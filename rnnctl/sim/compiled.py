@@ -40,7 +40,7 @@ import torch
 
 from .loop import ClosedLoop, LoopState, StepSignals
 
-COMPILE_SETTINGS = ("auto", "true", "false")
+COMPILE_SETTINGS = ("auto", "true", "false", "scan")  # scan: rnnctl.sim.scan (experimental)
 
 # Measured (module docstring), float64, 1 thread: eager and compiled seconds per step as
 # a + b B (rollouts) up to AUTO_MAX_BATCH, past which the compiled step is no faster; and
@@ -63,7 +63,7 @@ def compiler_problem() -> str | None:
 
 
 def normalize_setting(setting: str | bool) -> str:
-    """"auto", "true" or "false" from a config value (YAML may give a bool)."""
+    """"auto", "true", "false" or "scan" from a config value (YAML may give a bool)."""
     if isinstance(setting, bool):
         return "true" if setting else "false"
     s = str(setting).lower()
@@ -81,7 +81,7 @@ def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "c
     """
     s = normalize_setting(setting)
     if s != "auto":
-        return s == "true", f"sim.compile={s}"
+        return s in ("true", "scan"), f"sim.compile={s}"
     if str(device).split(":")[0] != "cpu":
         return False, "auto: compiled loop measured on the CPU only"
     if batch > AUTO_MAX_BATCH:
@@ -202,6 +202,8 @@ class Stepper:
         self.loop, self._compiled, self._setup_s = loop, None, 0.0
         device = loop.model.device.type
         on, why = choose_compile(setting, loop.batch, steps, device)
+        if normalize_setting(setting) == "scan":  # the driver scans blocks (rnnctl.sim.scan); single steps eager
+            return
         if on and loop.plant is not None:  # MuJoCo steps outside torch: nothing to compile around it
             if normalize_setting(setting) == "true":
                 warn("sim.compile: the MuJoCo plant steps outside torch; running eagerly")

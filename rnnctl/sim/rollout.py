@@ -23,10 +23,11 @@ from torch import Tensor
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
 from ..robots.base import RobotModel
-from .compiled import Stepper, normalize_setting
+from .compiled import Stepper, normalize_setting, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
+from .scan import Sampled, make_scan
 from .threads import choose_threads
 from .trajectory import Trajectory
 
@@ -86,8 +87,9 @@ class _Recorder:
             return
         i = k // self.every
         for name, b in self.buf.items():
-            if name == "guard_count":
-                v = compensator.guard_count if compensator is not None else None
+            if name == "guard_count":  # a scanned block carries its own per-step counts
+                v = sig.guard_count if hasattr(sig, "guard_count") else \
+                    compensator.guard_count if compensator is not None else None
             else:
                 v = getattr(sig, name)
             if v is not None:
@@ -169,7 +171,9 @@ def simulate(
             result equals the uninterrupted run's bit for bit.
         compile: "auto" (default), "true"/True or "false"/False: run the step compiled by
             torch.compile (rnnctl.sim.compiled; "auto" only where that is estimated to pay, see
-            choose_compile). Where it cannot compile (no C++ compiler, a failing compile,
+            choose_compile); "scan" (experimental): blocks of 100 steps as one compiled scan each
+            (rnnctl.sim.scan), single eager steps where a block does not fit before the next
+            checkpoint or the end. Where it cannot compile (no C++ compiler, a failing compile,
             ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
         threads: torch's intra-op threads for the run, restored afterwards: "auto" (default:
             one below 256 rollouts, else the free cores; rnnctl.sim.threads, where the
@@ -248,16 +252,39 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     bar = _progress_bar(steps, k0, progress)
     t_start = time.perf_counter()
     step = Stepper(loop, compile, steps - k0, verbose=not bar.disable)
-    for k in range(k0, steps):
-        state, sig = step(state, k)
-        rec(k, sig, compensator)
-        metrics.update((k + 1) * dt, sig.e_next)  # diverged rollouts: frozen, finite, reported as None
+    checkpointing = bool(checkpoint_every) and on_checkpoint is not None
+    scan = None
+    if normalize_setting(compile) == "scan":
+        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), warn)
+    k = k0
+    while k < steps:
+        # A block of the scan where one fits before the next checkpoint (so that a resumed run
+        # scans the same blocks) and the end; single eager steps elsewhere.
+        bound = min(steps, (k // checkpoint_every + 1) * checkpoint_every) if checkpointing else steps
+        block = None
+        if scan is not None and k + scan.block <= bound:
+            try:
+                state, ys = scan(state, k)
+                block = [Sampled(ys, i) for i in range(scan.block)]
+            except Exception as exc:  # the first call compiles; torch.compile's failures are many
+                if scan.warm:
+                    raise
+                first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+                warn(f"sim.compile=scan: torch.compile failed ({type(exc).__name__}: {first}); running eagerly")
+                scan = None
+        if block is None:
+            state, sig = step(state, k)
+            block = [sig]
+        for i, sig in enumerate(block):
+            rec(k + i, sig, compensator)
+            metrics.update((k + i + 1) * dt, sig.e_next)  # diverged rollouts: frozen, finite, reported as None
+        k += len(block)
         if not bar.disable:
-            bar.update(1)
-            if (k + 1) % 50 == 0:
+            bar.update(len(block))
+            if k % 50 < len(block):
                 bar.set_postfix(diverged=int((~state.alive).sum()), refresh=False)
-        if checkpoint_every and on_checkpoint is not None and ((k + 1) % checkpoint_every == 0 or k + 1 == steps):
-            on_checkpoint(k + 1, checkpoint(k + 1))  # and at the end: a finished run can be extended
+        if checkpointing and (k % checkpoint_every == 0 or k == steps):
+            on_checkpoint(k, checkpoint(k))  # and at the end: a finished run can be extended
     bar.close()
     wall = wall0 + time.perf_counter() - t_start
 
@@ -270,8 +297,10 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         m["diverged_step"] = int(step_cpu[b]) if m["diverged"] else None
         m["guard_count"] = int(guard_cpu[b])
     times = torch.arange(0, steps, record_every, dtype=fk["dtype"]) * dt
+    compiled = step.compiled or (scan is not None and scan.warm)
+    compile_s = step.compile_s + (scan.compile_s if scan is not None else 0.0)
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
-                         step.compiled, step.compile_s, torch.get_num_threads())
+                         compiled, compile_s, torch.get_num_threads())
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

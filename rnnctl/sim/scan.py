@@ -28,6 +28,7 @@ from .loop import ClosedLoop, LoopState, StepSignals
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
+SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Its settings the methods read (plain Python values).
 SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
             "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
@@ -59,16 +60,54 @@ def _view(comp: RNNCompensator, carried: tuple[Tensor, ...]) -> _CompensatorView
     return v
 
 
+def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
+    """A stacked output of the scan body (outputs may not alias one another: clones)."""
+    if name == "guard_count":  # the compensator's count after this step, as the eager recorder reads it
+        return view.guard_count.clone() if view is not None else torch.zeros(like.shape[0], dtype=torch.int64,
+                                                                               device=like.device)
+    return getattr(sig, name).clone()
+
+
+class Sampled:
+    """Step i of a block's stacked signals, read like a StepSignals (what the driver records)."""
+
+    def __init__(self, ys: dict[str, Tensor], i: int):
+        for name, v in ys.items():
+            setattr(self, name, v[i])
+
+
+def make_scan(loop: ClosedLoop, signals: tuple[str, ...], warn) -> "ScanBlock | None":
+    """The ScanBlock simulate(compile="scan") uses, or None (one line through ``warn``) where
+    it cannot work: no C++ compiler, the MuJoCo plant, check_autograd."""
+    from .compiled import compiler_problem
+
+    t0 = time.perf_counter()
+    problem = compiler_problem() if loop.model.device.type == "cpu" else None  # imports inductor: seconds
+    check_s = time.perf_counter() - t0
+    if problem is None and loop.plant is not None:
+        problem = "the MuJoCo plant steps outside torch"
+    if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
+        problem = "check_autograd reads the sensitivity back every step"
+    if problem is not None:
+        warn(f"sim.compile=scan: {problem}; running eagerly")
+        return None
+    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals)
+    scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
+    return scan
+
+
 class ScanBlock:
     """``state, signals = ScanBlock(loop, K)(state, k0)``: steps k0 .. k0 + K - 1 in one call.
 
     signals: name -> (K, B, ...) stacked StepSignals fields (those that are tensors, or the
     ``signals`` asked for at construction: fewer outputs, less memory traffic). The
     loop's compensator is updated in place after the block (so that an eager step, a
-    checkpoint or another block can follow). The first call compiles (``compile_s``).
+    checkpoint or another block can follow). The first call compiles (``compile_s``: that call,
+    its K steps included, and setting up dynamo).
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None):
+        t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
         if loop.plant is not None:
@@ -90,11 +129,11 @@ class ScanBlock:
             new, sig = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
             out_state = tuple(getattr(new, n).clone() for n in self._names)  # a carry may not alias its input
             out_comp = tuple(getattr(view, n).clone() for n in CARRIED) if view is not None else ()
-            ys = tuple(getattr(sig, n).clone() for n in self._sig)  # outputs may not alias either
+            ys = tuple(_signal(sig, view, n, s.theta) for n in self._sig)
             return (out_state, out_comp), ys
 
         have = [n for n in sig_names if n not in ("d", "alpha")] + (["d"] if loop.need_d else []) + \
-               (["alpha"] if comp is not None else [])
+               (["alpha"] if comp is not None else []) + ["guard_count"]
         if signals is not None and set(signals) - set(have):
             raise ValueError(f"signals {sorted(set(signals) - set(have))} are not produced by this loop; choose from {have}")
         self._sig = list(have if signals is None else signals)
@@ -105,6 +144,7 @@ class ScanBlock:
             return scan(body, (state_t, comp_t), (ks, rows))
 
         self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+        self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
     def _unpack(self, tensors) -> LoopState:
         d = dict(zip(self._names, tensors))
@@ -121,14 +161,16 @@ class ScanBlock:
             state_t.append(t.clone() if id(t) in seen else t)
             seen.add(id(t))
         comp_t = tuple(getattr(comp, n) for n in CARRIED) if comp is not None else ()
-        args = (tuple(state_t), comp_t, self._ks[k0:k0 + K], self._rows[k0:k0 + K])
+        # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
+        # offset and compile again for every block (then, past its cache limit, run eagerly).
+        args = (tuple(state_t), comp_t, self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone())
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\\.")
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\\.")
             (state_out, comp_out), ys = self._fn(*args)
         if not self.warm:
-            self.compile_s, self.warm = time.perf_counter() - t0, True
+            self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
         new = self._unpack(state_out)
         new.k = k0 + K
         if comp is not None:

@@ -48,7 +48,7 @@ template: |
     sim.dtype=float64        float64 | float32; sim.device=cpu | cuda
     sim.failure_tol=0.3      rad: a rollout whose max |e| passes it has failed
     sim.threads=auto         torch intra-op threads: auto (1 below 256 rollouts) | 0 (all cores) | n
-    sim.compile=auto         torch.compile the step: auto (where it pays) | true | false
+    sim.compile=auto         torch.compile the step: auto (where it pays) | true | false | scan
     sim.checkpoint_every=0   steps between checkpoints; resume=<checkpoint .pt>
     faults=paper_case2       fault sets: paper_case1 | paper_case2 | actuator | none | arm_case2 |
                              two_link_case2; joints and links by number (-1: last) or name
