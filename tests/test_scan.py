@@ -54,6 +54,21 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one():
     assert scanned.metrics == resumed.metrics
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
+def test_a_pd_only_scan_records_what_eager_records():
+    """No compensator: no alpha (None, as eagerly), guard counts of zero."""
+    model, ctl = biped_and_pd()
+    kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)
+    eager = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
+    scanned = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile="scan", **kw)
+    assert scanned.compiled
+    assert (eager.signals["theta"] - scanned.signals["theta"]).abs().max() < 1e-12
+    assert torch.equal(eager.signals["alpha"], scanned.signals["alpha"])  # zeros: never written
+    assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
+    assert (eager.signals["d"] - scanned.signals["d"]).abs().max() < 1e-9
+
+
 def test_scan_without_a_compiler_runs_eagerly_after_one_line(monkeypatch, capsys):
     monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
     res = run("scan")

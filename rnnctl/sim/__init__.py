@@ -5,7 +5,7 @@
     loop        ClosedLoop.step: one step of the batched closed loop (Steps 1-6), LoopState
     rollout     simulate(): the driver (recording, metrics, checkpoints, progress)
     compiled    CompiledStep: the same step compiled by torch.compile (sim.compile)
-    scan        ScanBlock: K steps as one compiled scan (experimental; issue 18)
+    scan        ScanBlock: blocks of steps as one compiled scan each (sim.compile=scan, experimental)
     metrics     MSE per segment, recovery time, failure labels, group statistics
     threads     the intra-op thread policy (sim.threads=auto)
 """

@@ -1,11 +1,14 @@
 """The closed loop as one compiled program per block of K steps: a torch scan over steps.
 
-Experimental (issue 18, step 1): :class:`ScanBlock` runs K steps of ``ClosedLoop.advance`` inside
-one ``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the
-compiled step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid
-once per block. The carry is the loop state and the compensator's changing tensors; the
-stacked outputs are the step signals (what the driver records and what the metrics take).
-The eager step stays the reference: tests/test_scan.py checks the scan against it.
+Experimental (issue 18, step 1; ``simulate(compile="scan")``, ``sim.compile=scan``):
+:class:`ScanBlock` runs K steps of ``ClosedLoop.advance`` inside one
+``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the compiled
+step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid once per
+block. The carry is the loop state and the compensator's changing tensors; the stacked outputs
+are the step signals (what the driver records and what the metrics take, step by step, after
+the block). The eager step stays the reference: tests/test_scan.py checks the scan against it.
+Not yet done (issue 18): the metrics in the carry, a batch-minor layout in chunks that stay in
+L2, chunks over the cores, and ``sim.compile=auto`` choosing the scan.
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
@@ -72,6 +75,8 @@ class Sampled:
     """Step i of a block's stacked signals, read like a StepSignals (what the driver records)."""
 
     def __init__(self, ys: dict[str, Tensor], i: int):
+        for f in fields(StepSignals):
+            setattr(self, f.name, None)
         for name, v in ys.items():
             setattr(self, name, v[i])
 
@@ -134,9 +139,12 @@ class ScanBlock:
 
         have = [n for n in sig_names if n not in ("d", "alpha")] + (["d"] if loop.need_d else []) + \
                (["alpha"] if comp is not None else []) + ["guard_count"]
-        if signals is not None and set(signals) - set(have):
-            raise ValueError(f"signals {sorted(set(signals) - set(have))} are not produced by this loop; choose from {have}")
-        self._sig = list(have if signals is None else signals)
+        unknown = set(signals or ()) - set(sig_names) - {"guard_count"}
+        if unknown:
+            raise ValueError(f"unknown signals {sorted(unknown)}; choose from {have}")
+        # What this loop does not produce (d unless asked for, alpha without a compensator) is
+        # None, as in the eager StepSignals.
+        self._sig = [n for n in (have if signals is None else signals) if n in have]
 
         from torch._higher_order_ops.scan import scan
 
