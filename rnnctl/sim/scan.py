@@ -28,10 +28,10 @@ from ..control.compensator import RNNCompensator
 from .compiled import _UNSENSED_ALIASES, _fresh_function
 from .loop import ClosedLoop, LoopState, StepSignals
 
+SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
-SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Its settings the methods read (plain Python values).
 SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
             "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
@@ -174,8 +174,8 @@ class ScanBlock:
         args = (tuple(state_t), comp_t, self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone())
         t0 = time.perf_counter()
         with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\\.")
-            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\\.")
+            warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
             (state_out, comp_out), ys = self._fn(*args)
         if not self.warm:
             self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
