@@ -30,6 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import _run_isolated  # noqa: E402
+from speed_table import _torch_version, paste  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ANCHOR = ROOT.parent / "shared" / "anchor" / "jax"
@@ -167,20 +168,8 @@ def main(argv=None) -> int:
         out = ROOT / "outputs" / "reference" / "vs_anchor.md"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
-        readme = ROOT / "README.md"
-        s = readme.read_text()
-        if BEGIN not in s or END not in s:
-            raise SystemExit(f"README.md lacks the {BEGIN} / {END} markers")
-        head, rest = s.split(BEGIN, 1)
-        readme.write_text(head + BEGIN + "\n" + text + END + rest.split(END, 1)[1])
-        print(f"pasted into README.md (and {out.relative_to(ROOT)})")
+        return paste(text, out, (BEGIN, END))
     return 0
-
-
-def _torch_version() -> str:
-    import torch
-
-    return torch.__version__
 
 
 def _show(r: dict, as_json: bool) -> None:

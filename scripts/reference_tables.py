@@ -134,6 +134,18 @@ def seg_cells(g):
     return [spread(s["mse_median"], s["mse_p10"], s["mse_p90"], g["n"]) for s in g["segments"]]
 
 
+def arm_lines(job: str) -> list[list[str]]:
+    """The rows of an arm experiment's table: PD, then the conic law of ``job`` and the nlms
+    law of ``job``_nlms at beta 0.8 and 0.5, with the whole run and its segments."""
+    conic, nlms = groups(job), groups(f"{job}_nlms")
+    lines = [["PD", "1", mse(pick(conic, "pd")), *seg_cells(pick(conic, "pd")), fails(pick(conic, "pd"))]]
+    for law, gs in (("conic", conic), ("nlms", nlms)):
+        for beta in (0.8, 0.5):
+            g = pick(gs, "pd_rnn", beta)
+            lines.append([f"PD+RNN, {law}, beta = {beta:g}", str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    return lines
+
+
 def make_tables(times: dict[str, float]) -> str:
     import torch
 
@@ -228,13 +240,7 @@ def make_tables(times: dict[str, float]) -> str:
                      f"{ch['trunk_med']:.0f} [{ch['trunk_p10']:.0f}, {ch['trunk_p90']:.0f}] N m against PD's "
                      f"{ch['pd_trunk']:.1f} N m peak tau0 there (median [p10, p90] over those rollouts).")
 
-    arm, arm_nlms = groups("arm_case2"), groups("arm_case2_nlms")
-    lines = [["PD", "1", mse(pick(arm, "pd")), *seg_cells(pick(arm, "pd")), fails(pick(arm, "pd"))]]
-    for label, g in (("PD+RNN, conic, beta = 0.8", pick(arm, "pd_rnn", 0.8)),
-                     ("PD+RNN, conic, beta = 0.5", pick(arm, "pd_rnn", 0.5)),
-                     ("PD+RNN, nlms, beta = 0.8", pick(arm_nlms, "pd_rnn", 0.8)),
-                     ("PD+RNN, nlms, beta = 0.5", pick(arm_nlms, "pd_rnn", 0.5))):
-        lines.append([label, str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    lines = arm_lines("arm_case2")
     t_arm = times.get("arm_case2")
     parts.append("**A 7-joint arm** (`experiment=arm_case2`: the Franka Panda, friction on every joint, its last link "
                  "twice as heavy from 1.7 s, F of Eq. 36 on joints 4 and 6 from 3.6 s; nlms: `rnn=nlms`). MSE of the "
@@ -242,13 +248,7 @@ def make_tables(times: dict[str, float]) -> str:
                  + table(["rollouts", "n", "whole run", "0-1.7 s", "1.7-3.6 s (mass fault)", "3.6-5 s (+ F)", "failed"],
                          lines))
 
-    s2s, s2s_nlms, s2s_none = groups("arm_sim2sim"), groups("arm_sim2sim_nlms"), groups("arm_sim2sim_nofaults")
-    lines = [["PD", "1", mse(pick(s2s, "pd")), *seg_cells(pick(s2s, "pd")), fails(pick(s2s, "pd"))]]
-    for label, g in (("PD+RNN, conic, beta = 0.8", pick(s2s, "pd_rnn", 0.8)),
-                     ("PD+RNN, conic, beta = 0.5", pick(s2s, "pd_rnn", 0.5)),
-                     ("PD+RNN, nlms, beta = 0.8", pick(s2s_nlms, "pd_rnn", 0.8)),
-                     ("PD+RNN, nlms, beta = 0.5", pick(s2s_nlms, "pd_rnn", 0.5))):
-        lines.append([label, str(g["n"]), mse(g), *seg_cells(g), fails(g)])
+    lines, s2s_none = arm_lines("arm_sim2sim"), groups("arm_sim2sim_nofaults")
     none = [[label, str(g["n"]), mse(g), fails(g)] for label, g in (
         ("PD", pick(s2s_none, "pd")), ("PD+RNN, conic, beta = 0.8", pick(s2s_none, "pd_rnn", 0.8)),
         ("PD+RNN, conic, beta = 0.5", pick(s2s_none, "pd_rnn", 0.5)))]
@@ -281,35 +281,36 @@ def make_tables(times: dict[str, float]) -> str:
 
 def compiled_vs_eager() -> dict | None:
     """Largest |theta| and relative per-rollout MSE differences, compiled against eager."""
-    import numpy as np
-
     out = {}
     for b, steps in (("0.5", 200), ("0.8", 1000)):
         fe, fc = OUT / f"eager_b{b}" / "rollout.npz", OUT / f"compiled_b{b}" / "rollout.npz"
         if not (fe.is_file() and fc.is_file()):
             return None
-        te, tc = np.load(fe)["theta"], np.load(fc)["theta"]
         me, mc = rows(f"eager_b{b}"), rows(f"compiled_b{b}")
-        both = [(x["mse"], y["mse"]) for x, y in zip(me, mc) if x["mse"] is not None and y["mse"] is not None]
-        out[b] = {"steps": steps, "theta": float(np.abs(te - tc).max()),
-                  "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan"),
+        out[b] = {"steps": steps, **run_difference(fe, fc, me, mc),
                   "div": sum(1 for y in mc if y["diverged"]), "div_e": sum(1 for x in me if x["diverged"])}
     return out
 
 
-def exact_agreement() -> dict | None:
-    """Largest |theta| and relative MSE differences, MuJoCo in exact mode against the torch plant."""
+def run_difference(npz_a: Path, npz_b: Path, rows_a: list[dict], rows_b: list[dict]) -> dict:
+    """Largest |theta| difference (rad) between two jobs' rollout.npz, and the largest relative
+    difference of their per-rollout MSEs (over the rollouts that did not diverge in either)."""
     import numpy as np
 
+    ta, tb = np.load(npz_a)["theta"], np.load(npz_b)["theta"]
+    both = [(x["mse"], y["mse"]) for x, y in zip(rows_a, rows_b) if x["mse"] is not None and y["mse"] is not None]
+    return {"theta": float(np.abs(ta - tb).max()),
+            "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan")}
+
+
+def exact_agreement() -> dict | None:
+    """Largest |theta| and relative MSE differences, MuJoCo in exact mode against the torch plant."""
     ft, fm = OUT / "exact_torch" / "rollout.npz", OUT / "exact_mujoco" / "rollout.npz"
     saved = OUT / "exact_agreement.json"  # rollout.npz stays out of git; the agreement does not
     if not (ft.is_file() and fm.is_file()):
         return json.loads(saved.read_text()) if saved.is_file() else None
-    tt, tm = np.load(ft)["theta"], np.load(fm)["theta"]
-    mt, mm = rows("exact_torch"), rows("exact_mujoco")
-    both = [(x["mse"], y["mse"]) for x, y in zip(mt, mm) if x["mse"] is not None and y["mse"] is not None]
-    out = {"n": len(mt), "theta": float(np.abs(tt - tm).max()),
-           "mse_rel": max(abs(y / x - 1) for x, y in both) if both else float("nan")}
+    mt = rows("exact_torch")
+    out = {"n": len(mt), **run_difference(ft, fm, mt, rows("exact_mujoco"))}
     saved.write_text(json.dumps(out, indent=1))
     return out
 

@@ -156,10 +156,6 @@ class MujocoPlant:
         self.warmstart[:] = 0.0
         self._pending = None
 
-    def positions(self) -> Tensor:
-        """theta (B, n) rad: MuJoCo's qpos."""
-        return torch.as_tensor(self.state[:, self._qpos].copy(), **self.fk)
-
     def velocity(self) -> Tensor:
         """thd (B, n) rad/s: MuJoCo's qvel (with exact=True, (theta(k) - theta(k-1)) / Ts up to rounding)."""
         return torch.as_tensor(self.state[:, self._qvel].copy(), **self.fk)

@@ -255,7 +255,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     checkpointing = bool(checkpoint_every) and on_checkpoint is not None
     scan = None
     if normalize_setting(compile) == "scan":
-        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), warn)
+        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))))
     k = k0
     while k < steps:
         # A block of the scan where one fits before the next checkpoint (so that a resumed run

@@ -81,10 +81,10 @@ class Sampled:
             setattr(self, name, v[i])
 
 
-def make_scan(loop: ClosedLoop, signals: tuple[str, ...], warn) -> "ScanBlock | None":
-    """The ScanBlock simulate(compile="scan") uses, or None (one line through ``warn``) where
+def make_scan(loop: ClosedLoop, signals: tuple[str, ...]) -> "ScanBlock | None":
+    """The ScanBlock simulate(compile="scan") uses, or None (after one line on stderr) where
     it cannot work: no C++ compiler, the MuJoCo plant, check_autograd."""
-    from .compiled import compiler_problem
+    from .compiled import compiler_problem, warn
 
     t0 = time.perf_counter()
     problem = compiler_problem() if loop.model.device.type == "cpu" else None  # imports inductor: seconds
