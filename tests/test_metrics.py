@@ -80,3 +80,36 @@ def test_recovery_times_against_a_hand_computation():
     r = m.results(torch.tensor([False, False]))
     assert r[0]["recovery_time"][0] == pytest.approx(0.03, abs=1e-12) and r[0]["recovery_time"][1] is None
     assert r[1]["recovery_time"] == [0.0]
+
+
+def test_a_block_of_samples_adds_what_the_samples_one_by_one_add():
+    """TrackingMetrics.update_block (a scanned block's samples) against K calls of update: onsets
+    inside blocks, the first-20 window across a block boundary, a checkpoint between blocks."""
+    from rnnctl.sim.metrics import TrackingMetrics
+
+    dt, steps = 0.01, 90
+    onsets = torch.tensor([[0.155, 0.42], [0.3, math.inf], [math.inf, math.inf]], dtype=torch.float64)
+    E = torch.randn(steps, 3, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 0.05
+    times = [(k + 1) * dt for k in range(steps)]
+    one = TrackingMetrics(onsets, dt, steps * dt, steps, recovery_tol=0.08)
+    for k in range(steps):
+        one.update(times[k], E[k])
+    blocks = TrackingMetrics(onsets, dt, steps * dt, steps, recovery_tol=0.08)
+    for a, b in ((0, 13), (13, 40), (40, 41), (41, 90)):
+        if a == 41:  # resumed between blocks from a checkpoint
+            state, blocks = blocks.state_dict(), TrackingMetrics(onsets, dt, steps * dt, steps, recovery_tol=0.08)
+            blocks.load_state_dict(state)
+        blocks.update_block(times[a:b], E[a:b])
+    assert blocks.n == one.n == steps and blocks.times == one.times and blocks.n_first == one.n_first == 20
+    assert torch.equal(blocks.emax, one.emax)  # a max is exact
+    blocks._flush(), one._flush()
+    assert torch.equal(blocks.n_seg, one.n_seg)
+    for name in ("sum_seg", "sum_first"):  # sums in another order: to rounding (rad^2)
+        a, b = getattr(blocks, name), getattr(one, name)
+        assert (a - b).abs().max() <= 1e-15 * b.abs().max(), name
+    div = torch.tensor([False, False, False])
+    for ra, rb in zip(blocks.results(div), one.results(div)):
+        assert ra["recovery_time"] == rb["recovery_time"] and ra["max_abs_error"] == rb["max_abs_error"]
+        assert ra["mse"] == pytest.approx(rb["mse"], rel=1e-13)
+    with pytest.raises(ValueError, match="2 samples and 1 times"):
+        blocks.update_block([1.0], E[:2])

@@ -355,3 +355,33 @@ def test_optimized_loop_matches_a_straightforward_one_through_faults(model, ctl,
         th_prev, th, e_prev, e = th, th_next, e, e_next
     assert worst < 1e-12, worst
     assert (res.signals["y_hat"][-1].abs() > 0).all()
+
+
+@pytest.mark.parametrize("every", [1, 3, 7])
+def test_a_recorded_block_lands_where_its_steps_one_by_one_land(every):
+    """_Recorder.block (a scanned block's stacked signals) against the per-step recorder, for
+    blocks that start off the recording grid, end before it, and skip it entirely."""
+    from types import SimpleNamespace
+
+    from rnnctl.sim.rollout import _Recorder
+
+    steps, B, n = 40, 2, 3
+    fk = {"dtype": torch.float64, "device": torch.device("cpu")}
+    theta = torch.randn(steps, B, n, dtype=torch.float64)
+    alpha = torch.rand(steps, B, dtype=torch.float64)
+    guard = torch.arange(steps * B).reshape(steps, B)
+    theta_d = torch.randn(steps, n, dtype=torch.float64)  # one reference row for every rollout
+    names = ("theta", "theta_d", "alpha", "guard_count")
+    one = _Recorder(names, steps, every, B, fk, n)
+    for k in range(steps):
+        one(k, SimpleNamespace(theta=theta[k], theta_d=theta_d[k], alpha=alpha[k]), SimpleNamespace(guard_count=guard[k]))
+    blocks = _Recorder(names, steps, every, B, fk, n)
+    for a, b in ((0, 5), (5, 6), (6, 17), (17, 40)):
+        blocks.block(a, {"theta": theta[a:b], "theta_d": theta_d[a:b], "alpha": alpha[a:b], "guard_count": guard[a:b]})
+        assert blocks.count == one.count if b == steps else blocks.count == (b + every - 1) // every
+    for name in one.buf:
+        assert torch.equal(one.buf[name], blocks.buf[name]), name
+    # a signal the loop does not produce (alpha of PD alone) stays zero, as eagerly
+    pd = _Recorder(("theta", "alpha"), steps, every, B, fk, n)
+    pd.block(0, {"theta": theta})
+    assert torch.equal(pd.buf["theta"], one.buf["theta"]) and not pd.buf["alpha"].any()

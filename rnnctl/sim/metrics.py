@@ -89,6 +89,33 @@ class TrackingMetrics:
         self.times.append(t)
         self.n += 1
 
+    def update_block(self, times: list[float], E: Tensor) -> None:
+        """Add the K samples E (K, B, n) taken at the times (s) in ``times``, in one reduction
+        per stretch between segment changes: the same sums as K calls of :meth:`update`, added
+        in another order (to rounding; a compiled scan's block, rnnctl.sim.scan)."""
+        K = E.shape[0]
+        if K != len(times):
+            raise ValueError(f"update_block: {K} samples and {len(times)} times")
+        a = 0
+        while a < K:
+            self.update(times[a], E[a])  # the first of a stretch does the segment bookkeeping
+            a += 1
+            b = a  # the stretch runs to the next change time, or to the end of the block
+            while b < K and not (self._next < len(self._changes) and times[b] + 1e-12 >= self._changes[self._next]):
+                b += 1
+            if b > a:
+                sq = E[a:b] * E[a:b]
+                self._acc += sq.sum(0)
+                self._n_acc += b - a
+                take = min(self.first_n - self.n_first, b - a)
+                if take > 0:
+                    self.sum_first += sq[:take].sum(0)
+                    self.n_first += take
+                torch.amax(E[a:b].abs(), dim=-1, out=self.emax[self.n:self.n + b - a])
+                self.times.extend(times[a:b])
+                self.n += b - a
+            a = b
+
     _STATE = ("sum_first", "n_first", "sum_seg", "n_seg", "_acc", "_n_acc", "_hot", "_next", "emax", "times", "n")
 
     def state_dict(self) -> dict:

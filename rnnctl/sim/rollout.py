@@ -27,7 +27,7 @@ from .compiled import Stepper, normalize_setting, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import Sampled, make_scan
+from .scan import make_scan
 from .threads import choose_threads
 from .trajectory import Trajectory
 
@@ -87,14 +87,28 @@ class _Recorder:
             return
         i = k // self.every
         for name, b in self.buf.items():
-            if name == "guard_count":  # a scanned block carries its own per-step counts
-                v = sig.guard_count if hasattr(sig, "guard_count") else \
-                    compensator.guard_count if compensator is not None else None
+            if name == "guard_count":
+                v = compensator.guard_count if compensator is not None else None
             else:
                 v = getattr(sig, name)
             if v is not None:
                 b[i] = v
         self.count = i + 1
+
+    def block(self, k: int, ys: dict[str, Tensor]) -> None:
+        """Record steps k .. k + K - 1 from a scanned block's stacked signals (K, B, ...)."""
+        if not self.buf:
+            return
+        K = next(iter(ys.values())).shape[0]
+        first = -k % self.every  # the block's first recorded step, k + first
+        if first >= K:
+            return
+        i0, m = (k + first) // self.every, (K - first + self.every - 1) // self.every
+        for name, b in self.buf.items():
+            if name in ys:  # what the loop does not produce (alpha of PD alone) stays zero, as eagerly
+                v = ys[name][first::self.every]
+                b[i0:i0 + m] = v[:, None] if v.ndim < b.ndim else v  # theta_d is one row for all rollouts
+        self.count = i0 + m
 
     def state_dict(self) -> dict:
         """The samples recorded so far (not the whole preallocated buffers)."""
@@ -261,27 +275,29 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         # A block of the scan where one fits before the next checkpoint (so that a resumed run
         # scans the same blocks) and the end; single eager steps elsewhere.
         bound = min(steps, (k // checkpoint_every + 1) * checkpoint_every) if checkpointing else steps
-        block = None
+        done = 0
         if scan is not None and k + scan.block <= bound:
             try:
                 state, ys = scan(state, k)
-                block = [Sampled(ys, i) for i in range(scan.block)]
+                done = scan.block
             except Exception as exc:  # the first call compiles; torch.compile's failures are many
                 if scan.warm:
                     raise
                 first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
                 warn(f"sim.compile=scan: torch.compile failed ({type(exc).__name__}: {first}); running eagerly")
                 scan = None
-        if block is None:
+        if done:  # the block's samples in one go (its stacked signals)
+            rec.block(k, ys)
+            metrics.update_block([(k + i + 1) * dt for i in range(done)], ys["e_next"])
+        else:
             state, sig = step(state, k)
-            block = [sig]
-        for i, sig in enumerate(block):
-            rec(k + i, sig, compensator)
-            metrics.update((k + i + 1) * dt, sig.e_next)  # diverged rollouts: frozen, finite, reported as None
-        k += len(block)
+            rec(k, sig, compensator)
+            metrics.update((k + 1) * dt, sig.e_next)  # diverged rollouts: frozen, finite, reported as None
+            done = 1
+        k += done
         if not bar.disable:
-            bar.update(len(block))
-            if k % 50 < len(block):
+            bar.update(done)
+            if k % 50 < done:
                 bar.set_postfix(diverged=int((~state.alive).sum()), refresh=False)
         if checkpointing and (k % checkpoint_every == 0 or k == steps):
             on_checkpoint(k, checkpoint(k))  # and at the end: a finished run can be extended

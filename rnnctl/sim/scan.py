@@ -5,10 +5,14 @@ Experimental (issue 18, step 1; ``simulate(compile="scan")``, ``sim.compile=scan
 ``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the compiled
 step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid once per
 block. The carry is the loop state and the compensator's changing tensors; the stacked outputs
-are the step signals (what the driver records and what the metrics take, step by step, after
-the block). The eager step stays the reference: tests/test_scan.py checks the scan against it.
-Not yet done (issue 18): the metrics in the carry, a batch-minor layout in chunks that stay in
-L2, chunks over the cores, and ``sim.compile=auto`` choosing the scan.
+are the step signals, which the driver records and the metrics take a block at a time (one
+slice assignment per signal, one reduction per stretch between fault onsets:
+``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
+the scan against it. Not yet done (issue 18): a batch-minor layout in chunks that stay in L2,
+chunks over the cores, and ``sim.compile=auto`` choosing the scan. At small B most of a scanned
+step is not arithmetic but the buffers the compiled body allocates in every step (about 50 at
+B = 1; inductor's ``memory_planning``, which would pool them, gives wrong results inside a scan
+in torch 2.13).
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
@@ -69,16 +73,6 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
         return view.guard_count.clone() if view is not None else torch.zeros(like.shape[0], dtype=torch.int64,
                                                                                device=like.device)
     return getattr(sig, name).clone()
-
-
-class Sampled:
-    """Step i of a block's stacked signals, read like a StepSignals (what the driver records)."""
-
-    def __init__(self, ys: dict[str, Tensor], i: int):
-        for f in fields(StepSignals):
-            setattr(self, f.name, None)
-        for name, v in ys.items():
-            setattr(self, name, v[i])
 
 
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...]) -> "ScanBlock | None":
