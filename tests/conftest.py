@@ -36,3 +36,52 @@ def compose_cfg():
 
     yield _compose
     GlobalHydra.instance().clear()
+
+
+# ---------------------------------------------------------------- background checks
+# A test marked ``background("module:function")`` gets that function's result (what it
+# torch.saves to the path it is given) through the ``background_result`` fixture. The function
+# runs in a subprocess started as soon as the run's tests are collected, so that a check bound
+# by a long compile (the Panda's scan, minutes with an empty inductor cache) takes the core that
+# the rest of the suite, one process, leaves free, instead of adding its compile to the wall time.
+_BACKGROUND: dict[str, tuple] = {}
+
+
+def _start_background(nodeid: str, target: str) -> None:
+    import subprocess
+    import sys
+    import tempfile
+
+    module, fn = target.split(":")
+    out = Path(tempfile.mkdtemp(prefix="rnnctl-background-")) / "result.pt"
+    code = f"import {module} as m; m.{fn}({str(out)!r})"
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    _BACKGROUND[nodeid] = (proc, out)
+
+
+def pytest_collection_finish(session):
+    for item in session.items:
+        mark = item.get_closest_marker("background")
+        skipped = any(m.args and m.args[0] is True for m in item.iter_markers("skipif"))
+        if mark is not None and not skipped and not any(True for _ in item.iter_markers("skip")):
+            _start_background(item.nodeid, mark.args[0])
+
+
+def pytest_sessionfinish(session):
+    for proc, _ in _BACKGROUND.values():  # a run stopped early leaves nothing behind
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.fixture
+def background_result(request):
+    import torch
+
+    mark = request.node.get_closest_marker("background")
+    if request.node.nodeid not in _BACKGROUND:  # not started at collection (run some other way)
+        _start_background(request.node.nodeid, mark.args[0])
+    proc, out = _BACKGROUND[request.node.nodeid]
+    text, _ = proc.communicate(timeout=1800)
+    assert proc.returncode == 0, f"the background check {mark.args[0]} failed:\n{text[-4000:]}"
+    return torch.load(out, weights_only=True)

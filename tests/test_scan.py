@@ -87,3 +87,53 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes():
     with pytest.raises(ValueError, match="block"):
         ScanBlock(loop, 0)
     assert SCAN_BLOCK == 100
+
+
+def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):
+    """sim.compile=auto where the cost model picks the scan: the scan path runs (its warning
+    names auto) and, without a compiler, the run is the eager one."""
+    from rnnctl.sim import rollout
+
+    monkeypatch.setattr(rollout, "choose_mode", lambda *a, **k: ("scan", "auto: test"))
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    res = run("auto")
+    assert not res.compiled and "sim.compile=auto: no usable C++ compiler" in capsys.readouterr().err
+    assert torch.equal(res.signals["theta"], run(False).signals["theta"])
+
+
+def panda_runs(path: str) -> None:
+    """The generic robot (robot=panda: RigidBodyModel from MJCF) eagerly and through the scan:
+    the three case-2 faults and noisy angles, 200 steps (two blocks); torch.saves both runs'
+    angles, RNN torques, divergence steps and metrics to path (the background check below)."""
+    from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
+    from rnnctl.robots import make_robot
+
+    torch.set_default_dtype(torch.float64)
+    model = make_robot("panda")
+    ctl = ComputedTorquePD(model, DT, *gains_from_frequency(20.0, 1.0, DT))
+    traj = GaitTrajectory(tuple(model.home().tolist()), (0.3,) * model.n)
+    out = {}
+    for compile in (False, "scan"):
+        fs = FaultSet([Friction(), MassFault(links=(-1,), factor=2.0, onset=0.3),
+                       NonlinearFault(joints=(4, 6), onset=0.6), SensorFault(noise_std=1e-3)], 2, robot=model)
+        net = seeded_net(2, model.n, model.n, 50, init="zero_output", beta=0.3)
+        r = simulate(model, ctl, traj, 200, 2, fs, net, compile=compile, record=("theta", "tauc"),
+                     record_dtype=torch.float64)
+        out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
+                             "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
+                             "recovery_time": [m["recovery_time"] for m in r.metrics]}
+    torch.save(out, path)
+
+
+@pytest.mark.slow  # compiles the Panda's scan: 2-3 minutes with an empty inductor cache, in the background
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
+@pytest.mark.background("tests.test_scan:panda_runs")
+def test_the_panda_scans_as_it_steps_eagerly(background_result):
+    eager, scanned = background_result["False"], background_result["scan"]
+    assert scanned["compiled"] and not eager["compiled"]
+    assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
+    ref = eager["tauc"]
+    assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m
+    assert torch.equal(eager["diverged_step"], scanned["diverged_step"]) and bool((eager["diverged_step"] < 0).all())
+    assert scanned["mse"] == pytest.approx(eager["mse"], rel=1e-10) and None not in eager["mse"]
+    assert scanned["recovery_time"] == eager["recovery_time"]

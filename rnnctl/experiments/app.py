@@ -16,7 +16,7 @@ import torch
 from omegaconf import OmegaConf
 
 from .batch import Batch, build
-from ..sim.compiled import choose_compile
+from ..sim.compiled import choose_mode
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, checkpoint_path, claim_run_dir, config_fingerprint,
                  provenance, read_checkpoint, resumed_config, save_signals, write_json, write_text)
@@ -66,14 +66,16 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
                           ckpt_dir / f"step_{k}.pt")
 
     steps, dt = cfg.sim.steps, cfg.sim.dt
-    compiling = choose_compile(cfg.sim.compile, batch.size, steps, batch.model.device.type)[0]
+    # (MuJoCo steps outside torch: eager whatever auto would choose; true and scan are refused)
+    mode = "eager" if batch.plant is not None else choose_mode(cfg.sim.compile, batch.size, steps,
+                                                                batch.model.device.type)[0]
     head = (f"rnnctl: job {job}\n" if job else "")
     plant = "" if batch.plant is None else (f", plant: MuJoCo {batch.plant.integrator}"
                                             + (" exact" if batch.plant.exact else "")
                                             + f" on {batch.plant.threads} thread(s)")
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}{plant}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
-          f"{'compiled' if compiling else 'eager'} step); writing to {out}"
+          f"{ {'eager': 'eager step', 'step': 'compiled step', 'scan': 'compiled scan'}[mode]}); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
     if coarse:

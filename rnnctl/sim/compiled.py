@@ -22,10 +22,12 @@ on the run's length, so any later run of the same batch size and configuration h
 float64 the compiled step is 4.2 times as fast as the eager one at B = 1 (5,919 against 1,405
 rollout-steps/s) and 2.2 times at B = 16, but from B = 256 two eager threads beat it and at
 B = 4096 it is slower than one eager thread: from about 64 rollouts it is bound by its own
-kernel's arithmetic. So ``sim.compile=auto`` compiles only where the estimated time saved is
-more than twice a cold compile, at most 64 rollouts (:func:`choose_compile`): long runs of
-small batches. Every standard run of this project (33 to 448 rollouts of 1000 steps) stays
-eager under ``auto``, the default ``python train_sim.py`` included.
+kernel's arithmetic. The scan (rnnctl.sim.scan) removes most of the per-call cost but
+compiles for longer. So ``sim.compile=auto`` takes the compiled step or the scan only where
+the estimated time saved is more than twice that path's cold compile, the faster of the two
+where both pay (:func:`choose_mode`, on the constants below): long runs of small batches.
+Every standard run of this project (33 to 448 rollouts of 1000 steps) stays eager under
+``auto``, the default ``python train_sim.py`` included.
 """
 from __future__ import annotations
 
@@ -49,6 +51,12 @@ EAGER_STEP_S = (6.5e-4, 1.6e-5)
 COMPILED_STEP_S = (1.5e-4, 1.4e-5)
 AUTO_MAX_BATCH = 64
 COLD_COMPILE_S = 22.0
+# The scan (rnnctl.sim.scan), measured the same way (benchmarks/bench_rollout.py, closed_loop_scan,
+# B = 1 to 1024): seconds per step a + b B with b growing past SCAN_L2_BATCH rollouts, where
+# its sensitivity buffers leave L2; and its cold compile (the first block).
+SCAN_STEP_S = (6.0e-5, 1.4e-5)
+SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 2.2e-5
+SCAN_COLD_COMPILE_S = 40.0
 
 
 def compiler_problem() -> str | None:
@@ -72,26 +80,36 @@ def normalize_setting(setting: str | bool) -> str:
     return s
 
 
-def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:
-    """Whether to compile a run of ``batch`` rollouts x ``steps`` steps, and why (one phrase).
+def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[str, str]:
+    """How to run ``batch`` rollouts x ``steps`` steps: "eager", "step" (the compiled step) or
+    "scan" (rnnctl.sim.scan), and why (one phrase).
 
-    "true"/"false" are obeyed (``true`` still falls back to eager where compiling cannot
-    work, see :func:`simulate`'s ``compile``); "auto" compiles on the CPU only where the
-    estimated time saved is more than twice a cold compile.
+    "true", "false" and "scan" are obeyed (they still fall back to eager where compiling
+    cannot work, see :func:`simulate`'s ``compile``); "auto" takes, on the CPU, the faster of the
+    two compiled paths by the measured costs above, and only where the time it saves over
+    eager is more than twice its cold compile.
     """
     s = normalize_setting(setting)
     if s != "auto":
-        return s in ("true", "scan"), f"sim.compile={s}"
+        return {"true": "step", "false": "eager", "scan": "scan"}[s], f"sim.compile={s}"
     if str(device).split(":")[0] != "cpu":
-        return False, "auto: compiled loop measured on the CPU only"
-    if batch > AUTO_MAX_BATCH:
-        return False, f"auto: the compiled step is no faster above about {AUTO_MAX_BATCH} rollouts"
+        return "eager", "auto: compiled loop measured on the CPU only"
     eager = steps * (EAGER_STEP_S[0] + EAGER_STEP_S[1] * batch)
-    compiled = steps * (COMPILED_STEP_S[0] + COMPILED_STEP_S[1] * batch)
-    saved = eager - compiled
-    if saved > 2 * COLD_COMPILE_S:
-        return True, f"auto: saves about {saved:.0f} s of {eager:.0f} s"
-    return False, f"auto: a compile (~{COLD_COMPILE_S:.0f} s cold) would not pay for {batch} x {steps} steps"
+    per_rollout = SCAN_STEP_S[1] * min(batch, SCAN_L2_BATCH) + SCAN_STEP_S_PAST_L2 * max(0, batch - SCAN_L2_BATCH)
+    options = {"scan": (steps * (SCAN_STEP_S[0] + per_rollout), SCAN_COLD_COMPILE_S)}
+    if batch <= AUTO_MAX_BATCH:  # above, the compiled step is no faster than eager
+        options["step"] = (steps * (COMPILED_STEP_S[0] + COMPILED_STEP_S[1] * batch), COLD_COMPILE_S)
+    paying = {m: run + cold for m, (run, cold) in options.items() if eager - run > 2 * cold}
+    if paying:
+        mode = min(paying, key=paying.get)
+        return mode, f"auto: the compiled {mode} saves about {eager - options[mode][0]:.0f} s of {eager:.0f} s"
+    return "eager", f"auto: a compile (~{COLD_COMPILE_S:.0f} s cold or more) would not pay for {batch} x {steps} steps"
+
+
+def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:
+    """Whether :func:`choose_mode` compiles (the step or the scan), and why."""
+    mode, why = choose_mode(setting, batch, steps, device)
+    return mode != "eager", why
 
 
 # LoopState fields that are the same tensor as another when no sensor fault acts.
@@ -201,14 +219,12 @@ class Stepper:
         t0 = time.perf_counter()
         self.loop, self._compiled, self._setup_s = loop, None, 0.0
         device = loop.model.device.type
-        on, why = choose_compile(setting, loop.batch, steps, device)
-        if normalize_setting(setting) == "scan":  # the driver scans blocks (rnnctl.sim.scan); single steps eager
+        mode, why = choose_mode(setting, loop.batch, steps, device)
+        if mode != "step":  # eager, or the driver scans blocks (rnnctl.sim.scan) and steps the rest eagerly
             return
-        if on and loop.plant is not None:  # MuJoCo steps outside torch: nothing to compile around it
+        if loop.plant is not None:  # MuJoCo steps outside torch: nothing to compile around it
             if normalize_setting(setting) == "true":
                 warn("sim.compile: the MuJoCo plant steps outside torch; running eagerly")
-            return
-        if not on:
             return
         problem = compiler_problem() if device == "cpu" else None
         if problem is None and loop.compensator is not None and loop.compensator.check_autograd:

@@ -23,7 +23,7 @@ from torch import Tensor
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
 from ..robots.base import RobotModel
-from .compiled import Stepper, normalize_setting, warn
+from .compiled import Stepper, choose_mode, normalize_setting, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
@@ -184,10 +184,11 @@ def simulate(
             which may be more than the run it came from had (extending a finished run); the
             result equals the uninterrupted run's bit for bit.
         compile: "auto" (default), "true"/True or "false"/False: run the step compiled by
-            torch.compile (rnnctl.sim.compiled; "auto" only where that is estimated to pay, see
-            choose_compile); "scan" (experimental): blocks of 100 steps as one compiled scan each
-            (rnnctl.sim.scan), single eager steps where a block does not fit before the next
-            checkpoint or the end. Where it cannot compile (no C++ compiler, a failing compile,
+            torch.compile (rnnctl.sim.compiled); "scan" (experimental): blocks of 100 steps as
+            one compiled scan each (rnnctl.sim.scan), single eager steps where a block does not
+            fit before the next checkpoint or the end; "auto": the compiled step or the scan
+            only where one is estimated to pay (choose_mode; the runs of this project's configs
+            stay eager). Where it cannot compile (no C++ compiler, a failing compile,
             ``check_autograd``) the run goes on eagerly after a one-line warning on stderr.
         threads: torch's intra-op threads for the run, restored afterwards: "auto" (default:
             one below 256 rollouts, else the free cores; rnnctl.sim.threads, where the
@@ -268,8 +269,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     step = Stepper(loop, compile, steps - k0, verbose=not bar.disable)
     checkpointing = bool(checkpoint_every) and on_checkpoint is not None
     scan = None
-    if normalize_setting(compile) == "scan":
-        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))))
+    if choose_mode(compile, B, steps - k0, loop.model.device.type)[0] == "scan":
+        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile))
     k = k0
     while k < steps:
         # A block of the scan where one fits before the next checkpoint (so that a resumed run
@@ -284,7 +285,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                 if scan.warm:
                     raise
                 first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-                warn(f"sim.compile=scan: torch.compile failed ({type(exc).__name__}: {first}); running eagerly")
+                warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: {first}); running eagerly")
                 scan = None
         if done:  # the block's samples in one go (its stacked signals)
             rec.block(k, ys)
