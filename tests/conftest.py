@@ -61,6 +61,8 @@ def _start_background(nodeid: str, target: str) -> None:
 
 
 def pytest_collection_finish(session):
+    if session.config.option.collectonly:
+        return
     for item in session.items:
         mark = item.get_closest_marker("background")
         skipped = any(m.args and m.args[0] is True for m in item.iter_markers("skipif"))

@@ -285,7 +285,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                 if scan.warm:
                     raise
                 first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-                warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: {first}); running eagerly")
+                warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: "
+                     f"{first}); running eagerly")
                 scan = None
         if done:  # the block's samples in one go (its stacked signals)
             rec.block(k, ys)

@@ -8,8 +8,9 @@ block. The carry is the loop state and the compensator's changing tensors; the s
 are the step signals, which the driver records and the metrics take a block at a time (one
 slice assignment per signal, one reduction per stretch between fault onsets:
 ``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
-the scan against it. Not yet done (issue 18): a batch-minor layout in chunks that stay in L2,
-chunks over the cores, and ``sim.compile=auto`` choosing the scan. At small B most of a scanned
+the scan against it; ``sim.compile=auto`` chooses it where the measured costs say it pays
+(rnnctl.sim.compiled.choose_mode). Not yet done (issue 18): a batch-minor layout in chunks that
+stay in L2, and chunks over the cores. At small B most of a scanned
 step is not arithmetic but the buffers the compiled body allocates in every step (about 50 at
 B = 1; inductor's ``memory_planning``, which would pool them, gives wrong results inside a scan
 in torch 2.13).
