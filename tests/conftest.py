@@ -42,8 +42,9 @@ def compose_cfg():
 # A test marked ``background("module:function")`` gets that function's result (what it
 # torch.saves to the path it is given) through the ``background_result`` fixture. The function
 # runs in a subprocess started as soon as the run's tests are collected, so that a check bound
-# by a long compile (the Panda's scan, minutes with an empty inductor cache) takes the core that
-# the rest of the suite, one process, leaves free, instead of adding its compile to the wall time.
+# by a long compile (the Panda's scan, minutes with an empty inductor cache) overlaps the rest of
+# the suite instead of adding its whole compile to the wall time (on 2 cores, only part of it:
+# the suite's own compiles use both cores much of the time).
 _BACKGROUND: dict[str, tuple] = {}
 
 
