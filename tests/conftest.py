@@ -56,8 +56,10 @@ def _start_background(nodeid: str, target: str) -> None:
     module, fn = target.split(":")
     out = Path(tempfile.mkdtemp(prefix="rnnctl-background-")) / "result.pt"
     code = f"import {module} as m; m.{fn}({str(out)!r})"
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    # Its output goes to a file, not a pipe: a pipe nobody reads until the test runs would fill
+    # and stall the subprocess.
+    with open(out.with_name("output.txt"), "w") as log:
+        proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
     _BACKGROUND[nodeid] = (proc, out)
 
 
@@ -79,12 +81,17 @@ def pytest_sessionfinish(session):
 
 @pytest.fixture
 def background_result(request):
+    import shutil
+
     import torch
 
     mark = request.node.get_closest_marker("background")
     if request.node.nodeid not in _BACKGROUND:  # not started at collection (run some other way)
         _start_background(request.node.nodeid, mark.args[0])
     proc, out = _BACKGROUND[request.node.nodeid]
-    text, _ = proc.communicate(timeout=1800)
+    proc.wait(timeout=1800)
+    text = out.with_name("output.txt").read_text(errors="replace")
     assert proc.returncode == 0, f"the background check {mark.args[0]} failed:\n{text[-4000:]}"
-    return torch.load(out, weights_only=True)
+    result = torch.load(out, weights_only=True)
+    shutil.rmtree(out.parent, ignore_errors=True)
+    return result
