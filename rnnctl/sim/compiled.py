@@ -46,7 +46,7 @@ COMPILE_SETTINGS = ("auto", "true", "false", "scan")  # scan: rnnctl.sim.scan (e
 
 # Measured (module docstring), float64, 1 thread: eager and compiled seconds per step as
 # a + b B (rollouts) up to AUTO_MAX_BATCH, past which the compiled step is no faster; and
-# the cold compile time. Used only by choose_compile's estimate.
+# the cold compile time. Used only by choose_mode's estimate.
 EAGER_STEP_S = (6.5e-4, 1.6e-5)
 COMPILED_STEP_S = (1.5e-4, 1.4e-5)
 AUTO_MAX_BATCH = 64
@@ -207,7 +207,7 @@ class CompiledStep:
 
 class Stepper:
     """The step :func:`rnnctl.sim.rollout.simulate` calls: ``loop.step``, or the compiled step
-    where ``setting`` asks for it (:func:`choose_compile`) and it can work. Where it cannot
+    where ``setting`` asks for it (:func:`choose_mode`) and it can work. Where it cannot
     (no C++ compiler, ``check_autograd``, or a first, compiling call that raises: nothing has
     run then, the state is unchanged) one line on stderr says so and the run goes on eagerly.
 
