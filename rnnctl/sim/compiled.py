@@ -70,6 +70,17 @@ def compiler_problem() -> str | None:
     return None
 
 
+def loop_problem(loop: ClosedLoop) -> str | None:
+    """Why this loop cannot run compiled, as the step or as the scan (the MuJoCo plant, no C++
+    compiler, check_autograd), or None."""
+    if loop.plant is not None:
+        return "the MuJoCo plant steps outside torch"
+    problem = compiler_problem() if loop.model.device.type == "cpu" else None  # imports inductor: seconds
+    if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
+        problem = "check_autograd reads the sensitivity back every step"
+    return problem
+
+
 def normalize_setting(setting: str | bool) -> str:
     """"auto", "true", "false" or "scan" from a config value (YAML may give a bool)."""
     if isinstance(setting, bool):
@@ -222,15 +233,10 @@ class Stepper:
         mode, why = choose_mode(setting, loop.batch, steps, device)
         if mode != "step":  # eager, or the driver scans blocks (rnnctl.sim.scan) and steps the rest eagerly
             return
-        if loop.plant is not None:  # MuJoCo steps outside torch: nothing to compile around it
-            if normalize_setting(setting) == "true":
-                warn("sim.compile: the MuJoCo plant steps outside torch; running eagerly")
-            return
-        problem = compiler_problem() if device == "cpu" else None
-        if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
-            problem = "check_autograd reads the sensitivity back every step"
-        if problem is not None:
-            warn(f"sim.compile: {problem}; running eagerly")
+        problem = loop_problem(loop)
+        if problem is not None:  # (auto stays eager with MuJoCo without a word: nothing to compile around it)
+            if loop.plant is None or normalize_setting(setting) == "true":
+                warn(f"sim.compile: {problem}; running eagerly")
             return
         if verbose:
             print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 20 s with a cold "

@@ -72,11 +72,15 @@ class TrackingMetrics:
         self._acc.zero_()
         self._n_acc = 0
 
+    def _at_change(self, t: float) -> bool:
+        """Whether a sample at t (s) reaches the next segment change not yet passed."""
+        return self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]
+
     def update(self, t: float, e: Tensor) -> None:
         """Add the sample e (B, n) of the true tracking error taken at time t (s)."""
-        if self._hot is None or (self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]):
+        if self._hot is None or self._at_change(t):
             self._flush()
-            while self._next < len(self._changes) and t + 1e-12 >= self._changes[self._next]:
+            while self._at_change(t):
                 self._next += 1
             seg = (self.onsets <= t + 1e-12).sum(-1)  # (B,) segment index of this sample
             self._hot = (seg[:, None] == self._seg_ids).to(e.dtype)
@@ -101,7 +105,7 @@ class TrackingMetrics:
             self.update(times[a], E[a])  # the first of a stretch does the segment bookkeeping
             a += 1
             b = a  # the stretch runs to the next change time, or to the end of the block
-            while b < K and not (self._next < len(self._changes) and times[b] + 1e-12 >= self._changes[self._next]):
+            while b < K and not self._at_change(times[b]):
                 b += 1
             if b > a:
                 sq = E[a:b] * E[a:b]

@@ -80,19 +80,14 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan")
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
-    from .compiled import compiler_problem, warn
+    from .compiled import loop_problem, warn
 
     t0 = time.perf_counter()
-    if loop.plant is not None:
-        if setting == "scan":
-            warn("sim.compile=scan: the MuJoCo plant steps outside torch; running eagerly")
-        return None
-    problem = compiler_problem() if loop.model.device.type == "cpu" else None  # imports inductor: seconds
+    problem = loop_problem(loop)
     check_s = time.perf_counter() - t0
-    if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
-        problem = "check_autograd reads the sensitivity back every step"
-    if problem is not None:
-        warn(f"sim.compile={setting}: {problem}; running eagerly")
+    if problem is not None:  # (auto stays eager with MuJoCo without a word, as the compiled step)
+        if loop.plant is None or setting == "scan":
+            warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
     scan = ScanBlock(loop, SCAN_BLOCK, signals=signals)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
