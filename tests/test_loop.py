@@ -4,9 +4,9 @@ network's inputs, and a step that reads nothing back."""
 import pytest
 import torch
 
-from rnnctl import (ActuatorLoss, ClosedLoop, FaultSet, Friction, GaitTrajectory,
+from rnnctl import (ActuatorLoss, ClosedLoop, ComputedTorquePD, FaultSet, Friction, GaitTrajectory,
                     MassFault, NonlinearFault, RNNCompensator, SensorFault, TorqueBias, simulate)
-from tests.common import DT, KD, KP, biped_and_pd
+from tests.common import DT, KD, KP, biped_and_pd, seeded_net
 
 
 def test_closed_loop_step_by_hand_equals_simulate_and_state_round_trips():
@@ -153,3 +153,40 @@ def test_the_step_reads_nothing_back_from_its_tensors(monkeypatch):
         for k in range(steps):
             state, _ = loop.step(state, k)
     assert not bool(state.alive[2]) and bool(state.alive[:2].all())
+
+
+def test_a_selected_loop_runs_its_rollouts_as_the_whole_batch_runs_them():
+    """ClosedLoop.select (what the scan's chunks are made of): per-rollout gains, fault
+    parameters and onsets, noise, RNN switches, betas and networks follow the rollouts picked,
+    repeats included; shared settings stay shared."""
+    model, _ = biped_and_pd()
+    B, steps = 5, 150
+    f64 = {"dtype": torch.float64}
+    kp = torch.tensor([KP, 0.9 * KP, KP, 1.1 * KP, KP], **f64)
+    ctl = ComputedTorquePD(model, DT, kp, KD)
+    faults = FaultSet([Friction(coulomb=[0.5, 0.4, 0.3, 0.5, 0.6, 0.2]),
+                       MassFault(onset=torch.tensor([0.2, 0.3, 0.25, 0.4, 0.2], **f64),
+                                 factor=torch.tensor([1.5, 1.2, 2.0, 1.5, 1.1], **f64)),
+                       NonlinearFault(onset=0.5),
+                       SensorFault(noise_std=torch.tensor([1e-3, 0.0, 2e-3, 0.0, 1e-3], **f64))], B)
+    net = seeded_net(B, 6, 6, 50, init="zero_output", beta=torch.tensor([0.5, 0.5, 0.4, 0.3, 0.2], **f64))
+    ref = GaitTrajectory().table(steps, DT)
+    loop = ClosedLoop(model, ctl, ref, B, faults, net, use_rnn=torch.tensor([False, True, True, True, True]),
+                      seeds=[7, 8, 9, 10, 11])
+    idx = [3, 1, 1, 4]
+    part = loop.select(idx)  # before the run: it copies the networks as they are now
+    assert part.batch == 4 and part.seeds.tolist() == [10, 8, 8, 11] and part.rnn_on.tolist() == [True] * 4
+    assert part.controller.kp.tolist() == kp[idx].tolist() and part.controller.kd is ctl.kd  # shared gain kept
+    assert torch.equal(part.compensator.beta, net.beta[idx])
+    whole = simulate(loop, record=("theta", "tauc", "alpha"))
+    sel = simulate(part, record=("theta", "tauc", "alpha"))
+    # Equal to rounding, not bit for bit: torch's vectorized kernels take the last elements of
+    # a batch through a scalar tail (other libm calls), so a row's last ulp may depend on where
+    # it sits (measured: 1e-16 rad, 2e-12 N m). A wrong selection is off by 1e-3 rad or more.
+    for name, tol in (("theta", 1e-13), ("tauc", 1e-9), ("alpha", 1e-13)):
+        assert (sel.signals[name] - whole.signals[name][:, idx]).abs().max() <= tol, name
+    assert [m["mse"] for m in sel.metrics] == pytest.approx([whole.metrics[i]["mse"] for i in idx], rel=1e-10)
+    with pytest.raises(ValueError, match="index must name rollouts 0..4"):
+        loop.select([5])
+    with pytest.raises(ValueError, match="index must name rollouts"):
+        loop.faults.select([])

@@ -18,6 +18,7 @@ The error dynamics ``z^2 + (KP + KD - 2) z + (1 - KD)`` (Eq. 16) are stable iff 
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -118,6 +119,16 @@ class ComputedTorquePD:
                                  f"shape ({batch},); for per-joint gains pass shape (1, {n}) or ({batch}, {n})")
             if g.ndim == 2 and g.shape[0] not in (1, batch):
                 raise ValueError(f"{name} has shape {tuple(g.shape)}; per-joint gains need (1, {n}) or ({batch}, {n})")
+
+    def select(self, index: Tensor) -> "ComputedTorquePD":
+        """The controller of the rollouts ``index`` (integer indices, repeats allowed) of a
+        batch it fits: per-rollout gains ((B,) or (B, n) with B > 1) are indexed, shared ones kept."""
+        new = copy.copy(self)
+        for name in ("kp", "kd"):
+            g = getattr(self, name)
+            if g.ndim == 1 or (g.ndim == 2 and g.shape[0] > 1):
+                setattr(new, name, g[index.to(g.device)])
+        return new
 
     @classmethod
     def from_frequency(cls, model: RobotModel, dt: float, omega_n: float, zeta: float = 1.0) -> "ComputedTorquePD":

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import ClassVar, NamedTuple
 
 import torch
@@ -154,6 +154,21 @@ class Fault:
         if ph == "off":
             return None
         return value if ph == "on" else torch.where(self.active(t), value, torch.full_like(value, idle))
+
+    def _raw_for(self, index: Tensor) -> "Fault":
+        """An unbound copy of this bound fault whose per-rollout parameters ((B,) or (B, n)
+        tensors, the documented forms) are those of the rollouts ``index``; FaultSet.select binds it."""
+        new = copy.copy(self)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] == self._B:
+                setattr(new, f.name, v[index.to(v.device)])
+        return new
+
+    def _keep_batch_decisions(self, parent: "Fault") -> None:
+        """After FaultSet.select: take over the Python decisions that bind made from the whole
+        batch's values and that the step's code depends on (none here), so that a selection
+        runs the same code as its batch (one compiled graph for all chunks of a run)."""
 
     def change_times(self) -> list[float]:
         """The times (s) at which this fault switches on or off for some rollout."""
@@ -328,6 +343,9 @@ class SensorFault(Fault):
         self._std = self._per_rollout("noise_std", lo=0.0)
         self._noisy = bool((self._std > 0).any())  # decided once, not per step
 
+    def _keep_batch_decisions(self, parent):
+        self._noisy = parent._noisy  # a chunk without noise still draws it (times 0), as its batch
+
     def measure(self, t, step, theta, seeds):
         if self.phase(t) == "off":
             return theta
@@ -422,6 +440,18 @@ class FaultSet:
         if not self.faults:
             return torch.zeros(self.batch, 0, dtype=torch.bool)
         return torch.stack([f._onset.cpu() <= t_last + 1e-9 for f in self.faults], dim=-1)
+
+    def select(self, index: Tensor | list[int]) -> "FaultSet":
+        """The faults of the rollouts ``index`` (integer indices, repeats allowed) as a FaultSet
+        of batch len(index): per-rollout parameters indexed, the rest shared, the noise streams
+        the same (they hang on the rollouts' seeds, which the loop selects alike)."""
+        idx = torch.as_tensor(index, dtype=torch.int64).flatten()
+        if idx.numel() == 0 or bool(((idx < 0) | (idx >= self.batch)).any()):
+            raise ValueError(f"index must name rollouts 0..{self.batch - 1} (at least one), got {idx.tolist()}")
+        new = FaultSet([f._raw_for(idx) for f in self.faults], int(idx.numel()), self.dtype, self.device, self.robot)
+        for f, parent in zip(new.faults, self.faults):
+            f._keep_batch_decisions(parent)
+        return new
 
     @classmethod
     def paper_case(cls, case: int, batch: int = 1, **kw) -> "FaultSet":

@@ -226,7 +226,8 @@ class ClosedLoop:
         self.seeds = seeds_t.to(model.device)
         self.rnn_on = rnn_on
         self.rnn_input, self.need_d = rnn_input, bool(need_d)
-        self.angle_bound, self.dtheta_max = float(angle_bound), float(velocity_bound) * self.dt  # rad, rad per step
+        self.angle_bound, self.velocity_bound = float(angle_bound), float(velocity_bound)  # rad, rad/s
+        self.dtheta_max = self.velocity_bound * self.dt  # rad per step
         self.base = base  # the true robot in torch (with a MuJoCo plant: its file's model, for the faults' M)
         self.plant = plant
         self.plant_is_nominal = plant_model is None and plant is None
@@ -234,6 +235,24 @@ class ClosedLoop:
         self._change_times = faults.change_times("model")
         self._phases: dict[int, _Phase] = {}
         self._zeros = torch.zeros(B, n, **fk)
+
+    def select(self, index: Tensor | list[int]) -> "ClosedLoop":
+        """The loop of the rollouts ``index`` (integer indices, repeats allowed) of this batch:
+        the same robots, reference and options, with each rollout's gains, faults, seed, RNN
+        switch and network (a copy, :meth:`RNNCompensator.select`). A rollout runs in it as
+        in its own batch (nothing couples the rollouts of a batch), which is what the scan's
+        chunks rely on (rnnctl.sim.scan). Not with the MuJoCo plant, whose state is its own."""
+        if self.plant is not None:
+            raise ValueError("a loop on the MuJoCo plant cannot be split: select the rollouts before building the plant")
+        idx = torch.as_tensor(index, dtype=torch.int64).flatten()
+        if idx.numel() == 0 or bool(((idx < 0) | (idx >= self.batch)).any()):
+            raise ValueError(f"index must name rollouts 0..{self.batch - 1} (at least one), got {idx.tolist()}")
+        dev = self.model.device
+        comp = self.compensator.select(idx.to(dev)) if self.compensator is not None else None
+        return ClosedLoop(self.model, self.controller.select(idx), self.ref, int(idx.numel()), self.faults.select(idx),
+                          comp, use_rnn=self.rnn_on[idx.to(dev)], plant_model=None if self.plant_is_nominal else self.base,
+                          seeds=self.seeds[idx.to(dev)].cpu(), rnn_input=self.rnn_input, angle_bound=self.angle_bound,
+                          velocity_bound=self.velocity_bound, need_d=self.need_d)
 
     # ------------------------------------------------------------------ state
     def init_state(self, theta0: Tensor | None = None) -> LoopState:
