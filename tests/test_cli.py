@@ -64,6 +64,7 @@ MISTAKES = [
     (["rnn.beta=abc"], ["rnn.beta", "a number"]),
     (["sim.progress=maybe"], ["sim.progress", "true or false"]),
     (["sim.compile=maybe"], ["sim.compile", "auto, true, false or scan"]),
+    (["sim.scan_chunk=-1"], ["sim.scan_chunk", "an integer >= 0"]),
     (["sweep.beta=0.5"], ["sweep.beta", "a list"]),
     (["rnn.beta=1.5"], ["rnn.beta", "(0, 1]"]),
     (["-m", "rnn.beta=0.5,1.5"], ["rnn.beta=1.5", "(0, 1]"]),

@@ -2,6 +2,9 @@
 ``simulate(compile="scan")``, ``sim.compile=scan``) against the eager step, the reference
 (float64). The scan sums in other orders than the eager step (fused kernels), so the two agree
 to rounding: measured 1e-15 rad over 250 steps at beta = 0.5; 1e-12 rad is the issue's tolerance."""
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import pytest
 import torch
 
@@ -28,13 +31,38 @@ def run(compile, **kw):
                     use_rnn=torch.tensor([False, True, True, True]), record_dtype=torch.float64, **kw)
 
 
+class _RecordingPool(ThreadPoolExecutor):
+    """The scan's thread pool, noting the threads that ran its chunks."""
+
+    threads: set = set()
+
+    def map(self, fn, *iterables):
+        def noted(*args):
+            _RecordingPool.threads.add(threading.get_ident())
+            return fn(*args)
+
+        return super().map(noted, *iterables)
+
+
 @pytest.mark.slow  # compiles (about 50 s with an empty inductor cache)
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
-def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one():
+def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monkeypatch):
+    """In chunks of 3 (the second padded with copies of rollout 3) on two threads: one
+    compiled program for both chunks, the chunks run by the pool's threads."""
+    from torch._dynamo.utils import counters
+
+    from rnnctl.sim import scan as scan_module
+
+    monkeypatch.setattr(scan_module, "ThreadPoolExecutor", _RecordingPool)
     saved = {}
     eager = run(False)
-    scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    graphs = counters["stats"]["unique_graphs"]
+    scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
+                  threads=2)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
+    assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
+    assert scanned.scan_chunk == 3 and scanned.threads == 2
+    assert _RecordingPool.threads and threading.get_ident() not in _RecordingPool.threads
     assert not eager.compiled
     for name in ("theta", "e"):  # rad
         assert (eager.signals[name] - scanned.signals[name]).abs().max() < 1e-12, name
@@ -48,7 +76,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one():
         if a["mse"] is not None:
             assert b["mse"] == pytest.approx(a["mse"], rel=1e-9)
     # resumed inside the run at a block boundary: the same blocks, the same bits
-    resumed = run("scan", checkpoint_every=100, start_state=saved[100])
+    resumed = run("scan", checkpoint_every=100, start_state=saved[100], scan_chunk=3, threads=2)
     for name, v in scanned.signals.items():
         assert torch.equal(v, resumed.signals[name]), name
     assert scanned.metrics == resumed.metrics
@@ -87,6 +115,13 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes():
     with pytest.raises(ValueError, match="block"):
         ScanBlock(loop, 0)
     assert SCAN_BLOCK == 100
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="chunk"):
+            ScanBlock(loop, 8, chunk=bad)
+    with pytest.raises(ValueError, match="workers"):
+        ScanBlock(loop, 8, workers=0)
+    with pytest.raises(ValueError, match="scan_chunk"):
+        simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
 
 
 def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):
@@ -137,3 +172,17 @@ def test_the_panda_scans_as_it_steps_eagerly(background_result):
     assert torch.equal(eager["diverged_step"], scanned["diverged_step"]) and bool((eager["diverged_step"] < 0).all())
     assert scanned["mse"] == pytest.approx(eager["mse"], rel=1e-10) and None not in eager["mse"]
     assert scanned["recovery_time"] == eager["recovery_time"]
+
+
+def test_the_app_says_how_the_scan_cuts_the_batch(compose_cfg, tmp_path, monkeypatch, capsys):
+    """sim.compile=scan sim.scan_chunk=2 on 3 rollouts: the header names the chunks and the
+    threads taking them (no more than the chunks); without a compiler the run is eager."""
+    from rnnctl.experiments.app import run as run_app
+
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    cfg = compose_cfg("sim.compile=scan", "sim.scan_chunk=2", "sweep.seeds=2", "sim.steps=120", "sim.threads=8",
+                      "experiment.plots=false", "sim.progress=false")
+    run_app(cfg, tmp_path)
+    out = capsys.readouterr()
+    assert "2 thread(s), compiled scan in 2 chunks of 2" in out.out.splitlines()[0]
+    assert "sim.compile=scan: no usable C++ compiler" in out.err

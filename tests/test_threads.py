@@ -19,6 +19,17 @@ def test_small_batches_take_one_thread_and_large_ones_the_free_cores():
     assert choose_threads("auto", 1024, cores=2, load=9.0) == 1  # never below one
 
 
+def test_the_scans_threads_take_chunks_from_two_chunks_on():
+    """With the scan (chunks=...) a thread takes whole chunks: two chunks of a small batch
+    already pay, one chunk never does, and never more threads than chunks."""
+    assert choose_threads("auto", 64, cores=2, load=0.0, chunks=2) == 2
+    assert choose_threads("auto", 64, cores=16, load=0.0, chunks=2) == 2
+    assert choose_threads("auto", 1024, cores=2, load=0.0, chunks=1) == 1
+    assert choose_threads("auto", 1024, cores=2, load=1.7, chunks=32) == 1  # busy: the free cores, as before
+    assert choose_threads("auto", 1024, cores=8, load=0.0, chunks=32, concurrent_jobs=4) == 2
+    assert choose_threads("3", 64, cores=2, chunks=2) == 3  # as asked (ScanBlock caps it at the chunks)
+
+
 def test_explicit_settings_are_kept():
     assert choose_threads("0", 1, cores=6) == 6 and choose_threads(0, 1, cores=6) == 6
     assert choose_threads("3", 1, cores=2) == 3

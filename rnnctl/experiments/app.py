@@ -17,6 +17,7 @@ from omegaconf import OmegaConf
 
 from .batch import Batch, build
 from ..sim.compiled import choose_mode
+from ..sim.scan import SCAN_CHUNK, scan_chunks
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, checkpoint_path, claim_run_dir, config_fingerprint,
                  provenance, read_checkpoint, resumed_config, save_signals, write_json, write_text)
@@ -53,9 +54,18 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
             raise ConfigError(f"resume={resumed_from} is at step {start_state.get('k')}; sim.steps={cfg.sim.steps} "
                               "must be larger to continue (a longer run extends it)")
     batch = build(cfg)
-    # Per job (joblib reuses worker processes), from the batch size and the jobs beside this
-    # one (rnnctl/sim/threads.py); simulate sets it for the run and restores it afterwards.
-    threads = choose_threads(cfg.sim.threads, batch.size, concurrent_jobs)
+    steps, dt = cfg.sim.steps, cfg.sim.dt
+    # (MuJoCo steps outside torch: eager whatever auto would choose; true and scan are refused)
+    mode = "eager" if batch.plant is not None else choose_mode(cfg.sim.compile, batch.size, steps,
+                                                                batch.model.device.type)[0]
+    # Per job (joblib reuses worker processes), from the batch size (the scan: its chunks) and
+    # the jobs beside this one (rnnctl/sim/threads.py); simulate sets it for the run and
+    # restores it afterwards.
+    chunk = SCAN_CHUNK if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
+    chunks = scan_chunks(batch.size, chunk) if mode == "scan" else None
+    threads = choose_threads(cfg.sim.threads, batch.size, concurrent_jobs, chunks=chunks)
+    if chunks:
+        threads = min(threads, chunks)  # the scan runs no more threads than chunks
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
     ckpt_dir = out / "checkpoints"
@@ -65,17 +75,14 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
         atomic_torch_save({"format": CHECKPOINT_FORMAT, "config": fingerprint, "state": state},
                           ckpt_dir / f"step_{k}.pt")
 
-    steps, dt = cfg.sim.steps, cfg.sim.dt
-    # (MuJoCo steps outside torch: eager whatever auto would choose; true and scan are refused)
-    mode = "eager" if batch.plant is not None else choose_mode(cfg.sim.compile, batch.size, steps,
-                                                                batch.model.device.type)[0]
     head = (f"rnnctl: job {job}\n" if job else "")
     plant = "" if batch.plant is None else (f", plant: MuJoCo {batch.plant.integrator}"
                                             + (" exact" if batch.plant.exact else "")
                                             + f" on {batch.plant.threads} thread(s)")
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}{plant}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
-          f"{ {'eager': 'eager step', 'step': 'compiled step', 'scan': 'compiled scan'}[mode]}); writing to {out}"
+          f"{ {'eager': 'eager step', 'step': 'compiled step', 'scan': 'compiled scan'}[mode]}"
+          f"{f' in {chunks} chunks of {chunk}' if chunks and chunks > 1 else ''}); writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
     if coarse:

@@ -305,6 +305,10 @@ class SimConfig:
     # batches; rnnctl/sim/compiled.py has the measurements), true or false; scan
     # (experimental): blocks of 100 steps as one compiled scan each (rnnctl/sim/scan.py).
     compile: str = "auto"
+    # the scan's rollouts per call of its compiled program: a larger batch runs in chunks of
+    # this many, one thread per free core taking them (null: the measured default,
+    # rnnctl/sim/scan.py; 0: the whole batch at once)
+    scan_chunk: Optional[int] = None
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
@@ -340,6 +344,9 @@ class SimConfig:
         _need(str(self.compile).lower() in ("auto", "true", "false", "scan"),
               f"sim.compile must be auto, true, false or scan, got {self.compile!r}")
         self.compile = str(self.compile).lower()
+        _need(self.scan_chunk is None or (isinstance(self.scan_chunk, int) and not isinstance(self.scan_chunk, bool)
+                                          and self.scan_chunk >= 0),
+              f"sim.scan_chunk must be null (the default) or an integer >= 0 (0: the whole batch), got {self.scan_chunk!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

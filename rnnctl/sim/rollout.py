@@ -27,7 +27,7 @@ from .compiled import Stepper, choose_mode, normalize_setting, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import make_scan
+from .scan import SCAN_CHUNK, make_scan, scan_chunks
 from .threads import choose_threads
 from .trajectory import Trajectory
 
@@ -51,7 +51,10 @@ class RolloutResult:
     compiled: whether the step ran compiled (sim.compile); compile_s: s spent on compiling
         (importing inductor, finding a C++ compiler, and the first step, which traces and
         compiles; part of wall_time; 0 eager).
-    threads: torch's intra-op threads during the run (read back).
+    threads: torch's intra-op threads during the run (read back); with the scan, the threads
+        that took its chunks (each chunk's kernels on one).
+    scan_chunk: the scan's rollouts per call of its compiled program (the batch when it
+        ran in one piece); None without the scan.
     """
 
     times: Tensor
@@ -67,6 +70,7 @@ class RolloutResult:
     compiled: bool = False
     compile_s: float = 0.0
     threads: int = 1
+    scan_chunk: int | None = None
 
 
 class _Recorder:
@@ -153,6 +157,7 @@ def simulate(
     start_state: dict | None = None,
     compile: str | bool = "auto",
     threads: str | int | None = "auto",
+    scan_chunk: int | None = None,
     **loop_options,
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
@@ -194,7 +199,16 @@ def simulate(
             one below 256 rollouts, else the free cores; rnnctl.sim.threads, where the
             measurements are: many threads on small tensors slow the loop down, and collapse
             it on a busy machine), an integer (0: all cores) or None (leave torch's setting).
+            With the scan, the threads take whole chunks of rollouts (below) and each
+            chunk's kernels run on one intra-op thread; "auto" then takes one thread per free
+            core from two chunks on.
+        scan_chunk: rollouts per call of the compiled scan (rnnctl.sim.scan): a larger batch
+            runs in chunks of this many through one compiled program (None: SCAN_CHUNK, the
+            measured best; 0: the whole batch at once). Only with the scan.
     """
+    if scan_chunk is not None and not (isinstance(scan_chunk, int) and not isinstance(scan_chunk, bool)
+                                       and scan_chunk >= 0):
+        raise ValueError(f"scan_chunk must be an integer >= 0 (0: the whole batch at once) or None, got {scan_chunk!r}")
     if threads is not None and not (threads == "auto" or str(threads).isdigit()):
         raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
@@ -238,13 +252,14 @@ def simulate(
         torch.set_num_threads(choose_threads(threads if threads == "auto" else int(threads), B))
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile, record_dtype)
+                      on_checkpoint, start_state, compile, record_dtype, threads,
+                      SCAN_CHUNK if scan_chunk is None else scan_chunk)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-           on_checkpoint, start_state, compile, record_dtype=None) -> RolloutResult:
+           on_checkpoint, start_state, compile, record_dtype=None, threads=None, scan_chunk=0) -> RolloutResult:
     """simulate's loop over the steps, with the thread count set."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
@@ -270,7 +285,17 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     checkpointing = bool(checkpoint_every) and on_checkpoint is not None
     scan = None
     if choose_mode(compile, B, steps - k0, loop.model.device.type)[0] == "scan":
-        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile))
+        # Threads over the chunks, each chunk's kernels on one intra-op thread (set before the
+        # compile: inductor writes its kernels for the thread count it sees).
+        chunks = scan_chunks(B, scan_chunk)
+        workers = torch.get_num_threads() if threads is None else \
+            choose_threads(threads if threads == "auto" else int(threads), B, chunks=chunks)
+        eager_threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),
+                         chunk=scan_chunk, workers=workers)
+        if scan is None:  # eager after all (make_scan said why)
+            torch.set_num_threads(eager_threads)
     k = k0
     while k < steps:
         # A block of the scan where one fits before the next checkpoint (so that a resumed run
@@ -288,6 +313,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                 warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: "
                      f"{first}); running eagerly")
                 scan = None
+                torch.set_num_threads(eager_threads)
         if done:  # the block's samples in one go (its stacked signals)
             rec.block(k, ys)
             metrics.update_block([(k + i + 1) * dt for i in range(done)], ys["e_next"])
@@ -318,7 +344,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     compiled = step.compiled or (scan is not None and scan.warm)
     compile_s = step.compile_s + (scan.compile_s if scan is not None else 0.0)
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
-                         compiled, compile_s, torch.get_num_threads())
+                         compiled, compile_s, scan.workers if scan is not None else torch.get_num_threads(),
+                         scan.chunk if scan is not None else None)
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

@@ -1,6 +1,6 @@
 """The closed loop as one compiled program per block of K steps: a torch scan over steps.
 
-Experimental (issue 18, step 1; ``simulate(compile="scan")``, ``sim.compile=scan``):
+Experimental (issue 18; ``simulate(compile="scan")``, ``sim.compile=scan``):
 :class:`ScanBlock` runs K steps of ``ClosedLoop.advance`` inside one
 ``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the compiled
 step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid once per
@@ -9,11 +9,19 @@ are the step signals, which the driver records and the metrics take a block at a
 slice assignment per signal, one reduction per stretch between fault onsets:
 ``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
 the scan against it; ``sim.compile=auto`` chooses it where the measured costs say it pays
-(rnnctl.sim.compiled.choose_mode). Not yet done (issue 18): a batch-minor layout in chunks that
-stay in L2, and chunks over the cores. At small B most of a scanned
-step is not arithmetic but the buffers the compiled body allocates in every step (about 50 at
-B = 1; inductor's ``memory_planning``, which would pool them, gives wrong results inside a scan
-in torch 2.13).
+(rnnctl.sim.compiled.choose_mode).
+
+A batch of more than ``chunk`` rollouts (``sim.scan_chunk``, default :data:`SCAN_CHUNK`) runs in
+chunks: each chunk a :meth:`ClosedLoop.select` of its rollouts, all through the same compiled
+program (the loop is its argument, so one compile serves every chunk), so that a chunk's
+sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in turn, since
+inductor's kernels release the GIL and the chunks share nothing but the end of the block.
+SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
+(outputs/reference/scan_chunks.md). Not yet done (issue 18): a batch-minor layout inside
+the compiled body (the batch still leads, so the 6-wide joint loops vectorize poorly). At
+small B most of a scanned step is not arithmetic but the buffers the compiled body allocates
+in every step (about 50 at B = 1; inductor's ``memory_planning``, which would pool them, gives
+wrong results inside a scan in torch 2.13).
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
@@ -24,6 +32,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
 import torch
@@ -34,6 +43,7 @@ from .compiled import _UNSENSED_ALIASES, _fresh_function
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
+SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
@@ -55,15 +65,28 @@ for _name, _fn in vars(RNNCompensator).items():
         setattr(_CompensatorView, _name, getattr(_fn, "__wrapped__", _fn))
 
 
-def _view(comp: RNNCompensator, carried: tuple[Tensor, ...]) -> _CompensatorView:
+class _Constants:
+    """What the compensator's methods read and a step does not change: its settings (plain
+    Python values) and beta (the rollouts' own). A plain object, not the module, so that the
+    compiled scan's guards hang on nothing the step replaces (the module's buffers)."""
+
+    def __init__(self, comp: RNNCompensator, index: Tensor | None = None):
+        for name in SETTINGS:
+            setattr(self, name, getattr(comp, name))
+        self.beta = comp.beta if index is None else comp.beta[index]
+        if index is not None:
+            self.batch = int(index.numel())
+
+
+def _view(consts: _Constants, carried: tuple[Tensor, ...]) -> _CompensatorView:
     v = _CompensatorView()
     for name in SETTINGS:
-        setattr(v, name, getattr(comp, name))
-    v.beta = comp.beta
+        setattr(v, name, getattr(consts, name))
+    v.beta = consts.beta
     for name, t in zip(CARRIED, carried):
         setattr(v, name, t.clone() if name == "guard_count" else t)  # adapt adds into it in place
     v._pending = False
-    v.pending = torch.zeros((), dtype=torch.bool, device=comp.V.device)
+    v.pending = torch.zeros((), dtype=torch.bool, device=carried[0].device)
     v._P_spare = None  # the fused recursion (the traced one) does not use it
     return v
 
@@ -76,7 +99,13 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
     return getattr(sig, name).clone()
 
 
-def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan") -> "ScanBlock | None":
+def scan_chunks(batch: int, chunk: int) -> int:
+    """How many chunks ScanBlock cuts a batch into (chunk 0: the whole batch at once)."""
+    return 1 if not chunk or chunk >= batch else -(-batch // chunk)
+
+
+def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
+              workers: int = 1) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -89,7 +118,7 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan")
         if loop.plant is None or setting == "scan":
             warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
-    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals)
+    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
     return scan
 
@@ -102,12 +131,23 @@ class ScanBlock:
     loop's compensator is updated in place after the block (so that an eager step, a
     checkpoint or another block can follow). The first call compiles (``compile_s``: that call,
     its K steps included, and setting up dynamo).
+
+    chunk: rollouts per call of the compiled program (0 or >= B: the whole batch at once). A
+    batch of more is cut into chunks of ``chunk`` rollouts, each its own
+    :meth:`ClosedLoop.select` and carry slice, all through the same compiled program (the loop
+    is an argument of it, not a constant: one compile); the last chunk is padded with copies
+    of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
+    (inductor's kernels release the GIL), each kernel on one intra-op thread.
     """
 
-    def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None):
+    def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
+                 workers: int = 1):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
+        for name, v in (("chunk", chunk), ("workers", workers)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "chunk" else 1):
+                raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
         if loop.plant is not None:
             raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
         self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
@@ -118,18 +158,6 @@ class ScanBlock:
         self._rows = loop.ref.unfold(0, 3, 1).transpose(1, 2).contiguous()[: loop.steps]
         self._ks = torch.arange(loop.steps, device=loop.model.device)
         sig_names = [f.name for f in fields(StepSignals)]
-
-        def body(carry, xs):
-            state_t, comp_t = carry
-            k_t, rows = xs
-            s = self._unpack(state_t)
-            view = _view(comp, comp_t) if comp is not None else None
-            new, sig = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
-            out_state = tuple(getattr(new, n).clone() for n in self._names)  # a carry may not alias its input
-            out_comp = tuple(getattr(view, n).clone() for n in CARRIED) if view is not None else ()
-            ys = tuple(_signal(sig, view, n, s.theta) for n in self._sig)
-            return (out_state, out_comp), ys
-
         have = [n for n in sig_names if n not in ("d", "alpha")] + (["d"] if loop.need_d else []) + \
                (["alpha"] if comp is not None else []) + ["guard_count"]
         unknown = set(signals or ()) - set(sig_names) - {"guard_count"}
@@ -138,14 +166,43 @@ class ScanBlock:
         # What this loop does not produce (d unless asked for, alpha without a compensator) is
         # None, as in the eager StepSignals.
         self._sig = [n for n in (have if signals is None else signals) if n in have]
+        self._parts = self._split(loop, chunk)
+        self.chunk, self.workers = self._parts[0][2], max(1, min(workers, len(self._parts)))
 
+        names, sig, unpack = self._names, self._sig, self._unpack
         from torch._higher_order_ops.scan import scan
 
-        def run(state_t, comp_t, ks, rows):
+        def run(loop, consts, state_t, comp_t, ks, rows):
+            def body(carry, xs):
+                state_t, comp_t = carry
+                k_t, rows = xs
+                s = unpack(state_t)
+                view = _view(consts, comp_t) if consts is not None else None
+                new, out = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
+                out_state = tuple(getattr(new, n).clone() for n in names)  # a carry may not alias its input
+                out_comp = tuple(getattr(view, n).clone() for n in CARRIED) if view is not None else ()
+                return (out_state, out_comp), tuple(_signal(out, view, n, s.theta) for n in sig)
+
             return scan(body, (state_t, comp_t), (ks, rows))
 
         self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
+
+    @staticmethod
+    def _split(loop: ClosedLoop, chunk: int) -> list:
+        """(index or None, loop, rollouts it holds, constants) per chunk."""
+        B, comp = loop.batch, loop.compensator
+        if not chunk or chunk >= B:
+            return [(None, loop, B, _Constants(comp) if comp is not None else None)]
+        parts = []
+        for lo in range(0, B, chunk):
+            real = min(chunk, B - lo)
+            idx = torch.arange(lo, lo + chunk).clamp(max=B - 1)  # padded with the last rollout
+            part = loop.select(idx)
+            part.compensator = None  # the scan carries the networks' state itself (and no copy of it)
+            idx = idx.to(loop.model.device)
+            parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
+        return parts
 
     def _unpack(self, tensors) -> LoopState:
         d = dict(zip(self._names, tensors))
@@ -164,14 +221,39 @@ class ScanBlock:
         comp_t = tuple(getattr(comp, n) for n in CARRIED) if comp is not None else ()
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
-        args = (tuple(state_t), comp_t, self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone())
+        ks, rows = self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone()
+
+        def part(i: int):
+            idx, sub, _, consts = self._parts[i]
+            if idx is None:
+                return self._fn(sub, consts, tuple(state_t), comp_t, ks, rows)
+            return self._fn(sub, consts, tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), ks, rows)
+
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
-            (state_out, comp_out), ys = self._fn(*args)
+            first = [] if self.warm else [part(0)]  # alone: the first call compiles, which must not race
+            rest = range(len(first), len(self._parts))
+            if self.workers > 1 and len(rest) > 1:
+                with ThreadPoolExecutor(self.workers) as pool:
+                    results = first + list(pool.map(part, rest))
+            else:
+                results = first + [part(i) for i in rest]
         if not self.warm:
             self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
+        if len(results) == 1:
+            (state_out, comp_out), ys = results[0]
+        else:  # the chunks back into one batch, without the padding
+            reals = [p[2] for p in self._parts]
+
+            def join(i: int, dim: int, pick):
+                return torch.cat([pick(r)[i].narrow(dim, 0, m) for r, m in zip(results, reals)], dim)
+
+            state_out = [join(i, 0, lambda r: r[0][0]) for i in range(len(self._names))]
+            comp_out = [join(i, 0, lambda r: r[0][1]) for i in range(len(comp_t))]
+            ys = [results[0][1][i] if n == "theta_d" else join(i, 1, lambda r: r[1])  # theta_d: one row for all
+                  for i, n in enumerate(self._sig)]
         new = self._unpack(state_out)
         new.k = k0 + K
         if comp is not None:

@@ -15,6 +15,10 @@ times (the threads wait on each other at every operation). So ``auto`` takes one
 :data:`MIN_BATCH_FOR_THREADS` rollouts, and above it only the cores that are free: the cores
 this process may use, divided among the jobs a multirun launcher runs at once, less the load
 other processes put on the machine.
+
+The compiled scan (rnnctl.sim.scan) uses its threads otherwise: each takes whole chunks of
+rollouts, its kernels on one intra-op thread, and the threads meet only at the end of a block
+of 100 steps, so they pay from two chunks on (the same free-core rule caps them).
 """
 from __future__ import annotations
 
@@ -40,22 +44,27 @@ def other_load() -> float:
 
 
 def choose_threads(setting: str | int, batch: int, concurrent_jobs: int = 1, cores: int | None = None,
-                   load: float | None = None) -> int:
-    """The intra-op thread count for a run of ``batch`` rollouts.
+                   load: float | None = None, chunks: int | None = None) -> int:
+    """The intra-op thread count for a run of ``batch`` rollouts, or with ``chunks`` (the
+    compiled scan's chunk count, rnnctl.sim.scan) the threads that take its chunks in turn.
 
     setting: "auto", or an integer (0: all usable cores; n: n threads, as asked).
     concurrent_jobs: jobs a launcher runs side by side on this machine (1 outside multirun).
     cores, load: for tests; default to the machine's.
+    chunks: the scan's threads share no operation (each runs whole chunks and only the
+        block's end waits for all), so under "auto" they pay from two chunks on; never more
+        than one a chunk.
     """
     cores = usable_cores() if cores is None else cores
     if setting != "auto":
         n = int(setting)
         return cores if n == 0 else n
-    if batch < MIN_BATCH_FOR_THREADS:
+    if (batch < MIN_BATCH_FOR_THREADS) if chunks is None else chunks < 2:
         return 1
     share = max(1, cores // max(1, concurrent_jobs))
     free = cores - (other_load() if load is None else load)
-    return max(1, min(share, round(free)))
+    n = max(1, min(share, round(free)))
+    return n if chunks is None else min(n, chunks)
 
 
 def concurrent_jobs_of(hydra_cfg) -> int:
