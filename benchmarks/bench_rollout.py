@@ -54,6 +54,7 @@ def _peak_rss_mb() -> float:
 
 ROBOT = "biped"  # set by --robot (passed on to each worker)
 PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
+SCAN_CHUNK = None  # set by --scan-chunk (the scan row's rollouts per chunk; None: rnnctl's default)
 
 
 def _setup(B, dtype_name, threads):
@@ -86,22 +87,22 @@ def bench_closed_loop(B, steps, dtype_name, threads):
     from rnnctl import simulate
 
     t = time.perf_counter()
-    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False)
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False, threads=threads)
     el = time.perf_counter() - t
-    return el, B * steps, {"diverged": int(res.diverged.sum())}
+    return el, B * steps, {"diverged": int(res.diverged.sum()), "threads": res.threads}
 
 
 def bench_closed_loop_compiled(B, steps, dtype_name, threads):
     torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
     from rnnctl import simulate
 
-    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=True)
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=True, threads=threads)
     if not res.compiled:
         raise RuntimeError("the compiled loop fell back to eager (see the warning above)")
     # The rate over the steps after the first; compile_s: the rest (inductor's import, the
     # compiler check, the first step, which traces and compiles).
     return res.wall_time - res.compile_s, B * (steps - 1), {"diverged": int(res.diverged.sum()),
-                                                           "compile_s": res.compile_s}
+                                                           "compile_s": res.compile_s, "threads": res.threads}
 
 
 def bench_closed_loop_scan(B, steps, dtype_name, threads):
@@ -114,11 +115,13 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
 
     if steps <= SCAN_BLOCK:
         raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
-    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan")
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan", threads=threads,
+                   scan_chunk=SCAN_CHUNK)
     if not res.compiled:
         raise RuntimeError("the scan fell back to eager (see the warning above)")
-    return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {"diverged": int(res.diverged.sum()),
-                                                                     "compile_s": res.compile_s}
+    return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
+        "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
+        "scan_chunk": res.scan_chunk}
 
 
 
@@ -136,7 +139,7 @@ def bench_closed_loop_mujoco(B, steps, dtype_name, threads):
 
     plant = _mujoco_plant(B, model.dtype)
     t = time.perf_counter()
-    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False, plant=plant)
+    res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False, plant=plant, threads=threads)
     el = time.perf_counter() - t
     return el, B * steps, {"diverged": int(res.diverged.sum()), "plant_threads": PLANT_THREADS}
 
@@ -250,7 +253,7 @@ def bench_autograd(B, steps, dtype_name, threads):
 
     comp.check_autograd = True
     t = time.perf_counter()
-    simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False)
+    simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=False, threads=threads)
     return time.perf_counter() - t, B * steps, {}
 
 
@@ -271,7 +274,7 @@ def _worker(what, B, steps, dtype, threads):
     import torch
 
     out = {"what": what, "robot": ROBOT, "batch": B, "steps": steps, "dtype": dtype,
-           "threads": torch.get_num_threads(),  # what the measurement ran with, read back
+           "threads": torch.get_num_threads(),  # read back; the simulate rows report what the run had
            "seconds": el, "rollout_steps_per_s": n / el, "peak_rss_mb": _peak_rss_mb()}
     out.update(extras)  # diverged (frozen rollouts cost the same; reported for honesty), compile_s
     return out
@@ -281,7 +284,8 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     """One measurement in a fresh process. cold: an empty inductor cache; cache_dir: this
     inductor cache (to measure a second run against the first's); else the user's."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
-           "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)]
+           "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)] + \
+        (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else [])
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
@@ -309,10 +313,12 @@ def main(argv=None):
     ap.add_argument("--robot", default="biped",
                     help="robot: biped (default, closed form), two_link, panda, iiwa14, biped_mjcf (rigid-body models)")
     ap.add_argument("--plant-threads", type=int, default=1, help="MuJoCo threads of the mujoco rows (default 1)")
+    ap.add_argument("--scan-chunk", type=int, default=None,
+                    help="closed_loop_scan: rollouts per chunk (default rnnctl's SCAN_CHUNK; 0: the whole batch)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT, PLANT_THREADS
-    ROBOT, PLANT_THREADS = a.robot, a.plant_threads
+    global ROBOT, PLANT_THREADS, SCAN_CHUNK
+    ROBOT, PLANT_THREADS, SCAN_CHUNK = a.robot, a.plant_threads, a.scan_chunk
     if a._worker:
         what, B, steps, dtype, threads = a._worker
         print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))

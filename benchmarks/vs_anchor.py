@@ -8,7 +8,8 @@
 The anchor (``../shared/anchor/jax/``, an independent JAX program of exactly the loop that
 bench_rollout.py times as ``closed_loop``; not part of rnnctl, never imported) runs through its
 own ``bench.py`` in its own venv. For each (dtype, B), round by round, this script runs the
-anchor and then each rnnctl row (eager on 1 and 2 torch threads, compiled step and compiled scan on 1), every one in
+anchor and then each rnnctl row (eager on 1 and 2 torch threads, compiled step on 1, compiled scan on 1 and
+2), every one in
 a fresh process, so that the two see the same machine at nearly the same time; it prints each
 measurement and then, per (dtype, B), the median over rounds of the anchor, of rnnctl's best
 row, and their ratio (rnnctl / anchor: 1.0 or more is at or above the anchor). Rates are
@@ -32,13 +33,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import _run_isolated  # noqa: E402
 from speed_table import _torch_version, paste  # noqa: E402
 
+from rnnctl.sim.scan import SCAN_CHUNK, scan_chunks  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ANCHOR = ROOT.parent / "shared" / "anchor" / "jax"
 CASES = (("float64", 1), ("float64", 16), ("float64", 1024), ("float32", 1024))
 # rnnctl's rows: (bench_rollout kind, torch threads); two eager threads only pay from B = 256
 # (rnnctl/sim/threads.py), the compiled step only up to B of about 64 (rnnctl/sim/compiled.py).
 BEGIN, END = "<!-- anchor:begin -->", "<!-- anchor:end -->"
-ROWS = (("closed_loop", 1), ("closed_loop", 2), ("closed_loop_compiled", 1), ("closed_loop_scan", 1))
+# The scan on two threads takes its chunks over both cores (rnnctl/sim/scan.py): measured only
+# where the batch has two chunks or more.
+ROWS = (("closed_loop", 1), ("closed_loop", 2), ("closed_loop_compiled", 1), ("closed_loop_scan", 1),
+        ("closed_loop_scan", 2))
 
 
 def anchor_python() -> str:
@@ -70,6 +76,8 @@ def measure(cases, a, py) -> list[dict]:
             _show(r, a.json)
             records.append(r)
             for what, threads in ROWS:
+                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, SCAN_CHUNK) < 2:
+                    continue
                 r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
                 r.update(rnnctl_threads=threads, round=rnd)
                 _show(r, a.json)
@@ -94,11 +102,13 @@ def summarize(records: list[dict]) -> list[dict]:
             return statistics.median(xs) if xs else None
 
         row = {"dtype": dtype, "batch": B, "anchor": med("anchor"), "eager_1": med("closed_loop", 1),
-               "eager_2": med("closed_loop", 2), "compiled": med("closed_loop_compiled"), "scan": med("closed_loop_scan"),
+               "eager_2": med("closed_loop", 2), "compiled": med("closed_loop_compiled"),
+               "scan": med("closed_loop_scan", 1), "scan_2": med("closed_loop_scan", 2),
                "compiled_s": comp("closed_loop_compiled"), "scan_s": comp("closed_loop_scan"),
                "rounds": len({r.get("round") for r in mine})}
+        # "before": the best row without the scan (eager or the compiled step); "now": the best.
         before = max(x for x in (row["eager_1"], row["eager_2"], row["compiled"]) if x is not None)
-        now = max(x for x in (before, row["scan"]) if x is not None)
+        now = max(x for x in (before, row["scan"], row["scan_2"]) if x is not None)
         row.update(before=before, now=now, ratio_before=before / row["anchor"] if row["anchor"] else None,
                    ratio_now=now / row["anchor"] if row["anchor"] else None)
         out.append(row)
@@ -113,17 +123,21 @@ def markdown(rows: list[dict], steps: int) -> str:
              f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}; paper case 2, PD+RNN on every "
              f"rollout, {steps} steps, rollout-steps/s (compile times excluded), each measurement in its own process, "
              "the anchor and rnnctl alternating; rnnctl's rows on the torch threads shown, the anchor as its "
-             "bench.py runs it (one device per core, chunks of 16/32 rollouts). Compile s: the compiled step's first "
+             "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into chunks "
+             "of rnnctl's SCAN_CHUNK rollouts; on 2 threads they take the chunks in turn (only where there are two "
+             "or more). Compile s: the compiled step's first "
              "step, the scan's first block of 100 steps (inductor's cache warm where the configuration ran before).",
              "",
              "| dtype | B | XLA anchor | eager, 1 thread | eager, 2 threads | compiled step, 1 thread (compile s) | "
-             "compiled scan, 1 thread (compile s) | best before the scan / anchor | best now / anchor |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "compiled scan, 1 thread (compile s) | compiled scan, 2 threads | best without the scan / anchor | "
+             "best / anchor |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         cs = f" ({r['compiled_s']:.0f})" if r["compiled_s"] is not None else ""
         ss = f" ({r['scan_s']:.0f})" if r["scan_s"] is not None else ""
         lines.append(f"| {r['dtype']} | {r['batch']} | {f(r['anchor'])} | {f(r['eager_1'])} | {f(r['eager_2'])} | "
-                     f"{f(r['compiled'])}{cs} | {f(r['scan'])}{ss} | {r['ratio_before']:.2f}x | {r['ratio_now']:.2f}x |")
+                     f"{f(r['compiled'])}{cs} | {f(r['scan'])}{ss} | {f(r.get('scan_2'))} | {r['ratio_before']:.2f}x | "
+                     f"{r['ratio_now']:.2f}x |")
     return "\n".join(lines) + "\n"
 
 

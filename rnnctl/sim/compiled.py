@@ -52,10 +52,12 @@ COMPILED_STEP_S = (1.5e-4, 1.4e-5)
 AUTO_MAX_BATCH = 64
 COLD_COMPILE_S = 22.0
 # The scan (rnnctl.sim.scan), measured the same way (benchmarks/bench_rollout.py, closed_loop_scan,
-# B = 1 to 1024): seconds per step a + b B with b growing past SCAN_L2_BATCH rollouts, where
-# its sensitivity buffers leave L2; and its cold compile (the first block).
+# B = 1 to 1024, one thread): seconds per step a + b B, with b past SCAN_L2_BATCH rollouts that of
+# a batch in chunks of SCAN_CHUNK (outputs/reference/scan_chunks.md: 15 us per rollout-step, where
+# the batch in one piece took 22 us once its sensitivity buffers left L2); and its cold compile
+# (the first block). One thread: where threads take the chunks the scan is faster than this.
 SCAN_STEP_S = (6.0e-5, 1.4e-5)
-SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 2.2e-5
+SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 1.5e-5
 SCAN_COLD_COMPILE_S = 40.0
 
 
