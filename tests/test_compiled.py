@@ -122,9 +122,11 @@ def test_auto_never_compiles_the_projects_runs():
     assert choose_compile("auto", 1, 200_000, device="cuda")[0] is False
     assert choose_compile(True, 33, 10)[0] and not choose_compile("false", 1, 10**7)[0]
     # the cheaper compiled path, cold compile included: the step for 100k steps of one rollout,
-    # the scan (a longer compile, faster steps) for a million, and past L2 neither
+    # the scan (a longer compile, faster steps) for a million; past L2 the scan's chunks keep it
+    # a little ahead of eager (on one thread), which pays over a million steps, not over a thousand
     assert choose_mode("auto", 1, 100_000)[0] == "step" and choose_mode("auto", 1, 10**6)[0] == "scan"
-    assert choose_mode("auto", 256, 10**6)[0] == "scan" and choose_mode("auto", 4096, 10**6)[0] == "eager"
+    assert choose_mode("auto", 256, 10**6)[0] == "scan" and choose_mode("auto", 4096, 10**6)[0] == "scan"
+    assert choose_mode("auto", 4096, 10**4)[0] == "eager"
     assert choose_mode("scan", 4096, 10)[0] == "scan" and choose_mode(True, 4096, 10)[0] == "step"
     with pytest.raises(ValueError, match="auto"):
         normalize_setting("maybe")
