@@ -49,7 +49,7 @@ class _RecordingPool(ThreadPoolExecutor):
 def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monkeypatch):
     """In chunks of 3 (the second padded with copies of rollout 3) on two threads: one
     compiled program for both chunks, the chunks run by the pool's threads."""
-    from torch._dynamo.utils import counters
+    from torch._dynamo.utils import compilation_time_metrics, counters
 
     from rnnctl.sim import scan as scan_module
 
@@ -57,10 +57,14 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
+    traces = [len(compilation_time_metrics.get(f"compile_attempt_{i}", [])) for i in (0, 1)]
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
                   threads=2)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
+    # ... traced once: no restart of dynamo's analysis over the shared gains (scan._traceable)
+    assert len(compilation_time_metrics.get("compile_attempt_0", [])) == traces[0] + 1
+    assert len(compilation_time_metrics.get("compile_attempt_1", [])) == traces[1]
     assert scanned.scan_chunk == 3 and scanned.threads == 2
     assert _RecordingPool.threads and threading.get_ident() not in _RecordingPool.threads
     assert not eager.compiled

@@ -30,6 +30,7 @@ carried tensors, which the body reads back at its end.
 """
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -97,6 +98,26 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
         return view.guard_count.clone() if view is not None else torch.zeros(like.shape[0], dtype=torch.int64,
                                                                                device=like.device)
     return getattr(sig, name).clone()
+
+
+def _traceable(loop: ClosedLoop) -> ClosedLoop:
+    """A shallow copy of the loop whose shared (0-d) PD gains are (1, n) rows of the same values.
+
+    Dynamo turns a 0-d tensor input into a Python float symbol, which inductor's scalar pass
+    then gives up on, restarting the whole trace with it specialized: a second trace of the
+    step, a quarter of the compile. A row multiplies as the scalar does, element by element.
+    """
+    ctl = loop.controller
+    if ctl.kp.ndim and ctl.kd.ndim:
+        return loop
+    ctl = copy.copy(ctl)
+    for name in ("kp", "kd"):
+        g = getattr(ctl, name)
+        if g.ndim == 0:
+            setattr(ctl, name, g.expand(1, loop.n).clone())
+    out = copy.copy(loop)
+    out.controller = ctl
+    return out
 
 
 def scan_chunks(batch: int, chunk: int) -> int:
@@ -193,12 +214,12 @@ class ScanBlock:
         """(index or None, loop, rollouts it holds, constants) per chunk."""
         B, comp = loop.batch, loop.compensator
         if not chunk or chunk >= B:
-            return [(None, loop, B, _Constants(comp) if comp is not None else None)]
+            return [(None, _traceable(loop), B, _Constants(comp) if comp is not None else None)]
         parts = []
         for lo in range(0, B, chunk):
             real = min(chunk, B - lo)
             idx = torch.arange(lo, lo + chunk).clamp(max=B - 1)  # padded with the last rollout
-            part = loop.select(idx)
+            part = _traceable(loop.select(idx))
             part.compensator = None  # the scan carries the networks' state itself (and no copy of it)
             idx = idx.to(loop.model.device)
             parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
