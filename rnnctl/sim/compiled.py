@@ -32,6 +32,7 @@ Every standard run of this project (33 to 448 rollouts of 1000 steps) stays eage
 from __future__ import annotations
 
 import contextlib
+import copy
 import sys
 import time
 import types
@@ -136,6 +137,27 @@ def _fresh_function(fn):
     return types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
 
 
+def _traceable(loop: ClosedLoop) -> ClosedLoop:
+    """A shallow copy of the loop whose shared (0-d) PD gains are (1, n) rows of the same values.
+
+    Dynamo turns a 0-d tensor input into a Python float symbol, which inductor's scalar pass
+    then gives up on, restarting the whole trace with it specialized: a second trace of the
+    step, a quarter of the compile (the compiled step's and the scan's alike). A row multiplies
+    as the scalar does, element by element.
+    """
+    ctl = loop.controller
+    if ctl.kp.ndim and ctl.kd.ndim:
+        return loop
+    ctl = copy.copy(ctl)
+    for name in ("kp", "kd"):
+        g = getattr(ctl, name)
+        if g.ndim == 0:
+            setattr(ctl, name, g.expand(1, loop.n).clone())
+    out = copy.copy(loop)
+    out.controller = ctl
+    return out
+
+
 class CompiledStep:
     """``ClosedLoop.step`` compiled: ``state, sig = CompiledStep(loop)(state, k)``.
 
@@ -160,8 +182,10 @@ class CompiledStep:
         # The reference rows come in as a (3, n) slice rather than gathered from the whole
         # table, so the graph does not depend on the run's length: inductor's on-disk cache
         # then serves any later run of the same batch size and configuration.
+        traced = _traceable(loop)  # the same loop (the same compensator), its shared gains as rows
+
         def body(tensors, k_t, rows):
-            loop_ = self.loop
+            loop_ = traced
             s = self._unpack(tensors)
             new, sig = loop_.advance(s, k_t, loop_.phase_at(loop_.time_of(k_t)), rows)
             return tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in sig_names)

@@ -30,7 +30,6 @@ carried tensors, which the body reads back at its end.
 """
 from __future__ import annotations
 
-import copy
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -40,7 +39,7 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
-from .compiled import _UNSENSED_ALIASES, _fresh_function
+from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
@@ -98,26 +97,6 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
         return view.guard_count.clone() if view is not None else torch.zeros(like.shape[0], dtype=torch.int64,
                                                                                device=like.device)
     return getattr(sig, name).clone()
-
-
-def _traceable(loop: ClosedLoop) -> ClosedLoop:
-    """A shallow copy of the loop whose shared (0-d) PD gains are (1, n) rows of the same values.
-
-    Dynamo turns a 0-d tensor input into a Python float symbol, which inductor's scalar pass
-    then gives up on, restarting the whole trace with it specialized: a second trace of the
-    step, a quarter of the compile. A row multiplies as the scalar does, element by element.
-    """
-    ctl = loop.controller
-    if ctl.kp.ndim and ctl.kd.ndim:
-        return loop
-    ctl = copy.copy(ctl)
-    for name in ("kp", "kd"):
-        g = getattr(ctl, name)
-        if g.ndim == 0:
-            setattr(ctl, name, g.expand(1, loop.n).clone())
-    out = copy.copy(loop)
-    out.controller = ctl
-    return out
 
 
 def scan_chunks(batch: int, chunk: int) -> int:
