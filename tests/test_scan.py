@@ -62,7 +62,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
                   threads=2)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
-    # ... traced once: no restart of dynamo's analysis over the shared gains (scan._traceable)
+    # ... traced once: no restart of dynamo's analysis over the shared gains (compiled._traceable)
     assert len(compilation_time_metrics.get("compile_attempt_0", [])) == traces[0] + 1
     assert len(compilation_time_metrics.get("compile_attempt_1", [])) == traces[1]
     assert scanned.scan_chunk == 3 and scanned.threads == 2
