@@ -130,6 +130,27 @@ def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "c
 _UNSENSED_ALIASES = {"theta_m": "theta", "theta_m_prev": "theta_prev", "e_true": "e", "e_true_prev": "e_prev"}
 
 
+def pack_state(s: LoopState, names: list[str]) -> tuple:
+    """The fields ``names`` of a loop state as a tuple of distinct tensors, the compiled
+    programs' input. The eager initial state may alias (theta_m is theta before a sensor fault
+    acts); the compiled outputs never do. Aliases are copied so that every call sees one layout."""
+    out, seen = [], set()
+    for n in names:
+        t = getattr(s, n)
+        if id(t) in seen:
+            t = t.clone()
+        seen.add(id(t))
+        out.append(t)
+    return tuple(out)
+
+
+def unpack_state(tensors, names: list[str], aliases: dict[str, str]) -> LoopState:
+    """pack_state's inverse at k = 0 (the caller sets k): the aliased fields point at their twins."""
+    d = dict(zip(names, tensors))
+    d.update({alias: d[name] for alias, name in aliases.items()})
+    return LoopState(**d, k=0)
+
+
 def _fresh_function(fn):
     """A copy of fn with its own code object, so that dynamo keeps this loop's compiled
     graphs in their own cache (released with it) instead of piling up entries under one
@@ -196,21 +217,10 @@ class CompiledStep:
         self.warm, self._skip = False, True
 
     def _unpack(self, tensors) -> LoopState:
-        d = dict(zip(self._names, tensors))
-        d.update({alias: d[name] for alias, name in self._aliases.items()})
-        return LoopState(**d, k=0)
+        return unpack_state(tensors, self._names, self._aliases)
 
     def _pack(self, s: LoopState) -> tuple:
-        # The eager initial state may alias (theta_m is theta before a sensor fault acts);
-        # the compiled outputs never do. Copy aliases so that every call sees one layout.
-        out, seen = [], set()
-        for n in self._names:
-            t = getattr(s, n)
-            if id(t) in seen:
-                t = t.clone()
-            seen.add(id(t))
-            out.append(t)
-        return tuple(out)
+        return pack_state(s, self._names)
 
     def __call__(self, s: LoopState, k: int) -> tuple[LoopState, StepSignals]:
         B, dtype, steps = self.loop.batch, self.loop.fk["dtype"], self.loop.steps

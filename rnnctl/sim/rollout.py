@@ -249,7 +249,7 @@ def simulate(
     B = loop.batch
     caller_threads = torch.get_num_threads()
     if threads is not None:
-        torch.set_num_threads(choose_threads(threads if threads == "auto" else int(threads), B))
+        torch.set_num_threads(choose_threads(threads, B))
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
                       on_checkpoint, start_state, compile, record_dtype, threads,
@@ -289,7 +289,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         # compile: inductor writes its kernels for the thread count it sees).
         chunks = scan_chunks(B, scan_chunk)
         workers = torch.get_num_threads() if threads is None else \
-            choose_threads(threads if threads == "auto" else int(threads), B, chunks=chunks)
+            choose_threads(threads, B, chunks=chunks)
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),

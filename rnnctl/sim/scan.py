@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
-from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable
+from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable, pack_state, unpack_state
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
@@ -205,19 +205,13 @@ class ScanBlock:
         return parts
 
     def _unpack(self, tensors) -> LoopState:
-        d = dict(zip(self._names, tensors))
-        d.update({alias: d[name] for alias, name in self._aliases.items()})
-        return LoopState(**d, k=0)
+        return unpack_state(tensors, self._names, self._aliases)
 
     def __call__(self, s: LoopState, k0: int) -> tuple[LoopState, dict[str, Tensor]]:
         loop, K, comp = self.loop, self.block, self.loop.compensator
         if not 0 <= k0 <= loop.steps - K:
             raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
-        seen, state_t = set(), []
-        for n in self._names:  # the eager initial state may alias (theta_m is theta)
-            t = getattr(s, n)
-            state_t.append(t.clone() if id(t) in seen else t)
-            seen.add(id(t))
+        state_t = pack_state(s, self._names)
         comp_t = tuple(getattr(comp, n) for n in CARRIED) if comp is not None else ()
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
@@ -226,7 +220,7 @@ class ScanBlock:
         def part(i: int):
             idx, sub, _, consts = self._parts[i]
             if idx is None:
-                return self._fn(sub, consts, tuple(state_t), comp_t, ks, rows)
+                return self._fn(sub, consts, state_t, comp_t, ks, rows)
             return self._fn(sub, consts, tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), ks, rows)
 
         t0 = time.perf_counter()
