@@ -79,8 +79,12 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
         assert (a["mse"] is None) == (b["mse"] is None)
         if a["mse"] is not None:
             assert b["mse"] == pytest.approx(a["mse"], rel=1e-9)
-    # resumed inside the run at a block boundary: the same blocks, the same bits
+    # resumed inside the run at a block boundary: the same blocks, the same bits; and the same
+    # graph, which this second compile finds in inductor's on-disk cache (scan.CACHE_SCAN)
+    hits = counters["inductor"]["fxgraph_cache_hit"]
     resumed = run("scan", checkpoint_every=100, start_state=saved[100], scan_chunk=3, threads=2)
+    if torch._inductor.config.fx_graph_cache:  # (unless this machine turned the cache off)
+        assert counters["inductor"]["fxgraph_cache_hit"] == hits + 1
     for name, v in scanned.signals.items():
         assert torch.equal(v, resumed.signals[name]), name
     assert scanned.metrics == resumed.metrics

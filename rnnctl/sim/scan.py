@@ -44,6 +44,12 @@ from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
+# Inductor's on-disk graph cache passes over any graph holding a scan ("Can't cache
+# HigherOrderOperator: scan", torch 2.13) unless the scan is marked cacheable, so every run
+# compiled again from scratch. The mark is safe here: a graph's cache key holds the code of its
+# subgraphs (the scan's body), so a changed body misses as any changed graph does, and the mark
+# is keyed by torch's version. tests/test_scan.py checks that a second compile hits the cache.
+CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
@@ -185,7 +191,8 @@ class ScanBlock:
 
             return scan(body, (state_t, comp_t), (ks, rows))
 
-        self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+        self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False,
+                                 options={"cpp_wrapper": True, "unsafe_marked_cacheable_functions": CACHE_SCAN})
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
     @staticmethod
