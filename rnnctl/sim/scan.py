@@ -17,11 +17,16 @@ program (the loop is its argument, so one compile serves every chunk), so that a
 sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in turn, since
 inductor's kernels release the GIL and the chunks share nothing but the end of the block.
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
-(outputs/reference/scan_chunks.md). Not yet done (issue 18): a batch-minor layout inside
-the compiled body (the batch still leads, so the 6-wide joint loops vectorize poorly). At
-small B most of a scanned step is not arithmetic but the buffers the compiled body allocates
-in every step (about 50 at B = 1; inductor's ``memory_planning``, which would pool them, gives
-wrong results inside a scan in torch 2.13).
+(outputs/reference/scan_chunks.md). A configuration compiled once is loaded from inductor's
+on-disk cache the next time (:data:`CACHE_SCAN`; cold and warm compile times:
+benchmarks/compile_times.py, outputs/reference/compile_times.md).
+
+Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
+so the 6-wide joint loops vectorize poorly). At small B most of a scanned step is not
+arithmetic but the buffers the compiled body allocates in every step (about 50 at B = 1, half
+of them one number per rollout: the reductions; inductor's ``memory_planning``, which would pool
+them, gives wrong results inside a scan in torch 2.13). Packing the carry into one tensor per
+dtype takes only the carry's share away and adds a copy: it was slower, and is not done.
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in

@@ -1,0 +1,113 @@
+"""How long the compiled scan takes to compile: with an empty inductor cache and with a warm one.
+
+    python benchmarks/compile_times.py                       # measure (about 15 minutes on 2 cores)
+    python benchmarks/compile_times.py --json > t.jsonl      # the measurements, one JSON object per line
+    python benchmarks/compile_times.py --from-json t.jsonl --write   # outputs/reference/compile_times.md
+
+For each configuration (robot, B, dtype) and each repeat: a first run of closed_loop_scan
+(bench_rollout.py, paper case 2, PD+RNN, one thread) on an empty inductor cache, then a second
+run of another length (300 steps against 200) on the cache the first left, each in a fresh
+process. ``compile_s`` is the first block of each run: importing inductor, tracing the scan,
+compiling it (or, warm, loading it from the cache), and its 100 steps. Keep the machine
+otherwise idle.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_rollout  # noqa: E402
+from speed_table import _torch_version  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+# (robot, B, dtype): the anchor's batch sizes in float64, its float32 row, and the Panda
+CONFIGS = (("biped", 1, "float64"), ("biped", 16, "float64"), ("biped", 1024, "float64"),
+           ("biped", 1024, "float32"), ("panda", 16, "float64"))
+
+
+def measure(a) -> list[dict]:
+    records = []
+    for repeat in range(a.repeat):
+        for robot, B, dtype in CONFIGS:
+            if (a.robot and robot not in a.robot) or (a.batch and B not in a.batch):
+                continue
+            bench_rollout.ROBOT = robot  # passed on to the worker process
+            with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
+                for cache_state, steps in (("cold", 200), ("warm", 300)):
+                    r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
+                                                    cache_dir=cache)
+                    r.update(cache=cache_state, repeat=repeat)
+                    print(json.dumps(r) if a.json else _line(r), flush=True)
+                    records.append(r)
+    return records
+
+
+def _line(r: dict) -> str:
+    head = f"{r['robot']:<6} B={r['batch']:<5} {r['dtype']:<8} {r['cache']}"
+    if "error" in r:
+        return f"{head}: error {r['error']}"
+    return f"{head}: compile {r['compile_s']:.1f} s, then {r['rollout_steps_per_s']:,.0f} rollout-steps/s"
+
+
+def markdown(records: list[dict]) -> str:
+    ok = [r for r in records if "error" not in r]
+    head = (f"Measured by `python benchmarks/compile_times.py` on {datetime.date.today().isoformat()}: "
+            f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}; closed_loop_scan, paper case 2, "
+            "PD+RNN, one thread, each run in its own process. `compile_s` is a run's first block (importing "
+            "inductor, tracing, compiling or loading from inductor's cache, and 100 steps). Cold: an empty "
+            "inductor cache; warm: a run of another length on the cache the cold run left. Median [min, max] "
+            "over the repeats.\n\n")
+    lines = ["| robot | B | dtype | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|"]
+    for robot, B, dtype in dict.fromkeys((r["robot"], r["batch"], r["dtype"]) for r in ok):
+        cells = []
+        for cache_state in ("cold", "warm"):
+            xs = [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) ==
+                  (robot, B, dtype, cache_state)]
+            cells.append(f"{statistics.median(xs):.1f} [{min(xs):.1f}, {max(xs):.1f}]" if xs else "-")
+        n = len([r for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) == (robot, B, dtype, "cold")])
+        lines.append(f"| {robot} | {B} | {dtype} | {cells[0]} | {cells[1]} | {n} |")
+    failed = [r for r in records if "error" in r]
+    if failed:
+        lines.append("")
+        lines.append(f"Failed runs: {len(failed)} of {len(records)}.")
+    return head + "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=2, help="cold + warm pairs per configuration (default 2)")
+    ap.add_argument("--robot", nargs="+", choices=("biped", "panda"), help="only these robots' configurations")
+    ap.add_argument("--batch", type=int, nargs="+", help="only these batch sizes' configurations")
+    ap.add_argument("--timeout", type=float, default=1200, help="seconds per run")
+    ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
+    ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
+    ap.add_argument("--write", action="store_true",
+                    help="write outputs/reference/compile_times.md (and the measurements beside it)")
+    a = ap.parse_args(argv)
+    if a.repeat < 1:
+        raise SystemExit(f"--repeat must be at least 1, got {a.repeat}")
+    if a.from_json:
+        records = [json.loads(line) for line in a.from_json.read_text().splitlines() if line.strip()]
+    else:
+        records = measure(a)
+    text = markdown(records)
+    if a.write:
+        out = ROOT / "outputs" / "reference" / "compile_times.md"
+        out.write_text(text)
+        out.with_name("compile_times_measurements.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+        print(f"wrote {out.relative_to(ROOT)}", file=sys.stderr)
+    if not a.json:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
