@@ -16,6 +16,13 @@ import torch
 from torch import Tensor
 
 
+# matvec with at most this many columns is traced as a sum of columns times scalars, so that
+# inductor's C++ kernel vectorizes over the rows; summed over the (contiguous) columns, every
+# row of every rollout ends in a horizontal vector reduction, which made the network's forward
+# (the 50 x 24 product W x) the costliest loop of the compiled scan (perf, B = 32).
+UNROLL_MAX = 64
+
+
 def tracing() -> bool:
     """Whether torch.compile is tracing the caller (choose the fusable form)."""
     return torch.compiler.is_compiling()
@@ -31,6 +38,11 @@ def matmul(A: Tensor, B: Tensor) -> Tensor:
 def matvec(A: Tensor, x: Tensor) -> Tensor:
     """A x for A (..., m, k) and x (..., k): (..., m)."""
     if tracing():
+        if A.shape[-1] <= UNROLL_MAX:
+            acc = A[..., 0] * x[..., 0:1]
+            for i in range(1, A.shape[-1]):
+                acc = acc + A[..., i] * x[..., i:i + 1]
+            return acc
         return (A * x.unsqueeze(-2)).sum(-1)
     if A.ndim == 3 and x.ndim == 2:
         return torch.bmm(A, x.unsqueeze(-1)).squeeze(-1)

@@ -101,11 +101,14 @@ def test_ops_fusable_forms_match_the_library_calls():
     R = torch.randn(5, 6, 6, generator=g)
     M = R @ R.transpose(1, 2) + 6 * torch.eye(6)
     rhs = torch.randn(5, 6, generator=g)
-    eager = (ops.matmul(A, Bm), ops.matvec(A, x), ops.dot(x, x), ops.solve_spd(M, rhs))
+    wide, x_wide = torch.randn(5, 3, ops.UNROLL_MAX + 6, generator=g), torch.randn(5, ops.UNROLL_MAX + 6, generator=g)
+    eager = (ops.matmul(A, Bm), ops.matvec(A, x), ops.matvec(wide, x_wide), ops.dot(x, x), ops.solve_spd(M, rhs))
     orig = ops.tracing
     try:
         ops.tracing = lambda: True
-        fused = (ops.matmul(A, Bm), ops.matvec(A, x), ops.dot(x, x), ops.solve_spd(M, rhs))
+        # matvec: unrolled over the 7 columns, summed over the wide matrix's (two forms)
+        fused = (ops.matmul(A, Bm), ops.matvec(A, x), ops.matvec(wide, x_wide), ops.dot(x, x),
+                 ops.solve_spd(M, rhs))
         bad = M.clone()
         bad[1, 2, 2] = -1.0  # not positive definite: its row alone is non-finite
         x_bad = ops.solve_spd(bad, rhs)
@@ -113,7 +116,7 @@ def test_ops_fusable_forms_match_the_library_calls():
         ops.tracing = orig
     for a, b in zip(eager, fused):
         assert torch.allclose(a, b, rtol=1e-12, atol=1e-13)
-    assert torch.allclose(M @ fused[3].unsqueeze(-1), rhs.unsqueeze(-1), rtol=0, atol=1e-12)
+    assert torch.allclose(M @ fused[4].unsqueeze(-1), rhs.unsqueeze(-1), rtol=0, atol=1e-12)
     assert not bool(torch.isfinite(x_bad[1]).all()) and bool(torch.isfinite(x_bad[[0, 2, 3, 4]]).all())
 
 
