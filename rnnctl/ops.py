@@ -19,8 +19,10 @@ from torch import Tensor
 # matvec with at most this many columns is traced as a sum of columns times scalars, so that
 # inductor's C++ kernel vectorizes over the rows; summed over the (contiguous) columns, every
 # row of every rollout ends in a horizontal vector reduction, which made the network's forward
-# (the 50 x 24 product W x) the costliest loop of the compiled scan (perf, B = 32).
-UNROLL_MAX = 64
+# (the 50 x 24 product W x) the costliest loop of the compiled scan (perf, B = 32). Not 64: that
+# also unrolls V h (50 columns), which lengthened the scan's cold compile without a gain that
+# showed through the noise.
+UNROLL_MAX = 32
 
 
 def tracing() -> bool:
