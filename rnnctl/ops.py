@@ -40,7 +40,7 @@ def matmul(A: Tensor, B: Tensor) -> Tensor:
 def matvec(A: Tensor, x: Tensor) -> Tensor:
     """A x for A (..., m, k) and x (..., k): (..., m)."""
     if tracing():
-        if A.shape[-1] <= UNROLL_MAX:
+        if 0 < A.shape[-1] <= UNROLL_MAX:  # (no columns: the sum below, zeros)
             acc = A[..., 0] * x[..., 0:1]
             for i in range(1, A.shape[-1]):
                 acc = acc + A[..., i] * x[..., i:i + 1]
