@@ -17,3 +17,11 @@ def seeded_net(B: int = 1, U: int = 2, Y: int = 3, H: int = 7, init: str = "pape
     """B networks, rollout b's weights from seed b (so they do not depend on the batch)."""
     return RNNCompensator(U, Y, H, batch=B, init=init, generator=[torch.Generator().manual_seed(i) for i in range(B)],
                           **kw)
+
+
+def dynamo_traces() -> tuple[int, int]:
+    """How many first and second traces dynamo has made in this process (a second trace is a
+    restart of its analysis): a compile that traced once adds (1, 0)."""
+    from torch._dynamo.utils import compilation_time_metrics
+
+    return tuple(len(compilation_time_metrics.get(f"compile_attempt_{i}", [])) for i in (0, 1))

@@ -18,7 +18,7 @@ from rnnctl.sim.faults import (ActuatorLoss, FaultSet, Friction, MassFault, Nonl
                            TorqueBias)
 from rnnctl.sim.rollout import simulate
 from rnnctl.sim.trajectory import GaitTrajectory
-from tests.common import DT, KD, KP, biped_and_pd
+from tests.common import DT, KD, KP, biped_and_pd, dynamo_traces
 
 HAVE_COMPILER = compiler_problem() is None
 needs_compiler = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor here")
@@ -44,20 +44,19 @@ def test_compiled_equals_eager_case2():
     """float64 theta of the compiled loop equals the eager loop's to 1e-12 rad over 200 steps
     with friction, the mass fault and F all acting (onsets per rollout), PD-only rollouts
     sharing the batch."""
-    from torch._dynamo.utils import compilation_time_metrics, counters
+    from torch._dynamo.utils import counters
 
     B = 4
     use = torch.tensor([True, True, True, False])
     eager, comp_e = run(B, case2_early(B), False, use_rnn=use)
     graphs = counters["stats"]["unique_graphs"]
-    traces = [len(compilation_time_metrics.get(f"compile_attempt_{i}", [])) for i in (0, 1)]
+    traces = dynamo_traces()
     comp, comp_c = run(B, case2_early(B), True, use_rnn=use)
     assert comp.compiled and not eager.compiled and comp.compile_s > 0
     # torch's own counter: dynamo traced a graph for this run (a 'compiled' flag alone proves nothing)
     assert counters["stats"]["unique_graphs"] > graphs
     # ... in one trace: no restart of dynamo's analysis over the shared gains (compiled._traceable)
-    assert len(compilation_time_metrics.get("compile_attempt_0", [])) == traces[0] + 1
-    assert len(compilation_time_metrics.get("compile_attempt_1", [])) == traces[1]
+    assert dynamo_traces() == (traces[0] + 1, traces[1])
     th_e, th_c = eager.signals["theta"], comp.signals["theta"]
     assert (th_e - th_c).abs().max() <= 1e-12
     # ... and that graph is what ran: the fused kernels sum in another order, so the angles

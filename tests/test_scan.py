@@ -11,7 +11,7 @@ import torch
 from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, make_fault, simulate
 from rnnctl.sim import compiled
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
-from tests.common import DT, biped_and_pd, seeded_net
+from tests.common import DT, biped_and_pd, dynamo_traces, seeded_net
 
 pytest.importorskip("torch._higher_order_ops.scan")
 HAVE_COMPILER = compiled.compiler_problem() is None
@@ -49,7 +49,7 @@ class _RecordingPool(ThreadPoolExecutor):
 def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monkeypatch):
     """In chunks of 3 (the second padded with copies of rollout 3) on two threads: one
     compiled program for both chunks, the chunks run by the pool's threads."""
-    from torch._dynamo.utils import compilation_time_metrics, counters
+    from torch._dynamo.utils import counters
 
     from rnnctl.sim import scan as scan_module
 
@@ -57,14 +57,13 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
-    traces = [len(compilation_time_metrics.get(f"compile_attempt_{i}", [])) for i in (0, 1)]
+    traces = dynamo_traces()
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
                   threads=2)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
     # ... traced once: no restart of dynamo's analysis over the shared gains (compiled._traceable)
-    assert len(compilation_time_metrics.get("compile_attempt_0", [])) == traces[0] + 1
-    assert len(compilation_time_metrics.get("compile_attempt_1", [])) == traces[1]
+    assert dynamo_traces() == (traces[0] + 1, traces[1])
     assert scanned.scan_chunk == 3 and scanned.threads == 2
     assert _RecordingPool.threads and threading.get_ident() not in _RecordingPool.threads
     assert not eager.compiled
