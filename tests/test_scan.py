@@ -146,7 +146,10 @@ def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):
 def panda_runs(path: str) -> None:
     """The generic robot (robot=panda: RigidBodyModel from MJCF) eagerly and through the scan:
     the three case-2 faults and noisy angles, 200 steps (two blocks); torch.saves both runs'
-    angles, RNN torques, divergence steps and metrics to path (the background check below)."""
+    angles, RNN torques, divergence steps and metrics to path (the background check below).
+    The networks also train W (train_w), so that the scan carries W here, where the biped's
+    test above reads a fixed one (scan.carried_names); with lr_w = 1 the trained W moves the
+    angles by about 8e-5 rad in 200 steps, far above the 1e-12 rad tolerance."""
     from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
     from rnnctl.robots import make_robot
 
@@ -158,7 +161,7 @@ def panda_runs(path: str) -> None:
     for compile in (False, "scan"):
         fs = FaultSet([Friction(), MassFault(links=(-1,), factor=2.0, onset=0.3),
                        NonlinearFault(joints=(4, 6), onset=0.6), SensorFault(noise_std=1e-3)], 2, robot=model)
-        net = seeded_net(2, model.n, model.n, 50, init="zero_output", beta=0.3)
+        net = seeded_net(2, model.n, model.n, 50, init="zero_output", beta=0.3, train_w=True, lr_w=1.0)
         r = simulate(model, ctl, traj, 200, 2, fs, net, compile=compile, record=("theta", "tauc"),
                      record_dtype=torch.float64)
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,

@@ -55,7 +55,8 @@ SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured 
 # subgraphs (the scan's body), so a changed body misses as any changed graph does, and the mark
 # is keyed by torch's version. tests/test_scan.py checks that a second compile hits the cache.
 CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
-# The compensator's tensors that a step changes (RNNCompensator.forward and adapt).
+# The compensator's tensors that a step changes (RNNCompensator.forward and adapt; W only
+# with train_w: carried_names).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
 # Its settings the methods read (plain Python values).
@@ -89,12 +90,22 @@ class _Constants:
             self.batch = int(index.numel())
 
 
-def _view(consts: _Constants, carried: tuple[Tensor, ...]) -> _CompensatorView:
+def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
+    """The compensator's tensors the scan carries: CARRIED, without W unless train_w changes it
+    (a W that no step changes is read, not copied into a new carry every step: 1200 numbers
+    per rollout and step for the paper's network)."""
+    return tuple(n for n in CARRIED if n != "W" or comp.train_w)
+
+
+def _view(consts: _Constants, names: tuple[str, ...], carried: tuple[Tensor, ...],
+          fixed: tuple[Tensor, ...]) -> _CompensatorView:
     v = _CompensatorView()
     for name in SETTINGS:
         setattr(v, name, getattr(consts, name))
     v.beta = consts.beta
-    for name, t in zip(CARRIED, carried):
+    if fixed:
+        v.W = fixed[0]
+    for name, t in zip(names, carried):
         setattr(v, name, t.clone() if name == "guard_count" else t)  # adapt adds into it in place
     v._pending = False
     v.pending = torch.zeros((), dtype=torch.bool, device=carried[0].device)
@@ -183,15 +194,17 @@ class ScanBlock:
         names, sig, unpack = self._names, self._sig, self._unpack
         from torch._higher_order_ops.scan import scan
 
-        def run(loop, consts, state_t, comp_t, ks, rows):
+        carried = self._carried = carried_names(comp) if comp is not None else ()
+
+        def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
             def body(carry, xs):
                 state_t, comp_t = carry
                 k_t, rows = xs
                 s = unpack(state_t)
-                view = _view(consts, comp_t) if consts is not None else None
+                view = _view(consts, carried, comp_t, fixed_t) if consts is not None else None
                 new, out = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
                 out_state = tuple(getattr(new, n).clone() for n in names)  # a carry may not alias its input
-                out_comp = tuple(getattr(view, n).clone() for n in CARRIED) if view is not None else ()
+                out_comp = tuple(getattr(view, n).clone() for n in carried) if view is not None else ()
                 return (out_state, out_comp), tuple(_signal(out, view, n, s.theta) for n in sig)
 
             return scan(body, (state_t, comp_t), (ks, rows))
@@ -224,7 +237,8 @@ class ScanBlock:
         if not 0 <= k0 <= loop.steps - K:
             raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
         state_t = pack_state(s, self._names)
-        comp_t = tuple(getattr(comp, n) for n in CARRIED) if comp is not None else ()
+        comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
+        fixed_t = (comp.W,) if comp is not None and "W" not in self._carried else ()  # read, not carried
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
         ks, rows = self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone()
@@ -232,8 +246,9 @@ class ScanBlock:
         def part(i: int):
             idx, sub, _, consts = self._parts[i]
             if idx is None:
-                return self._fn(sub, consts, state_t, comp_t, ks, rows)
-            return self._fn(sub, consts, tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), ks, rows)
+                return self._fn(sub, consts, state_t, comp_t, fixed_t, ks, rows)
+            return self._fn(sub, consts, tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t),
+                            tuple(t[idx] for t in fixed_t), ks, rows)
 
         t0 = time.perf_counter()
         with warnings.catch_warnings():
@@ -263,7 +278,7 @@ class ScanBlock:
         new = self._unpack(state_out)
         new.k = k0 + K
         if comp is not None:
-            for n, t in zip(CARRIED, comp_out):
+            for n, t in zip(self._carried, comp_out):
                 setattr(comp, n, t)
             comp._P_spare = torch.zeros_like(comp.dy_dV)
             comp._set_pending(False)
