@@ -191,6 +191,28 @@ def test_a_machine_without_a_compiler(tmp_path):
     assert len(warnings) == 1 and "no usable C++ compiler" in warnings[0] and "running eagerly" in warnings[0]
 
 
+@needs_compiler
+def test_the_vector_isa_probe_runs_once_in_the_background():
+    """compiled.prefetch_vec_isa, in a fresh process (where inductor has not probed yet): the
+    probe runs on another thread and fills inductor's cache, so that the compile that needs it
+    reads it; once it has run, nothing more is started."""
+    code = textwrap.dedent("""
+        import threading
+        from torch._inductor import cpu_vec_isa
+        from rnnctl.sim.compiled import prefetch_vec_isa
+        probe = cpu_vec_isa.valid_vec_isa_list
+        assert probe.cache_info().currsize == 0
+        thread = prefetch_vec_isa()
+        assert thread is not None and thread is not threading.current_thread()
+        thread.join(120)
+        info = probe.cache_info()
+        print(info.currsize, info.misses, prefetch_vec_isa() is None, probe() == probe(), probe.cache_info().misses)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["1", "1", "True", "True", "1"]  # probed once, by the thread; then only read
+
+
 @pytest.mark.slow
 @needs_compiler
 def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():

@@ -113,10 +113,15 @@ def test_scan_without_a_compiler_runs_eagerly_after_one_line(monkeypatch, capsys
     assert torch.equal(res.signals["theta"], eager.signals["theta"]) and res.metrics == eager.metrics
 
 
-def test_scan_refuses_a_block_past_the_run_and_bad_sizes():
+def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
+    from rnnctl.sim import scan as scan_module
+
+    prefetched = []
+    monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: prefetched.append(1))
     model, ctl = biped_and_pd()
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
     scan = ScanBlock(loop, 8)
+    assert prefetched == [1]  # a CPU scan starts inductor's ISA probe as it is set up
     with pytest.raises(ValueError, match="passes the run"):
         scan(loop.init_state(), 4)
     with pytest.raises(ValueError, match="block"):
@@ -127,6 +132,7 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes():
             ScanBlock(loop, 8, chunk=bad)
     with pytest.raises(ValueError, match="workers"):
         ScanBlock(loop, 8, workers=0)
+    assert prefetched == [1]  # (refused before any work)
     with pytest.raises(ValueError, match="scan_chunk"):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import sys
+import threading
 import time
 import types
 import warnings
@@ -60,6 +61,38 @@ COLD_COMPILE_S = 22.0
 SCAN_STEP_S = (6.0e-5, 1.4e-5)
 SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 1.5e-5
 SCAN_COLD_COMPILE_S = 40.0
+
+
+def prefetch_vec_isa() -> threading.Thread | None:
+    """Start inductor's probe of this CPU's vector instruction sets in a background thread.
+
+    The probe runs once per process, at the first compile of a C++ kernel (a warm compile
+    included): it builds and loads a test library per instruction set in child processes,
+    mostly waiting on them (about a second). Started when a compiled program is set up, it
+    overlaps dynamo's tracing of that program instead of following it. Inductor keeps the
+    result (functools.cache); if the compile needs it before the thread is done, inductor
+    probes again itself, which costs the overlap and nothing else. Returns the thread, or None
+    where the probe has already run (or inductor's module is missing or changed: then nothing
+    is done here, and inductor probes as it would have).
+    """
+    try:
+        from torch._inductor import cpu_vec_isa
+
+        probe = cpu_vec_isa.valid_vec_isa_list
+        if probe.cache_info().currsize:  # (functools.cache's own record: already probed)
+            return None
+    except Exception:
+        return None
+
+    def run() -> None:
+        try:
+            probe()
+        except Exception:  # inductor will meet the same failure and report it itself
+            pass
+
+    thread = threading.Thread(target=run, name="rnnctl-vec-isa-probe", daemon=True)
+    thread.start()
+    return thread
 
 
 def compiler_problem() -> str | None:
@@ -190,6 +223,8 @@ class CompiledStep:
     """
 
     def __init__(self, loop: ClosedLoop):
+        if loop.model.device.type == "cpu":
+            prefetch_vec_isa()
         self.loop = loop
         self.compile_s = 0.0
         self._k = torch.arange(loop.steps + 1, device=loop.model.device)

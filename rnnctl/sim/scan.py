@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
-from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable, pack_state, unpack_state
+from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable, pack_state, prefetch_vec_isa, unpack_state
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
@@ -172,6 +172,8 @@ class ScanBlock:
                 raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
         if loop.plant is not None:
             raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
+        if loop.model.device.type == "cpu":
+            prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
         self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
