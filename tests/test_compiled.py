@@ -195,16 +195,20 @@ def test_a_machine_without_a_compiler(tmp_path):
 def test_the_vector_isa_probe_runs_once_in_the_background():
     """compiled.prefetch_vec_isa, in a fresh process (where inductor has not probed yet): the
     probe runs on another thread and fills inductor's cache, so that the compile that needs it
-    reads it; once it has run, nothing more is started."""
+    reads it; once it has run, nothing more is started. The thread imports no module (the
+    caller's thread imported them): imports racing the compile's own can fail."""
     code = textwrap.dedent("""
-        import threading
+        import sys, threading
         from torch._inductor import cpu_vec_isa
         from rnnctl.sim.compiled import prefetch_vec_isa
         probe = cpu_vec_isa.valid_vec_isa_list
         assert probe.cache_info().currsize == 0
         thread = prefetch_vec_isa()
         assert thread is not None and thread is not threading.current_thread()
+        started = set(sys.modules)
         thread.join(120)
+        assert not thread.is_alive()
+        assert set(sys.modules) == started, sorted(set(sys.modules) - started)  # none imported on the thread
         info = probe.cache_info()
         print(info.currsize, info.misses, prefetch_vec_isa() is None, probe() == probe(), probe.cache_info().misses)
     """)

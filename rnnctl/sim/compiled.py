@@ -74,9 +74,17 @@ def prefetch_vec_isa() -> threading.Thread | None:
     probes again itself, which costs the overlap and nothing else. Returns the thread, or None
     where the probe has already run (or inductor's module is missing or changed: then nothing
     is done here, and inductor probes as it would have).
+
+    What the probe imports is imported here first, on the caller's thread, so that the thread
+    imports nothing: two threads importing torch's modules at once can fail (seen as a
+    ModuleNotFoundError for torch._dynamo.debug_utils in the compile that raced the thread).
+    tests/test_compiled.py checks that the thread imports no module.
     """
     try:
-        from torch._inductor import cpu_vec_isa
+        import torch.utils._filelock  # noqa: F401  (the probe's imports: see above)
+        import torch.utils.cpp_extension  # noqa: F401
+        import torch.utils.file_baton  # noqa: F401
+        from torch._inductor import codecache, cpp_builder, cpu_vec_isa  # noqa: F401
 
         probe = cpu_vec_isa.valid_vec_isa_list
         if probe.cache_info().currsize:  # (functools.cache's own record: already probed)
