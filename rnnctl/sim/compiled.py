@@ -231,8 +231,9 @@ class CompiledStep:
     """
 
     def __init__(self, loop: ClosedLoop):
+        t_setup = time.perf_counter()
         if loop.model.device.type == "cpu":
-            prefetch_vec_isa()
+            prefetch_vec_isa()  # (its imports are part of compiling: in compile_s)
         self.loop = loop
         self.compile_s = 0.0
         self._k = torch.arange(loop.steps + 1, device=loop.model.device)
@@ -258,6 +259,7 @@ class CompiledStep:
         self._fn = torch.compile(_fresh_function(body), fullgraph=True, dynamic=False,
                                  options={"cpp_wrapper": True})
         self.warm, self._skip = False, True
+        self._setup_s = time.perf_counter() - t_setup
 
     def _unpack(self, tensors) -> LoopState:
         return unpack_state(tensors, self._names, self._aliases)
@@ -277,7 +279,7 @@ class CompiledStep:
                 warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
                 warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.")
                 out = self._fn(*args)
-            self.compile_s, self.warm = time.perf_counter() - t0, True
+            self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
         elif self._skip:
             try:
                 with _skip_guards():
@@ -320,8 +322,8 @@ class Stepper:
         if verbose:
             print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 20 s with a cold "
                   "inductor cache, a few s with a warm one)", file=sys.stderr, flush=True)
+        self._setup_s = time.perf_counter() - t0  # (CompiledStep counts its own setup in its compile_s)
         self._compiled = CompiledStep(loop)
-        self._setup_s = time.perf_counter() - t0
 
     @property
     def compiled(self) -> bool:

@@ -24,11 +24,12 @@ benchmarks/compile_times.py, outputs/reference/compile_times.md).
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
 so the 6-wide joint loops vectorize poorly). Making only the compensator's carried state
 batch-last gained nothing (README, Speed): inductor reads the loop's batch-first values into
-the batch-last loops as strided loads, so the whole step would have to change layout. At small B most of a scanned step is not
-arithmetic but the buffers the compiled body allocates in every step (about 50 at B = 1, half
-of them one number per rollout: the reductions; inductor's ``memory_planning``, which would pool
-them, gives wrong results inside a scan in torch 2.13). Packing the carry into one tensor per
-dtype takes only the carry's share away and adds a copy: it was slower, and is not done.
+the batch-last loops as strided loads, so the whole step would have to change layout. At small
+B most of a scanned step is not arithmetic but the buffers the compiled body allocates in every
+step (about 50 at B = 1, half of them one number per rollout: the reductions; inductor's
+``memory_planning``, which would pool them, gives wrong results inside a scan in torch 2.13).
+Packing the carry into one tensor per dtype takes only the carry's share away and adds a copy:
+it was slower, and is not done.
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
