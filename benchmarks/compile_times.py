@@ -67,13 +67,10 @@ def markdown(records: list[dict]) -> str:
             "over the repeats.\n\n")
     lines = ["| robot | B | dtype | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|"]
     for robot, B, dtype in dict.fromkeys((r["robot"], r["batch"], r["dtype"]) for r in ok):
-        cells = []
-        for cache_state in ("cold", "warm"):
-            xs = [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) ==
-                  (robot, B, dtype, cache_state)]
-            cells.append(f"{statistics.median(xs):.1f} [{min(xs):.1f}, {max(xs):.1f}]" if xs else "-")
-        n = len([r for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) == (robot, B, dtype, "cold")])
-        lines.append(f"| {robot} | {B} | {dtype} | {cells[0]} | {cells[1]} | {n} |")
+        times = {cache_state: [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) ==
+                               (robot, B, dtype, cache_state)] for cache_state in ("cold", "warm")}
+        cells = [f"{statistics.median(xs):.1f} [{min(xs):.1f}, {max(xs):.1f}]" if xs else "-" for xs in times.values()]
+        lines.append(f"| {robot} | {B} | {dtype} | {cells[0]} | {cells[1]} | {len(times['cold'])} |")
     failed = [r for r in records if "error" in r]
     if failed:
         lines.append("")

@@ -100,18 +100,15 @@ def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
     return tuple(n for n in CARRIED if n != "W" or comp.train_w)
 
 
-def _view(consts: _Constants, names: tuple[str, ...], carried: tuple[Tensor, ...],
-          fixed: tuple[Tensor, ...]) -> _CompensatorView:
+def _view(consts: _Constants, names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> _CompensatorView:
     v = _CompensatorView()
     for name in SETTINGS:
         setattr(v, name, getattr(consts, name))
     v.beta = consts.beta
-    if fixed:
-        v.W = fixed[0]
-    for name, t in zip(names, carried):
+    for name, t in zip(names, tensors):
         setattr(v, name, t.clone() if name == "guard_count" else t)  # adapt adds into it in place
     v._pending = False
-    v.pending = torch.zeros((), dtype=torch.bool, device=carried[0].device)
+    v.pending = torch.zeros((), dtype=torch.bool, device=tensors[0].device)
     v._P_spare = None  # the fused recursion (the traced one) does not use it
     return v
 
@@ -200,13 +197,14 @@ class ScanBlock:
         from torch._higher_order_ops.scan import scan
 
         carried = self._carried = carried_names(comp) if comp is not None else ()
+        fixed = self._fixed = tuple(n for n in CARRIED if n not in carried) if comp is not None else ()  # read
 
         def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
             def body(carry, xs):
                 state_t, comp_t = carry
                 k_t, rows = xs
                 s = unpack(state_t)
-                view = _view(consts, carried, comp_t, fixed_t) if consts is not None else None
+                view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
                 new, out = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
                 out_state = tuple(getattr(new, n).clone() for n in names)  # a carry may not alias its input
                 out_comp = tuple(getattr(view, n).clone() for n in carried) if view is not None else ()
@@ -243,7 +241,7 @@ class ScanBlock:
             raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
         state_t = pack_state(s, self._names)
         comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
-        fixed_t = (comp.W,) if comp is not None and "W" not in self._carried else ()  # read, not carried
+        fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
         ks, rows = self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone()
