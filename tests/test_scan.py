@@ -137,25 +137,32 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
 
 
-def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
-    """SCAN_OPTIONS (cpp_wrapper, the cache mark, the two-file build with the wrapper at -O2)
-    reach torch.compile whole on the pinned torch: inductor_options drops only keys an older
-    inductor lacks (one it does not know would fail the compile, and the scan run eagerly)."""
+def test_the_compiled_programs_are_built_with_options_this_inductor_has(monkeypatch):
+    """The scan's options (cpp_wrapper, the two-file build with the wrapper at -O2, the cache
+    mark) and the compiled step's reach torch.compile whole on the pinned torch:
+    inductor_options drops only keys an older inductor lacks (one it does not know would fail
+    the compile, and the loop run eagerly)."""
     from rnnctl.sim import scan as scan_module
 
-    assert scan_module.inductor_options(scan_module.SCAN_OPTIONS) == scan_module.SCAN_OPTIONS
-    assert scan_module.inductor_options({"no_such_option": 1, "cpp_wrapper": True}) == {"cpp_wrapper": True}
-    seen = {}
+    assert compiled.inductor_options(scan_module.SCAN_OPTIONS) == scan_module.SCAN_OPTIONS
+    assert compiled.inductor_options({"no_such_option": 1, "cpp_wrapper": True}) == {"cpp_wrapper": True}
+    seen = []
     real = torch.compile
 
     def spy(fn, **kw):
-        seen.update(kw.get("options", {}))
+        seen.append(kw.get("options", {}))
         return real(fn, **kw)
 
     monkeypatch.setattr(torch, "compile", spy)
     model, ctl = biped_and_pd()
-    ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8)
-    assert seen["cpp_wrapper_build_separate"] is True and seen["aot_inductor.compile_wrapper_opt_level"] == "O2"
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
+    ScanBlock(loop, 8)
+    compiled.CompiledStep(loop)
+    assert len(seen) == 2
+    for options in seen:
+        assert options["cpp_wrapper"] is True and options["cpp_wrapper_build_separate"] is True
+        assert options["aot_inductor.compile_wrapper_opt_level"] == "O2"
+    assert seen[0]["unsafe_marked_cacheable_functions"] == scan_module.CACHE_SCAN
 
 
 def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):

@@ -19,8 +19,8 @@ inductor's kernels release the GIL and the chunks share nothing but the end of t
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
 (outputs/reference/scan_chunks.md). A configuration compiled once is loaded from inductor's
 on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
-(:data:`SCAN_OPTIONS`). Cold and warm compile times: benchmarks/compile_times.py,
-outputs/reference/compile_times.md.
+(:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS). Cold and warm compile times:
+benchmarks/compile_times.py, outputs/reference/compile_times.md.
 
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
 so the 6-wide joint loops vectorize poorly). Making only the compensator's carried state
@@ -48,7 +48,8 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
-from .compiled import _UNSENSED_ALIASES, _fresh_function, _traceable, pack_state, prefetch_vec_isa, unpack_state
+from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, inductor_options, pack_state,
+                       prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
@@ -59,23 +60,9 @@ SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured 
 # subgraphs (the scan's body), so a changed body misses as any changed graph does, and the mark
 # is keyed by torch's version. tests/test_scan.py checks that a second compile hits the cache.
 CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
-# Inductor's options for the scan. cpp_wrapper: the loop over a block's steps in C++. Then the
-# build: by default inductor compiles the wrapper (that loop, the buffers, the kernel calls) and
-# the kernels as one file at -O3, and GCC's time on it grows faster than its length (most of
-# the Panda's cold compile). Built as two files, the wrapper at -O2, the same scan compiles in
-# well under half the time and runs as fast (at -O1, inductor's default for a separate wrapper,
-# the Panda's ran slower): benchmarks/compile_times.py, outputs/reference/compile_times.md.
-SCAN_OPTIONS = {"cpp_wrapper": True, "unsafe_marked_cacheable_functions": CACHE_SCAN,
-                "cpp_wrapper_build_separate": True, "aot_inductor.compile_wrapper_opt_level": "O2"}
-
-
-def inductor_options(wanted: dict) -> dict:
-    """wanted, less the keys this torch's inductor does not have (an unknown key would fail the
-    compile, and torch>=2.4 is allowed: the build options came later than the scan)."""
-    from torch._inductor import config
-
-    have = config.get_config_copy()
-    return {k: v for k, v in wanted.items() if k in have}
+# Inductor's options for the scan: the compiled step's build (compiled.BUILD_OPTIONS: the loop
+# over a block's steps in C++, built as two files) and the cache mark.
+SCAN_OPTIONS = {**BUILD_OPTIONS, "unsafe_marked_cacheable_functions": CACHE_SCAN}
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt; W only
 # with train_w: carried_names).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
