@@ -137,11 +137,10 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
 
 
-def test_the_compiled_programs_are_built_with_options_this_inductor_has(monkeypatch):
+def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
     """The scan's options (cpp_wrapper, the two-file build with the wrapper at -O2, the cache
-    mark) and the compiled step's reach torch.compile whole on the pinned torch:
-    inductor_options drops only keys an older inductor lacks (one it does not know would fail
-    the compile, and the loop run eagerly)."""
+    mark) reach torch.compile whole on the pinned torch: inductor_options drops only keys an
+    older inductor lacks (one it does not know would fail the compile, and the scan run eagerly)."""
     from rnnctl.sim import scan as scan_module
 
     assert compiled.inductor_options(scan_module.SCAN_OPTIONS) == scan_module.SCAN_OPTIONS
@@ -155,13 +154,10 @@ def test_the_compiled_programs_are_built_with_options_this_inductor_has(monkeypa
 
     monkeypatch.setattr(torch, "compile", spy)
     model, ctl = biped_and_pd()
-    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
-    ScanBlock(loop, 8)
-    compiled.CompiledStep(loop)
-    assert len(seen) == 2
-    for options in seen:
-        assert options["cpp_wrapper"] is True and options["cpp_wrapper_build_separate"] is True
-        assert options["aot_inductor.compile_wrapper_opt_level"] == "O2"
+    ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8)
+    assert len(seen) == 1
+    assert seen[0]["cpp_wrapper"] is True and seen[0]["cpp_wrapper_build_separate"] is True
+    assert seen[0]["aot_inductor.compile_wrapper_opt_level"] == "O2"
     assert seen[0]["unsafe_marked_cacheable_functions"] == scan_module.CACHE_SCAN
 
 

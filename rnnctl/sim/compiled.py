@@ -62,13 +62,15 @@ SCAN_STEP_S = (6.0e-5, 1.4e-5)
 SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 1.5e-5
 SCAN_COLD_COMPILE_S = 40.0
 
-# How inductor builds the compiled step and the scan. cpp_wrapper: the Python wrapper around the
-# kernels (and the scan's loop over a block's steps) in C++. By default inductor compiles that
-# wrapper and the kernels as one file at -O3, and GCC's time on it grows faster than its length
-# (most of the Panda scan's cold compile). Built as two files, the wrapper at -O2, the same
-# program compiles in well under half the time for the Panda's scan, a little less for the
-# rest, and runs as fast (at -O1, inductor's default for a separate wrapper, the Panda's scan ran
-# slower): benchmarks/compile_times.py, outputs/reference/compile_times.md.
+# How inductor builds the scan (rnnctl.sim.scan adds its cache mark). cpp_wrapper: the wrapper
+# around the kernels (the scan's loop over a block's steps, the buffers, the kernel calls) in C++.
+# By default inductor compiles that wrapper and the kernels as one file at -O3, and GCC's time on
+# it grows faster than its length (most of the Panda scan's cold compile). Built as two files,
+# the wrapper at -O2, the scan compiles in well under half the time for the Panda, a little less
+# for the biped, and runs about as fast (at -O1, inductor's default for a separate wrapper, the
+# Panda's ran slower): benchmarks/compile_times.py, outputs/reference/compile_times.md. Not
+# for the compiled step: one call per step, whose cold compile it shortened by a tenth and
+# whose Panda rate it lowered by several per cent (README, Speed).
 BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
                  "aot_inductor.compile_wrapper_opt_level": "O2"}
 
@@ -276,7 +278,7 @@ class CompiledStep:
 
         # cpp_wrapper: one C++ call per step instead of a Python wrapper around the kernels.
         self._fn = torch.compile(_fresh_function(body), fullgraph=True, dynamic=False,
-                                 options=inductor_options(BUILD_OPTIONS))
+                                 options={"cpp_wrapper": True})
         self.warm, self._skip = False, True
         self._setup_s = time.perf_counter() - t_setup
 

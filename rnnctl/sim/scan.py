@@ -60,8 +60,8 @@ SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured 
 # subgraphs (the scan's body), so a changed body misses as any changed graph does, and the mark
 # is keyed by torch's version. tests/test_scan.py checks that a second compile hits the cache.
 CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
-# Inductor's options for the scan: the compiled step's build (compiled.BUILD_OPTIONS: the loop
-# over a block's steps in C++, built as two files) and the cache mark.
+# Inductor's options for the scan: its build (compiled.BUILD_OPTIONS: the loop over a block's
+# steps in C++, built as two files) and the cache mark.
 SCAN_OPTIONS = {**BUILD_OPTIONS, "unsafe_marked_cacheable_functions": CACHE_SCAN}
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt; W only
 # with train_w: carried_names).
