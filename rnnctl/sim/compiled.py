@@ -64,11 +64,13 @@ SCAN_COLD_COMPILE_S = 40.0
 
 # How inductor builds the scan (rnnctl.sim.scan adds its cache mark). cpp_wrapper: the wrapper
 # around the kernels (the scan's loop over a block's steps, the buffers, the kernel calls) in C++.
-# By default inductor compiles that wrapper and the kernels as one file at -O3, and GCC's time on
-# it grows faster than its length (most of the Panda scan's cold compile). Built as two files,
-# the wrapper at -O2, the scan compiles in well under half the time for the Panda, a little less
-# for the biped, and runs about as fast (at -O1, inductor's default for a separate wrapper, the
-# Panda's ran slower): benchmarks/compile_times.py, outputs/reference/compile_times.md. Not
+# By default inductor compiles that wrapper and the kernels as one file at -O3, and GCC at -O3
+# on the wrapper (long straight-line code of tensor handles) took most of the Panda scan's cold
+# compile. Built as two files, the wrapper at -O2 and the kernels at -O3, the scan compiles in
+# well under half the time for the Panda, a little less for the biped, and runs within a few
+# per cent as fast (at -O1, inductor's default for a separate wrapper, the Panda's ran slower;
+# at -O3 the compile was as long as before): benchmarks/compile_times.py,
+# outputs/reference/compile_times.md, README (Speed). Not
 # for the compiled step: one call per step, whose cold compile it shortened by a tenth and
 # whose Panda rate it lowered by several per cent (README, Speed).
 BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
