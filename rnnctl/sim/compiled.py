@@ -69,10 +69,10 @@ SCAN_COLD_COMPILE_S = 40.0
 # compile. Built as two files, the wrapper at -O2 and the kernels at -O3, the scan compiles in
 # well under half the time for the Panda, a little less for the biped, and runs within a few
 # per cent as fast (at -O1, inductor's default for a separate wrapper, the Panda's ran slower;
-# at -O3 the compile was as long as before): benchmarks/compile_times.py,
-# outputs/reference/compile_times.md, README (Speed). Not
-# for the compiled step: one call per step, whose cold compile it shortened by a tenth and
-# whose Panda rate it lowered by several per cent (README, Speed).
+# at -O3 the compile took as long as the one file): benchmarks/compile_times.py,
+# outputs/reference/compile_times.md, README (Speed). Not for the compiled step, one call per
+# step: two files cut its cold compile by a tenth and lowered the Panda's rate by several per
+# cent (README, Speed).
 BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
                  "aot_inductor.compile_wrapper_opt_level": "O2"}
 
