@@ -28,7 +28,8 @@ batch-last gained nothing (README, Speed): inductor reads the loop's batch-first
 the batch-last loops as strided loads, so the whole step would have to change layout. At small
 B most of a scanned step is not arithmetic but the buffers the compiled body allocates in every
 step (about 50 at B = 1, half of them one number per rollout: the reductions; inductor's
-``memory_planning``, which would pool them, gives wrong results inside a scan in torch 2.13).
+``memory_planning``, which would pool them, gives wrong results inside a scan in torch 2.13, and
+with ``cpp_wrapper`` the scan does not compile with it).
 Packing the carry into one tensor per dtype takes only the carry's share away and adds a copy:
 it was slower, and is not done.
 
