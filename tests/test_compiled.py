@@ -120,22 +120,76 @@ def test_ops_fusable_forms_match_the_library_calls():
 
 
 def test_auto_never_compiles_the_projects_runs():
-    # The default run, the sweeps and a large batch: a compile would not pay (rnnctl/sim/compiled.py).
+    # The default run (33 rollouts), the sweeps (224, 448) and a large batch, on the threads
+    # sim.threads=auto gives them on 2 cores: a compile would not pay (rnnctl/sim/compiled.py).
     for B, steps in ((33, 1000), (224, 1000), (448, 1000), (4096, 1000), (1, 1000)):
-        assert choose_compile("auto", B, steps)[0] is False
+        threads = 2 if B >= 256 else 1
+        assert choose_mode("auto", B, steps, threads=threads, scan_threads=min(2, -(-B // 32)))[0] == "eager", B
+        if B < 4096:  # (on one thread 4096 x 1000 is near the line where the scan pays)
+            assert choose_compile("auto", B, steps)[0] is False, B
     on, why = choose_compile("auto", 1, 200_000)
     assert on and "saves" in why
     assert choose_compile("auto", 1, 200_000, device="cuda")[0] is False
     assert choose_compile(True, 33, 10)[0] and not choose_compile("false", 1, 10**7)[0]
-    # the cheaper compiled path, cold compile included: the step for 100k steps of one rollout,
-    # the scan (a longer compile, faster steps) for a million; past L2 the scan's chunks keep it
-    # a little ahead of eager (on one thread), which pays over a million steps, not over a thousand
-    assert choose_mode("auto", 1, 100_000)[0] == "step" and choose_mode("auto", 1, 10**6)[0] == "scan"
-    assert choose_mode("auto", 256, 10**6)[0] == "scan" and choose_mode("auto", 4096, 10**6)[0] == "scan"
-    assert choose_mode("auto", 4096, 10**4)[0] == "eager"
     assert choose_mode("scan", 4096, 10)[0] == "scan" and choose_mode(True, 4096, 10)[0] == "step"
+
+
+def test_auto_takes_the_path_that_ends_soonest_among_those_that_pay(monkeypatch):
+    """Over a grid of runs: auto's mode is eager unless a compiled path saves AUTO_MARGIN of
+    its cold compile, and then the one whose run plus cold compile is the shortest; the
+    compiled step only on one thread; a rigid-body robot's longer compile makes it more
+    careful (the Panda: 50 s cold against the biped's 27)."""
+    from types import SimpleNamespace
+
+    from rnnctl.sim.compiled import AUTO_MARGIN, cold_compile_s, estimate_step_s
+
+    def grid() -> set:
+        seen = set()
+        for B in (1, 4, 16, 33, 64, 256, 1024, 4096):
+            for steps in (1000, 10_000, 56_000, 100_000, 10**6):
+                for threads in (1, 2):
+                    eager = steps * estimate_step_s("eager", B, threads)
+                    runs = {"scan": steps * estimate_step_s("scan", B, threads)}
+                    if threads == 1:
+                        runs["step"] = steps * estimate_step_s("step", B)
+                    cold = {m: cold_compile_s(m) for m in runs}
+                    paying = {m: r + cold[m] for m, r in runs.items() if eager - r >= AUTO_MARGIN * cold[m]}
+                    want = min(paying, key=paying.get) if paying else "eager"
+                    got = choose_mode("auto", B, steps, threads=threads)[0]
+                    assert got == want, (B, steps, threads)
+                    seen.add(got)
+        return seen
+
+    # As measured, the scan runs faster than the compiled step at every B and compiles only a
+    # few s longer: the step never ends first. With a scan that compiled for 10 minutes it would.
+    assert grid() == {"eager", "scan"}
+    monkeypatch.setattr(compiled, "SCAN_COLD_COMPILE_S", 600.0)
+    assert grid() == {"eager", "step", "scan"}
+    monkeypatch.undo()
+    assert choose_mode("auto", 1, 10**6)[0] == "scan" and choose_mode("auto", 1, 10**6, threads=2)[0] == "scan"
+    assert estimate_step_s("scan", 33) < estimate_step_s("scan", 64)  # 33: two chunks of 17, not 32 + 32
+    panda, big = SimpleNamespace(n=7), SimpleNamespace(n=14)
+    assert cold_compile_s("scan", panda) > cold_compile_s("scan") and cold_compile_s("scan", big) == 4 * cold_compile_s(
+        "scan", panda)
+    assert choose_mode("auto", 1, 60_000)[0] == "scan" and choose_mode("auto", 1, 60_000, robot=panda)[0] == "eager"
+    with pytest.raises(ValueError, match="mode"):
+        estimate_step_s("jit", 1)
     with pytest.raises(ValueError, match="auto"):
         normalize_setting("maybe")
+
+
+def test_plan_run_gives_the_threads_of_the_mode_it_chose():
+    """plan_run (what simulate and the app's header both use): the scan's threads take its
+    chunks (never more threads than chunks), the eager step's are choose_threads'; threads=None
+    leaves torch's count."""
+    from rnnctl.sim.compiled import plan_run
+
+    assert plan_run("auto", 2, 64, 10**6)[::2] == ("scan", 2)  # two chunks of 32, a thread each
+    assert plan_run("auto", 2, 16, 10**6)[::2] == ("scan", 1)  # one chunk: one thread
+    assert plan_run("auto", 2, 64, 1000)[::2] == ("eager", 2)  # (2 asked for: 2, as choose_threads)
+    assert plan_run("false", "1", 4096, 10**6)[::2] == ("eager", 1)
+    assert plan_run("scan", 3, 4096, 10, chunk=0)[::2] == ("scan", 1)  # chunk 0: the batch in one piece
+    assert plan_run("auto", None, 1, 1000)[2] == torch.get_num_threads()
 
 
 def test_config_key():

@@ -15,7 +15,7 @@ from tests.common import DT, biped_and_pd, dynamo_traces, seeded_net
 
 pytest.importorskip("torch._higher_order_ops.scan")
 HAVE_COMPILER = compiled.compiler_problem() is None
-STEPS, B = 250, 4  # two blocks of 100 and 50 eager steps; a checkpoint at 100
+STEPS, B = 250, 5  # two blocks of 100 and 50 eager steps; a checkpoint at 100
 
 
 def faults():  # case 2 early enough to act in 250 steps, and noisy angles from t = 0
@@ -26,9 +26,9 @@ def faults():  # case 2 early enough to act in 250 steps, and noisy angles from 
 def run(compile, **kw):
     model, ctl = biped_and_pd()
     # c beta <= 1 (beyond it the training law amplifies ulps: 3e-8 rad in 250 steps at beta = 1)
-    net = seeded_net(B, 6, 6, 50, init="zero_output", beta=torch.tensor([0.5, 0.5, 0.4, 0.3], dtype=torch.float64))
+    net = seeded_net(B, 6, 6, 50, init="zero_output", beta=torch.tensor([0.5, 0.5, 0.4, 0.3, 0.45], dtype=torch.float64))
     return simulate(model, ctl, GaitTrajectory(), STEPS, B, faults(), net, compile=compile,
-                    use_rnn=torch.tensor([False, True, True, True]), record_dtype=torch.float64, **kw)
+                    use_rnn=torch.tensor([False, True, True, True, True]), record_dtype=torch.float64, **kw)
 
 
 class _RecordingPool(ThreadPoolExecutor):
@@ -47,7 +47,7 @@ class _RecordingPool(ThreadPoolExecutor):
 @pytest.mark.slow  # compiles (about 50 s with an empty inductor cache)
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
 def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monkeypatch):
-    """In chunks of 3 (the second padded with copies of rollout 3) on two threads: one
+    """In chunks of 3 (the second padded with a copy of rollout 4) on two threads: one
     compiled program for both chunks, the chunks run by the pool's threads."""
     from torch._dynamo.utils import counters
 
@@ -137,6 +137,25 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
 
 
+def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch):
+    """33 rollouts, chunks of at most 32: two of 17 (the second padded by one copy of the last
+    rollout), not 32 and 1 padded to 32. Each chunk is its rollouts' own slice of the loop."""
+    from rnnctl.sim import scan as scan_module
+
+    monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: None)
+    assert [scan_module.scan_chunk_size(b, 32) for b in (1, 32, 33, 64, 65, 1000, 1024)] == [1, 32, 17, 32, 22, 32, 32]
+    assert [scan_module.scan_chunks(b, 32) for b in (1, 32, 33, 64, 65, 1000, 1024)] == [1, 1, 2, 2, 3, 32, 32]
+    assert scan_module.scan_chunk_size(33, 0) == 33 and scan_module.scan_chunks(33, 0) == 1
+    model, ctl = biped_and_pd()
+    gains = torch.linspace(1.0, 2.0, 33, dtype=torch.float64)
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 33, FaultSet([make_fault("sensor", bias=gains)], 33))
+    scan = ScanBlock(loop, 8, chunk=32)
+    assert scan.chunk == 17 and len(scan._parts) == 2
+    (i0, _, n0, _), (i1, part1, n1, _) = scan._parts
+    assert (n0, n1) == (17, 16) and i0.tolist() == list(range(17)) and i1.tolist() == list(range(17, 33)) + [32]
+    assert torch.equal(part1.faults.faults[0]._bias, gains[i1])  # the chunk's own rollouts' faults
+
+
 def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
     """The scan's options (cpp_wrapper, the two-file build with the wrapper at -O2, the cache
     mark) reach torch.compile whole on the pinned torch: inductor_options drops only keys an
@@ -164,9 +183,7 @@ def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
 def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):
     """sim.compile=auto where the cost model picks the scan: the scan path runs (its warning
     names auto) and, without a compiler, the run is the eager one."""
-    from rnnctl.sim import rollout
-
-    monkeypatch.setattr(rollout, "choose_mode", lambda *a, **k: ("scan", "auto: test"))
+    monkeypatch.setattr(compiled, "choose_mode", lambda *a, **k: ("scan", "auto: test"))  # (plan_run's)
     monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
     res = run("auto")
     assert not res.compiled and "sim.compile=auto: no usable C++ compiler" in capsys.readouterr().err

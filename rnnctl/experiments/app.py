@@ -16,13 +16,12 @@ import torch
 from omegaconf import OmegaConf
 
 from .batch import Batch, build
-from ..sim.compiled import choose_mode
-from ..sim.scan import SCAN_CHUNK, scan_chunks
+from ..sim.compiled import plan_run
+from ..sim.scan import SCAN_CHUNK, scan_chunk_size, scan_chunks
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, checkpoint_path, claim_run_dir, config_fingerprint,
                  provenance, read_checkpoint, resumed_config, save_signals, write_json, write_text)
 from ..sim.metrics import batch_summary, group_summary, label_failures
-from ..sim.threads import choose_threads
 
 
 def run(cfg: AppConfig, out_dir: str | Path, job: str | None = None, concurrent_jobs: int = 1,
@@ -55,17 +54,16 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
                               "must be larger to continue (a longer run extends it)")
     batch = build(cfg)
     steps, dt = cfg.sim.steps, cfg.sim.dt
-    # (MuJoCo steps outside torch: eager whatever auto would choose; true and scan are refused)
-    mode = "eager" if batch.plant is not None else choose_mode(cfg.sim.compile, batch.size, steps,
-                                                                batch.model.device.type)[0]
-    # Per job (joblib reuses worker processes), from the batch size (the scan: its chunks) and
-    # the jobs beside this one (rnnctl/sim/threads.py); simulate sets it for the run and
-    # restores it afterwards.
+    # The mode and threads simulate will take (plan_run, with what simulate is passed; MuJoCo
+    # steps outside torch: eager whatever auto would choose; true and scan are refused). Per
+    # job (joblib reuses worker processes), from the batch size (the scan: its chunks) and the
+    # jobs beside this one (rnnctl/sim/threads.py); simulate sets them for the run and
+    # restores them afterwards.
     chunk = SCAN_CHUNK if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
+    mode, _, threads = plan_run("false" if batch.plant is not None else cfg.sim.compile, cfg.sim.threads, batch.size,
+                                steps - (start_state or {}).get("k", 0), batch.model.device.type, batch.model, chunk,
+                                concurrent_jobs)
     chunks = scan_chunks(batch.size, chunk) if mode == "scan" else None
-    threads = choose_threads(cfg.sim.threads, batch.size, concurrent_jobs, chunks=chunks)
-    if chunks:
-        threads = min(threads, chunks)  # the scan runs no more threads than chunks
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
     ckpt_dir = out / "checkpoints"
@@ -82,7 +80,8 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}{plant}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
           f"{ {'eager': 'eager step', 'step': 'compiled step', 'scan': 'compiled scan'}[mode]}"
-          f"{f' in {chunks} chunks of {chunk}' if chunks and chunks > 1 else ''}); writing to {out}"
+          f"{f' in {chunks} chunks of {scan_chunk_size(batch.size, chunk)}' if chunks and chunks > 1 else ''}); "
+          f"writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)
     if coarse:
@@ -90,7 +89,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     if batch.late:
         print(f"rnnctl: warning: fault(s) {', '.join(batch.late)} start after the run ends at {steps * dt:g} s "
               "and do not act (lengthen sim.steps to see them)", file=sys.stderr)
-    res = batch.simulate(on_checkpoint=save_checkpoint, start_state=start_state, threads=threads)
+    res = batch.simulate(on_checkpoint=save_checkpoint, start_state=start_state, concurrent_jobs=concurrent_jobs)
     if batch.plant is not None and batch.plant.warnings:
         said = ", ".join(f"{kind} ({count}x)" for kind, count in batch.plant.warnings.items())
         print(f"rnnctl: warning: MuJoCo warned: {said}; the rollouts concerned are labelled diverged", file=sys.stderr)

@@ -305,8 +305,8 @@ class SimConfig:
     # batches; rnnctl/sim/compiled.py has the measurements), true or false; scan
     # (experimental): blocks of 100 steps as one compiled scan each (rnnctl/sim/scan.py).
     compile: str = "auto"
-    # the scan's rollouts per call of its compiled program: a larger batch runs in chunks of
-    # this many, one thread per free core taking them (null: the measured default,
+    # the scan's most rollouts per call of its compiled program: a larger batch runs in as few
+    # equal chunks as that allows, one thread per free core taking them (null: the measured default,
     # rnnctl/sim/scan.py; 0: the whole batch at once)
     scan_chunk: Optional[int] = None
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))

@@ -16,18 +16,17 @@ case-2 faults (tests/test_compiled.py asserts 1e-12), and to 5e-7 rad in float32
 which a chaotic setting (beta = 0.8, c = 2) amplifies like any other rounding.
 
 What it costs and gains, measured on this project's 2-core VM (``benchmarks/speed_table.py``,
-paper case 2, one thread; the README's speed section has the table): a compile takes 22-25 s
-with an empty inductor cache and about 5 s once the cache holds it (the graph does not depend
-on the run's length, so any later run of the same batch size and configuration hits it). In
-float64 the compiled step is 4.2 times as fast as the eager one at B = 1 (5,919 against 1,405
-rollout-steps/s) and 2.2 times at B = 16, but from B = 256 two eager threads beat it and at
-B = 4096 it is slower than one eager thread: from about 64 rollouts it is bound by its own
-kernel's arithmetic. The scan (rnnctl.sim.scan) removes most of the per-call cost but
-compiles for longer. So ``sim.compile=auto`` takes the compiled step or the scan only where
-the estimated time saved is more than twice that path's cold compile, the faster of the two
-where both pay (:func:`choose_mode`, on the constants below): long runs of small batches.
-Every standard run of this project (33 to 448 rollouts of 1000 steps) stays eager under
-``auto``, the default ``python train_sim.py`` included.
+``benchmarks/auto_costs.py``, ``benchmarks/compile_times.py``; the README's speed section and
+outputs/reference/ have the numbers): a compile takes tens of seconds with an empty inductor
+cache and about 5 s once the cache holds it (the graph does not depend on the run's length, so
+any later run of the same batch size and configuration hits it). The compiled step removes the
+eager step's per-operation cost but is called once per step; the scan (rnnctl.sim.scan) also
+removes most of that per-call cost, and compiles a little longer. So ``sim.compile=auto``
+estimates each path's run time (:func:`estimate_step_s`, on the threads the run would get) and
+cold compile (:func:`cold_compile_s`, by robot), and takes the compiled path that ends soonest
+among those whose estimated saving over eager is at least AUTO_MARGIN cold compiles
+(:func:`choose_mode`, :func:`plan_run`): long runs. Every standard run of this project (33 to 448
+rollouts of 1000 steps) stays eager under ``auto``, the default ``python train_sim.py`` included.
 """
 from __future__ import annotations
 
@@ -46,21 +45,34 @@ from .loop import ClosedLoop, LoopState, StepSignals
 
 COMPILE_SETTINGS = ("auto", "true", "false", "scan")  # scan: rnnctl.sim.scan (experimental)
 
-# Measured (module docstring), float64, 1 thread: eager and compiled seconds per step as
-# a + b B (rollouts) up to AUTO_MAX_BATCH, past which the compiled step is no faster; and
-# the cold compile time. Used only by choose_mode's estimate.
-EAGER_STEP_S = (6.5e-4, 1.6e-5)
-COMPILED_STEP_S = (1.5e-4, 1.4e-5)
-AUTO_MAX_BATCH = 64
+# What choose_mode estimates with: seconds per step of the biped's closed loop (paper case 2,
+# PD+RNN, float64), fitted by benchmarks/auto_costs.py to bench_rollout.py's rows and rounded
+# (outputs/reference/auto_costs.md has the fit against each measurement), and cold compile times.
+# Eager and the compiled step: a + b B on one thread up to L2_BATCH rollouts, b_past per
+# rollout beyond (their buffers leave L2).
+EAGER_STEP_S = (8.2e-4, 1.26e-5)
+COMPILED_STEP_S = (1.6e-4, 1.22e-5)
+L2_BATCH, EAGER_STEP_S_PAST_L2, COMPILED_STEP_S_PAST_L2 = 256, 2.0e-5, 1.65e-5
+# The scan: a + c b per chunk of b rollouts on one thread (a batch runs as scan_chunks chunks of
+# scan_chunk_size), c_past per rollout of a chunk beyond L2_BATCH (a chunk that large: only
+# with sim.scan_chunk=0 or a large sim.scan_chunk).
+SCAN_STEP_S = (2.9e-5, 9.7e-6)
+SCAN_STEP_S_PAST_L2 = 2.2e-5
+# n threads run the eager step (from 256 rollouts: rnnctl/sim/threads.py) or the scan's chunks
+# (from two chunks) 1 + THREAD_GAIN (n - 1) times as fast: fitted to 2 threads on the 2-core VM;
+# more threads are extrapolated (unmeasured).
+THREAD_GAIN = 0.65
+# Cold compiles (s), the largest measured, rounded up: the scan's in compile_times.md, the
+# compiled step's in the README's speed section. The biped's closed form; any other robot as the
+# rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
+# (unmeasured: its code grows with the joint pairs).
 COLD_COMPILE_S = 22.0
-# The scan (rnnctl.sim.scan), measured the same way (benchmarks/bench_rollout.py, closed_loop_scan,
-# B = 1 to 1024, one thread): seconds per step a + b B, with b past SCAN_L2_BATCH rollouts that of
-# a batch in chunks of SCAN_CHUNK (outputs/reference/scan_chunks.md: 15 us per rollout-step, where
-# the batch in one piece took 22 us once its sensitivity buffers left L2); and its cold compile
-# (the first block). One thread: where threads take the chunks the scan is faster than this.
-SCAN_STEP_S = (6.0e-5, 1.4e-5)
-SCAN_L2_BATCH, SCAN_STEP_S_PAST_L2 = 256, 1.5e-5
-SCAN_COLD_COMPILE_S = 40.0
+SCAN_COLD_COMPILE_S = 27.0
+RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 50.0
+# auto compiles where the estimated time saved is at least this many cold compiles: the margin
+# for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
+# inductor cache makes a compile 4-6 s, so a run that compiles gains more than estimated.
+AUTO_MARGIN = 1.5
 
 # How inductor builds the scan (rnnctl.sim.scan adds its cache mark). cpp_wrapper: the wrapper
 # around the kernels (the scan's loop over a block's steps, the buffers, the kernel calls) in C++.
@@ -158,30 +170,96 @@ def normalize_setting(setting: str | bool) -> str:
     return s
 
 
-def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[str, str]:
+def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None = None) -> float:
+    """Estimated seconds per step of ``batch`` biped rollouts (float64) in ``mode`` ("eager",
+    "step" or "scan") on ``threads`` threads (for the scan: the threads taking its chunks, of
+    at most ``chunk`` rollouts, default SCAN_CHUNK), from the fitted constants above."""
+    from .scan import SCAN_CHUNK, scan_chunk_size, scan_chunks  # (scan imports this module)
+
+    def gain(n: int) -> float:
+        return 1.0 + THREAD_GAIN * (max(1, n) - 1)
+
+    def linear(a: float, b: float, b_past: float, rollouts: int) -> float:
+        return a + b * min(rollouts, L2_BATCH) + b_past * max(0, rollouts - L2_BATCH)
+
+    if mode == "eager":
+        return linear(*EAGER_STEP_S, EAGER_STEP_S_PAST_L2, batch) / gain(threads)
+    if mode == "step":
+        return linear(*COMPILED_STEP_S, COMPILED_STEP_S_PAST_L2, batch)  # one thread (two were slower)
+    if mode == "scan":
+        chunk = SCAN_CHUNK if chunk is None else chunk
+        n = scan_chunks(batch, chunk)
+        per_chunk = linear(*SCAN_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk))
+        return n * per_chunk / gain(min(threads, n))
+    raise ValueError(f"mode must be eager, step or scan, got {mode!r}")
+
+
+def cold_compile_s(mode: str, robot=None) -> float:
+    """The estimated cold compile (s) of the compiled ``mode`` ("step" or "scan") for ``robot``
+    (a RobotModel; None: the biped)."""
+    from ..robots.biped import BipedModel
+
+    if robot is None or isinstance(robot, BipedModel):
+        return SCAN_COLD_COMPILE_S if mode == "scan" else COLD_COMPILE_S
+    base = RIGID_SCAN_COLD_COMPILE_S if mode == "scan" else RIGID_COLD_COMPILE_S
+    return base * max(1.0, (int(getattr(robot, "n", 7)) / 7) ** 2)
+
+
+def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu", threads: int = 1,
+                scan_threads: int | None = None, robot=None, chunk: int | None = None) -> tuple[str, str]:
     """How to run ``batch`` rollouts x ``steps`` steps: "eager", "step" (the compiled step) or
     "scan" (rnnctl.sim.scan), and why (one phrase).
 
     "true", "false" and "scan" are obeyed (they still fall back to eager where compiling
-    cannot work, see :func:`simulate`'s ``compile``); "auto" takes, on the CPU, the faster of the
-    two compiled paths by the measured costs above, and only where the time it saves over
-    eager is more than twice its cold compile.
+    cannot work, see :func:`simulate`'s ``compile``). "auto" takes, on the CPU, the compiled
+    path that ends soonest, its cold compile included, among those whose estimated saving over
+    eager is at least AUTO_MARGIN cold compiles (:func:`estimate_step_s`, :func:`cold_compile_s`).
+    threads: the eager run's intra-op threads; scan_threads: the threads that would take the
+    scan's chunks (default: threads); robot: the RobotModel (its cold compile); chunk: the
+    scan's sim.scan_chunk (None: SCAN_CHUNK). The step costs are the biped's: for a heavier
+    robot both eager and compiled steps cost more, so its saving is underestimated (auto is
+    then only more careful).
     """
     s = normalize_setting(setting)
     if s != "auto":
         return {"true": "step", "false": "eager", "scan": "scan"}[s], f"sim.compile={s}"
     if str(device).split(":")[0] != "cpu":
         return "eager", "auto: compiled loop measured on the CPU only"
-    eager = steps * (EAGER_STEP_S[0] + EAGER_STEP_S[1] * batch)
-    per_rollout = SCAN_STEP_S[1] * min(batch, SCAN_L2_BATCH) + SCAN_STEP_S_PAST_L2 * max(0, batch - SCAN_L2_BATCH)
-    options = {"scan": (steps * (SCAN_STEP_S[0] + per_rollout), SCAN_COLD_COMPILE_S)}
-    if batch <= AUTO_MAX_BATCH:  # above, the compiled step is no faster than eager
-        options["step"] = (steps * (COMPILED_STEP_S[0] + COMPILED_STEP_S[1] * batch), COLD_COMPILE_S)
-    paying = {m: run + cold for m, (run, cold) in options.items() if eager - run > 2 * cold}
+    eager = steps * estimate_step_s("eager", batch, threads)
+    options = {"scan": steps * estimate_step_s("scan", batch, threads if scan_threads is None else scan_threads,
+                                               chunk),
+               "step": steps * estimate_step_s("step", batch)}
+    if threads > 1:  # the compiled step is measured on one thread (on two it was slower: README, Speed)
+        del options["step"]
+    cold = {m: cold_compile_s(m, robot) for m in options}
+    paying = {m: run + cold[m] for m, run in options.items() if eager - run >= AUTO_MARGIN * cold[m]}
     if paying:
         mode = min(paying, key=paying.get)
-        return mode, f"auto: the compiled {mode} saves about {eager - options[mode][0]:.0f} s of {eager:.0f} s"
-    return "eager", f"auto: a compile (~{COLD_COMPILE_S:.0f} s cold or more) would not pay for {batch} x {steps} steps"
+        return mode, f"auto: the compiled {mode} saves about {eager - options[mode]:.0f} s of {eager:.0f} s"
+    return "eager", (f"auto: a compile (~{min(cold.values()):.0f} s cold or more) would not pay for "
+                     f"{batch} x {steps} steps")
+
+
+def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: int, device: str = "cpu",
+             robot=None, chunk: int | None = None, concurrent_jobs: int = 1) -> tuple[str, str, int]:
+    """How simulate runs: (mode, why, threads), mode and why from :func:`choose_mode`, threads
+    the eager step's intra-op threads or, for the scan, the threads taking its chunks
+    (rnnctl.sim.threads.choose_threads under the ``threads`` setting; None: torch's own count).
+    The app calls it for its header with what it passes to simulate, so both agree."""
+    from .scan import SCAN_CHUNK, scan_chunks
+    from .threads import choose_threads
+
+    chunk = SCAN_CHUNK if chunk is None else chunk
+    n_chunks = scan_chunks(batch, chunk)
+    if threads is None:
+        eager_threads = scan_threads = torch.get_num_threads()
+    else:
+        eager_threads = choose_threads(threads, batch, concurrent_jobs)
+        scan_threads = choose_threads(threads, batch, concurrent_jobs, chunks=n_chunks)
+    scan_threads = min(scan_threads, n_chunks)  # no more threads than chunks
+    mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
+                            robot=robot, chunk=chunk)
+    return mode, why, scan_threads if mode == "scan" else eager_threads
 
 
 def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:
@@ -330,11 +408,13 @@ class Stepper:
     finding a compiler, the first call), 0 eager.
     """
 
-    def __init__(self, loop: ClosedLoop, setting: str | bool, steps: int, verbose: bool = False):
+    def __init__(self, loop: ClosedLoop, setting: str | bool, steps: int, verbose: bool = False,
+                 plan: tuple[str, str] | None = None):
+        """plan: (mode, why) decided already (simulate's plan_run); None: choose_mode's, on one thread."""
         t0 = time.perf_counter()
         self.loop, self._compiled, self._setup_s = loop, None, 0.0
         device = loop.model.device.type
-        mode, why = choose_mode(setting, loop.batch, steps, device)
+        mode, why = plan if plan is not None else choose_mode(setting, loop.batch, steps, device, robot=loop.model)
         if mode != "step":  # eager, or the driver scans blocks (rnnctl.sim.scan) and steps the rest eagerly
             return
         problem = loop_problem(loop)

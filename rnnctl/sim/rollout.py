@@ -23,11 +23,11 @@ from torch import Tensor
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
 from ..robots.base import RobotModel
-from .compiled import Stepper, choose_mode, normalize_setting, warn
+from .compiled import Stepper, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import SCAN_CHUNK, make_scan, scan_chunks
+from .scan import SCAN_CHUNK, make_scan
 from .threads import choose_threads
 from .trajectory import Trajectory
 
@@ -54,7 +54,8 @@ class RolloutResult:
     threads: torch's intra-op threads during the run (read back); with the scan, the threads
         that took its chunks (each chunk's kernels on one).
     scan_chunk: the scan's rollouts per call of its compiled program (the batch when it
-        ran in one piece); None without the scan.
+        ran in one piece; with chunks, their size, at most the scan_chunk asked for); None
+        without the scan.
     """
 
     times: Tensor
@@ -158,6 +159,7 @@ def simulate(
     compile: str | bool = "auto",
     threads: str | int | None = "auto",
     scan_chunk: int | None = None,
+    concurrent_jobs: int = 1,
     **loop_options,
 ) -> RolloutResult:
     """Run B closed-loop rollouts for ``steps`` steps of ``controller.dt``.
@@ -202,10 +204,15 @@ def simulate(
             With the scan, the threads take whole chunks of rollouts (below) and each
             chunk's kernels run on one intra-op thread; "auto" then takes one thread per free
             core from two chunks on.
-        scan_chunk: rollouts per call of the compiled scan (rnnctl.sim.scan): a larger batch
-            runs in chunks of this many through one compiled program (None: SCAN_CHUNK, the
-            measured best; 0: the whole batch at once). Only with the scan.
+        scan_chunk: the most rollouts per call of the compiled scan (rnnctl.sim.scan): a
+            larger batch runs in as few chunks as that allows, of equal size, through one
+            compiled program (None: SCAN_CHUNK, the measured best; 0: the whole batch at
+            once). Only with the scan.
+        concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
+            which "auto" threads share the cores.
     """
+    if not isinstance(concurrent_jobs, int) or isinstance(concurrent_jobs, bool) or concurrent_jobs < 1:
+        raise ValueError(f"concurrent_jobs must be a positive integer, got {concurrent_jobs!r}")
     if scan_chunk is not None and not (isinstance(scan_chunk, int) and not isinstance(scan_chunk, bool)
                                        and scan_chunk >= 0):
         raise ValueError(f"scan_chunk must be an integer >= 0 (0: the whole batch at once) or None, got {scan_chunk!r}")
@@ -247,20 +254,25 @@ def simulate(
             loop_options["seeds"] = list(seeds)
         loop = ClosedLoop(model, controller, ref, batch, faults, compensator, need_d="d" in record, **loop_options)
     B = loop.batch
+    scan_chunk = SCAN_CHUNK if scan_chunk is None else scan_chunk
+    k0 = int(start_state.get("k", 0)) if isinstance(start_state, dict) else 0
+    # (auto with MuJoCo as the plant: eager, nothing to compile around it; true and scan say why not)
+    setting = "false" if loop.plant is not None and normalize_setting(compile) == "auto" else compile
+    plan = plan_run(setting, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
+                    concurrent_jobs)
     caller_threads = torch.get_num_threads()
     if threads is not None:
-        torch.set_num_threads(choose_threads(threads, B))
+        torch.set_num_threads(plan[2] if plan[0] != "scan" else choose_threads(threads, B, concurrent_jobs))
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile, record_dtype, threads,
-                      SCAN_CHUNK if scan_chunk is None else scan_chunk)
+                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-           on_checkpoint, start_state, compile, record_dtype=None, threads=None, scan_chunk=0) -> RolloutResult:
-    """simulate's loop over the steps, with the thread count set."""
+           on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk) -> RolloutResult:
+    """simulate's loop over the steps, with the eager thread count set; plan: plan_run's."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
     state = loop.init_state(theta0)
@@ -281,15 +293,14 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
 
     bar = _progress_bar(steps, k0, progress)
     t_start = time.perf_counter()
-    step = Stepper(loop, compile, steps - k0, verbose=not bar.disable)
+    mode, why, plan_threads = plan
+    step = Stepper(loop, compile, steps - k0, verbose=not bar.disable, plan=(mode, why))
     checkpointing = bool(checkpoint_every) and on_checkpoint is not None
     scan = None
-    if choose_mode(compile, B, steps - k0, loop.model.device.type)[0] == "scan":
+    if mode == "scan":
         # Threads over the chunks, each chunk's kernels on one intra-op thread (set before the
         # compile: inductor writes its kernels for the thread count it sees).
-        chunks = scan_chunks(B, scan_chunk)
-        workers = torch.get_num_threads() if threads is None else \
-            choose_threads(threads, B, chunks=chunks)
+        workers = plan_threads
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),

@@ -132,6 +132,14 @@ def scan_chunks(batch: int, chunk: int) -> int:
     return 1 if not chunk or chunk >= batch else -(-batch // chunk)
 
 
+def scan_chunk_size(batch: int, chunk: int) -> int:
+    """The rollouts in each of those chunks: at most ``chunk``, as even as the count allows
+    (33 rollouts in chunks of at most 32: two of 17, the second padded by one rollout, rather
+    than 32 and 1 padded to 32, which would compute 64)."""
+    n = scan_chunks(batch, chunk)
+    return batch if n == 1 else -(-batch // n)
+
+
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
               workers: int = 1) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
@@ -160,8 +168,9 @@ class ScanBlock:
     checkpoint or another block can follow). The first call compiles (``compile_s``: that call,
     its K steps included, and setting up dynamo).
 
-    chunk: rollouts per call of the compiled program (0 or >= B: the whole batch at once). A
-    batch of more is cut into chunks of ``chunk`` rollouts, each its own
+    chunk: the most rollouts per call of the compiled program (0 or >= B: the whole batch at
+    once). A batch of more is cut into as few chunks as that allows, of equal size
+    (:func:`scan_chunk_size`; ``self.chunk``), each its own
     :meth:`ClosedLoop.select` and carry slice, all through the same compiled program (the loop
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
@@ -226,12 +235,12 @@ class ScanBlock:
     def _split(loop: ClosedLoop, chunk: int) -> list:
         """(index or None, loop, rollouts it holds, constants) per chunk."""
         B, comp = loop.batch, loop.compensator
-        if not chunk or chunk >= B:
+        if scan_chunks(B, chunk) == 1:
             return [(None, _traceable(loop), B, _Constants(comp) if comp is not None else None)]
-        parts = []
-        for lo in range(0, B, chunk):
-            real = min(chunk, B - lo)
-            idx = torch.arange(lo, lo + chunk).clamp(max=B - 1)  # padded with the last rollout
+        size, parts = scan_chunk_size(B, chunk), []
+        for lo in range(0, B, size):
+            real = min(size, B - lo)
+            idx = torch.arange(lo, lo + size).clamp(max=B - 1)  # padded with the last rollout
             part = _traceable(loop.select(idx))
             part.compensator = None  # the scan carries the networks' state itself (and no copy of it)
             idx = idx.to(loop.model.device)
