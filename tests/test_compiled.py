@@ -273,6 +273,52 @@ def test_the_vector_isa_probe_runs_once_in_the_background():
 
 @pytest.mark.slow
 @needs_compiler
+class _FakeBuilder:
+    """A stand-in for inductor's CppBuilder: build() notes its thread and, for the two compiles,
+    waits at a barrier that only two builds running at once pass."""
+
+    def __init__(self, path, barrier=None, log=None):
+        self.path, self.barrier, self.log = str(path), barrier, log
+
+    def get_target_file_path(self):
+        return self.path
+
+    def build(self):
+        import threading
+
+        if self.barrier is not None:
+            self.barrier.wait(timeout=10)  # BrokenBarrierError unless the other compile runs meanwhile
+        self.log.append((os.path.basename(self.path), threading.get_ident()))
+        open(self.path, "w").close()
+
+
+def test_the_two_cpp_files_compile_at_once_then_link(tmp_path, monkeypatch):
+    """parallel_cpp_build: inductor's build worker is replaced while it lasts (and restored);
+    the wrapper's and the kernels' compiles of a three-step build run at the same time (a
+    barrier of two would break otherwise), the link after both; a built file is not rebuilt."""
+    import threading
+
+    from torch._inductor import codecache
+
+    monkeypatch.setattr(compiled, "usable_cores", lambda: 2)  # (on one core it leaves inductor's worker)
+    original = codecache._worker_compile_cpp
+    with compiled.parallel_cpp_build():
+        assert codecache._worker_compile_cpp is compiled._compile_two_then_link
+    assert codecache._worker_compile_cpp is original
+    log, barrier = [], threading.Barrier(2)
+    three = [_FakeBuilder(tmp_path / "main.o", barrier, log), _FakeBuilder(tmp_path / "kernels.o", barrier, log),
+             _FakeBuilder(tmp_path / "lib.so", None, log)]
+    compiled._compile_two_then_link(str(tmp_path / "lock"), three)
+    assert sorted(n for n, _ in log[:2]) == ["kernels.o", "main.o"] and log[2][0] == "lib.so"
+    assert log[0][1] != log[1][1]  # two threads
+    log.clear()
+    compiled._compile_two_then_link(str(tmp_path / "lock"), three)  # all built: nothing runs
+    assert log == []
+    one = [_FakeBuilder(tmp_path / "header.gch", None, log)]
+    compiled._compile_two_then_link(str(tmp_path / "lock"), one)  # any other build: as inductor's own
+    assert [n for n, _ in log] == ["header.gch"]
+
+
 def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
     """A compiled run stopped at a checkpoint and resumed (compiled again) ends where the
     uninterrupted compiled run ends: the compensator's state crosses the compiled boundary."""

@@ -42,6 +42,7 @@ from dataclasses import fields
 import torch
 
 from .loop import ClosedLoop, LoopState, StepSignals
+from .threads import choose_threads, usable_cores
 
 COMPILE_SETTINGS = ("auto", "true", "false", "scan")  # scan: rnnctl.sim.scan (experimental)
 
@@ -87,6 +88,54 @@ AUTO_MARGIN = 1.5
 # cent (README, Speed).
 BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
                  "aot_inductor.compile_wrapper_opt_level": "O2"}
+
+
+@contextlib.contextmanager
+def parallel_cpp_build():
+    """While inductor builds a program as two C++ files (BUILD_OPTIONS): compile both at once,
+    then link, instead of one after the other (inductor's own worker, torch 2.13). GCC on the
+    wrapper and on the kernels takes most of a cold compile, and the two files take about as
+    long each, so on two cores this shortens the build by close to the shorter one's time. Does
+    nothing where inductor's worker is not there (another torch) or only one core is usable.
+    Process-wide while it lasts: the scan's first call, which runs alone (ScanBlock)."""
+    try:
+        from torch._inductor import codecache
+
+        original = codecache._worker_compile_cpp
+    except (ImportError, AttributeError):
+        original = None
+    if original is None or usable_cores() < 2:
+        yield
+        return
+    codecache._worker_compile_cpp = _compile_two_then_link
+    try:
+        yield
+    finally:
+        codecache._worker_compile_cpp = original
+
+
+def _compile_two_then_link(lock_path: str, builders) -> None:
+    """inductor's build worker (the lock, then each builder whose output is not there yet),
+    with the two compiles of a (wrapper, kernels, linker) build in two threads (GCC runs as
+    child processes: the threads only wait)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    from torch._inductor.codecache import LOCK_TIMEOUT
+    from torch.utils._filelock import FileLock
+
+    def build(builder) -> None:
+        if not os.path.exists(builder.get_target_file_path()):
+            builder.build()
+
+    with FileLock(lock_path, timeout=LOCK_TIMEOUT):
+        if len(builders) == 3:
+            with ThreadPoolExecutor(2, thread_name_prefix="rnnctl-cxx") as pool:
+                list(pool.map(build, builders[:2]))  # (re-raises a failed compile)
+            build(builders[2])
+        else:
+            for builder in builders:
+                build(builder)
 
 
 def inductor_options(wanted: dict) -> dict:
@@ -247,7 +296,6 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
     (rnnctl.sim.threads.choose_threads under the ``threads`` setting; None: torch's own count).
     The app calls it for its header with what it passes to simulate, so both agree."""
     from .scan import SCAN_CHUNK, scan_chunks
-    from .threads import choose_threads
 
     chunk = SCAN_CHUNK if chunk is None else chunk
     n_chunks = scan_chunks(batch, chunk)

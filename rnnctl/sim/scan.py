@@ -50,7 +50,7 @@ from torch import Tensor
 
 from ..control.compensator import RNNCompensator
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, inductor_options, pack_state,
-                       prefetch_vec_isa, unpack_state)
+                       parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
@@ -272,7 +272,11 @@ class ScanBlock:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
-            first = [] if self.warm else [part(0)]  # alone: the first call compiles, which must not race
+            if self.warm:
+                first = []
+            else:  # alone: the first call compiles, which must not race
+                with parallel_cpp_build():
+                    first = [part(0)]
             rest = range(len(first), len(self._parts))
             if self.workers > 1 and len(rest) > 1:
                 with ThreadPoolExecutor(self.workers) as pool:
