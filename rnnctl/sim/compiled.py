@@ -21,7 +21,7 @@ outputs/reference/ have the numbers): a compile takes tens of seconds with an em
 cache and about 5 s once the cache holds it (the graph does not depend on the run's length, so
 any later run of the same batch size and configuration hits it). The compiled step removes the
 eager step's per-operation cost but is called once per step; the scan (rnnctl.sim.scan) also
-removes most of that per-call cost, and compiles a little longer. So ``sim.compile=auto``
+removes most of that per-call cost, and compiles about as long. So ``sim.compile=auto``
 estimates each path's run time (:func:`estimate_step_s`, on the threads the run would get) and
 cold compile (:func:`cold_compile_s`, by robot), and takes the compiled path that ends soonest
 among those whose estimated saving over eager is at least AUTO_MARGIN cold compiles
@@ -68,11 +68,11 @@ THREAD_GAIN = 0.65
 # rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
 # (unmeasured: its code grows with the joint pairs).
 COLD_COMPILE_S = 22.0
-SCAN_COLD_COMPILE_S = 27.0
-RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 50.0
+SCAN_COLD_COMPILE_S = 22.0
+RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 40.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
-# inductor cache makes a compile 4-6 s, so a run that compiles gains more than estimated.
+# inductor cache makes a compile a few seconds, so a run that compiles gains more than estimated.
 AUTO_MARGIN = 1.5
 
 # How inductor builds the scan (rnnctl.sim.scan adds its cache mark). cpp_wrapper: the wrapper

@@ -19,7 +19,8 @@ inductor's kernels release the GIL and the chunks share nothing but the end of t
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
 (outputs/reference/scan_chunks.md). A configuration compiled once is loaded from inductor's
 on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
-(:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS). Cold and warm compile times:
+(:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
+(rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
 benchmarks/compile_times.py, outputs/reference/compile_times.md.
 
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
