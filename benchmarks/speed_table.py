@@ -1,15 +1,17 @@
 """The README's speed tables, measured by bench_rollout.py and pasted between its markers.
 
-    python benchmarks/speed_table.py            # measure (about 15 minutes on 2 cores) and paste
+    python benchmarks/speed_table.py            # measure (about 25 minutes on 2 cores) and paste
     python benchmarks/speed_table.py --print    # measure and print, README untouched
     python benchmarks/speed_table.py --paste    # paste the last measurement (outputs/reference/speed.md)
     python benchmarks/speed_table.py --mujoco   # the MuJoCo plant's table (the Panda; about 5 minutes)
 
 Measures, each in its own process (bench_rollout's workers): the closed loop eager with 1 and
-2 intra-op threads and compiled with 1 thread, float64 and float32, B = 1..4096 x 1000
-steps; the compile time with an empty inductor cache (a first run) and with the cache that
-run left (a second run); and the same loop while two other processes keep both cores busy.
-Keep the machine otherwise idle while it runs.
+2 intra-op threads, the compiled step with 1 thread, and the compiled scan (sim.compile=scan)
+with 1 thread and, where the batch makes two chunks or more, 2 threads taking the chunks,
+float64 and float32, B = 1..4096 x 1000 steps; the compiled step's compile time with an empty
+inductor cache (a first run) and with the cache that run left (a second run; the scan's are
+benchmarks/compile_times.py's); and the same loop while two other processes keep both cores
+busy. Keep the machine otherwise idle while it runs.
 
 ``--mujoco`` measures instead, on the Franka Panda (``--robot panda``), the closed loop with the
 torch plant (Eq. 11) and with MuJoCo as the plant, and each plant alone, B = 1, 16, 1024 x 1000
@@ -29,15 +31,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import _run_isolated  # noqa: E402
 
+from rnnctl.sim.scan import SCAN_CHUNK, scan_chunks  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 BATCHES = (1, 16, 256, 1024, 4096)
 STEPS = 1000
 BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
 MJ_BEGIN, MJ_END = "<!-- mujoco-speed:begin -->", "<!-- mujoco-speed:end -->"
-# An independent JAX/XLA implementation of the same loop on the same machine (issue #12):
-# rollout-steps/s, compile time (6-9 s) excluded.
-ANCHOR = {"float64": {1: 45_000, 16: 171_000, 256: 264_000, 1024: 277_000, 4096: 261_000},
-          "float32": {1: 54_000, 16: 236_000, 256: 506_000, 1024: 469_000}}
 
 
 def measure(what, B, steps, dtype, threads, cold=False, cache_dir=None):
@@ -90,6 +90,9 @@ def main(argv=None) -> int:
             for threads in (1, 2):
                 res[dtype, B, "eager", threads] = measure("closed_loop", B, STEPS, dtype, threads)
             res[dtype, B, "compiled", 1] = measure("closed_loop_compiled", B, STEPS, dtype, 1)
+            res[dtype, B, "scan", 1] = measure("closed_loop_scan", B, STEPS, dtype, 1)
+            if scan_chunks(B, SCAN_CHUNK) >= 2:
+                res[dtype, B, "scan", 2] = measure("closed_loop_scan", B, STEPS, dtype, 2)
     # --- a busy machine: two other processes spinning on the two cores
     busy: dict = {}
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
@@ -98,6 +101,7 @@ def main(argv=None) -> int:
             busy[B, "eager", 1] = measure("closed_loop", B, 300, "float64", 1)
             busy[B, "eager", 2] = measure("closed_loop", B, 100, "float64", 2)
             busy[B, "compiled", 1] = measure("closed_loop_compiled", B, 300, "float64", 1)
+            busy[B, "scan", 1] = measure("closed_loop_scan", B, 300, "float64", 1)
     finally:
         for p in spinners:
             p.kill()
@@ -108,24 +112,29 @@ def main(argv=None) -> int:
     today = datetime.date.today().isoformat()
     lines.append(f"Measured by `python benchmarks/speed_table.py` on {today}: {platform.machine()}, "
                  f"{os.cpu_count()} cores, torch {_torch_version()}; rollout-steps per second over "
-                 f"{STEPS} steps (compiled: over the steps after the first), each in its own process.")
+                 f"{STEPS} steps (the compiled step: over the steps after the first; the scan: after its first "
+                 "block of 100, which compiles), each in its own process; the scan's 2 threads take its chunks of "
+                 f"at most {SCAN_CHUNK} rollouts (-: one chunk). The XLA anchor's rates are in the side-by-side "
+                 "table below.")
     lines.append("")
     for dtype in ("float64", "float32"):
         lines.append(f"**{dtype}**")
         lines.append("")
-        lines.append("| B | eager, 1 thread | eager, 2 threads | compiled, 1 thread | compile s | best | "
-                     "s per 1000 steps (best) | peak MB (best) | XLA anchor |")
+        lines.append("| B | eager, 1 thread | eager, 2 threads | compiled step, 1 thread (compile s) | "
+                     "scan, 1 thread (compile s) | scan, 2 threads | best | s per 1000 steps (best) | peak MB (best) |")
         lines.append("|---|---|---|---|---|---|---|---|---|")
         for B in a.batch:
             e1, e2, c1 = res[dtype, B, "eager", 1], res[dtype, B, "eager", 2], res[dtype, B, "compiled", 1]
-            best_name, best = max((("eager 1", e1), ("eager 2", e2), ("compiled", c1)), key=lambda t: rate(t[1]))
-            anchor = ANCHOR[dtype].get(B)
-            lines.append(f"| {B} | {fmt(rate(e1))} | {fmt(rate(e2))} | {fmt(rate(c1))} | {c1['compile_s']:.1f} | "
-                         f"{fmt(rate(best))} ({best_name}) | {B * 1000 / rate(best):.3g} | {best['peak_rss_mb']:.0f} | "
-                         f"{fmt(anchor) if anchor else '-'} |")
+            s1, s2 = res[dtype, B, "scan", 1], res.get((dtype, B, "scan", 2))
+            rows = [("eager 1", e1), ("eager 2", e2), ("compiled", c1), ("scan 1", s1)] + \
+                ([("scan 2", s2)] if s2 else [])
+            best_name, best = max(rows, key=lambda t: rate(t[1]))
+            lines.append(f"| {B} | {fmt(rate(e1))} | {fmt(rate(e2))} | {fmt(rate(c1))} ({c1['compile_s']:.1f}) | "
+                         f"{fmt(rate(s1))} ({s1['compile_s']:.1f}) | {fmt(rate(s2)) if s2 else '-'} | "
+                         f"{fmt(rate(best))} ({best_name}) | {B * 1000 / rate(best):.3g} | {best['peak_rss_mb']:.0f} |")
         lines.append("")
-    lines.append("Compile time (float64, 1 thread, `compile_s`: importing inductor, finding the compiler, "
-                 "tracing and building the step):")
+    lines.append("The compiled step's compile time (float64, 1 thread, `compile_s`: importing inductor, finding "
+                 "the compiler, tracing and building the step):")
     lines.append("")
     lines.append("| B | first run (100 steps, empty inductor cache) | second run (300 steps, the cache the first left) |")
     lines.append("|---|---|---|")
@@ -135,11 +144,11 @@ def main(argv=None) -> int:
     lines.append("While two other processes keep both cores busy (float64; eager 2 threads over 100 steps, the "
                  "others over 300):")
     lines.append("")
-    lines.append("| B | eager, 1 thread | eager, 2 threads | compiled, 1 thread |")
-    lines.append("|---|---|---|---|")
+    lines.append("| B | eager, 1 thread | eager, 2 threads | compiled step, 1 thread | scan, 1 thread |")
+    lines.append("|---|---|---|---|---|")
     for B in (1, 16, 256, 1024):
         lines.append(f"| {B} | {fmt(rate(busy[B, 'eager', 1]))} | {fmt(rate(busy[B, 'eager', 2]))} | "
-                     f"{fmt(rate(busy[B, 'compiled', 1]))} |")
+                     f"{fmt(rate(busy[B, 'compiled', 1]))} | {fmt(rate(busy[B, 'scan', 1]))} |")
     text = "\n".join(lines) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
