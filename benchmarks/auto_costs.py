@@ -95,7 +95,7 @@ def fit(records: list[dict]) -> dict:
     # the pairs where sim.threads=auto takes two threads: the scan from two chunks, eager from
     # MIN_BATCH_FOR_THREADS rollouts
     gains = [one[k] / t - 1.0 for k, t in two.items() if k in one and
-             (scan_chunks(k[1], SCAN_CHUNK) >= 2 if k[0] == "closed_loop_scan" else k[1] >= MIN_BATCH_FOR_THREADS)]
+             (scan_chunks(k[1], SCAN_CHUNK, 2) >= 2 if k[0] == "closed_loop_scan" else k[1] >= MIN_BATCH_FOR_THREADS)]
     out["thread_gain"] = statistics.median(gains) if gains else None
     return out
 

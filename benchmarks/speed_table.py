@@ -91,7 +91,7 @@ def main(argv=None) -> int:
                 res[dtype, B, "eager", threads] = measure("closed_loop", B, STEPS, dtype, threads)
             res[dtype, B, "compiled", 1] = measure("closed_loop_compiled", B, STEPS, dtype, 1)
             res[dtype, B, "scan", 1] = measure("closed_loop_scan", B, STEPS, dtype, 1)
-            if scan_chunks(B, SCAN_CHUNK) >= 2:
+            if scan_chunks(B, SCAN_CHUNK, 2) >= 2:
                 res[dtype, B, "scan", 2] = measure("closed_loop_scan", B, STEPS, dtype, 2)
     # --- a busy machine: two other processes spinning on the two cores
     busy: dict = {}

@@ -76,7 +76,7 @@ def measure(cases, a, py) -> list[dict]:
             _show(r, a.json)
             records.append(r)
             for what, threads in ROWS:
-                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, SCAN_CHUNK) < 2:
+                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, SCAN_CHUNK, 2) < 2:
                     continue
                 r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
                 r.update(rnnctl_threads=threads, round=rnd)

@@ -145,7 +145,10 @@ def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch
     monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: None)
     assert [scan_module.scan_chunk_size(b, 32) for b in (1, 32, 33, 64, 65, 1000, 1024)] == [1, 32, 17, 32, 22, 32, 32]
     assert [scan_module.scan_chunks(b, 32) for b in (1, 32, 33, 64, 65, 1000, 1024)] == [1, 1, 2, 2, 3, 32, 32]
-    assert scan_module.scan_chunk_size(33, 0) == 33 and scan_module.scan_chunks(33, 0) == 1
+    assert scan_module.scan_chunk_size(33, 0) == 33 and scan_module.scan_chunks(33, 0, cores=2) == 1
+    # fewer chunks than cores: cut further, one a core, down to SCAN_SPLIT_MIN (8) rollouts
+    assert [scan_module.scan_chunks(b, 32, cores=2) for b in (1, 15, 16, 32, 33, 1024)] == [1, 1, 2, 2, 2, 32]
+    assert scan_module.scan_chunk_size(32, 32, cores=2) == 16 and scan_module.scan_chunks(64, 32, cores=8) == 8
     model, ctl = biped_and_pd()
     gains = torch.linspace(1.0, 2.0, 33, dtype=torch.float64)
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 33, FaultSet([make_fault("sensor", bias=gains)], 33))
@@ -154,6 +157,8 @@ def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch
     (i0, _, n0, _), (i1, part1, n1, _) = scan._parts
     assert (n0, n1) == (17, 16) and i0.tolist() == list(range(17)) and i1.tolist() == list(range(17, 33)) + [32]
     assert torch.equal(part1.faults.faults[0]._bias, gains[i1])  # the chunk's own rollouts' faults
+    two = ScanBlock(loop.select(torch.arange(32)), 8, chunk=32, workers=2)  # 32 on two threads: 16 each
+    assert two.chunk == 16 and [p[2] for p in two._parts] == [16, 16] and two.workers == 2
 
 
 def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):

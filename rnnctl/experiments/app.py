@@ -63,7 +63,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     mode, _, threads = plan_run("false" if batch.plant is not None else cfg.sim.compile, cfg.sim.threads, batch.size,
                                 steps - (start_state or {}).get("k", 0), batch.model.device.type, batch.model, chunk,
                                 concurrent_jobs)
-    chunks = scan_chunks(batch.size, chunk) if mode == "scan" else None
+    chunks = scan_chunks(batch.size, chunk, threads) if mode == "scan" else None
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)
     ckpt_dir = out / "checkpoints"
@@ -80,7 +80,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     print(head + f"rnnctl: {cfg.experiment.name} (faults: {cfg.faults.name}{plant}): {batch.size} rollout(s) x {steps} steps of "
           f"{dt * 1e3:g} ms ({cfg.sim.dtype}, {batch.model.device}, {threads} thread(s), "
           f"{ {'eager': 'eager step', 'step': 'compiled step', 'scan': 'compiled scan'}[mode]}"
-          f"{f' in {chunks} chunks of {scan_chunk_size(batch.size, chunk)}' if chunks and chunks > 1 else ''}); "
+          f"{f' in {chunks} chunks of {scan_chunk_size(batch.size, chunk, threads)}' if chunks and chunks > 1 else ''}); "
           f"writing to {out}"
           + (f"; resuming at step {start_state['k']}" if start_state else ""))
     coarse = sampling_warning(cfg)

@@ -237,8 +237,8 @@ def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None =
         return linear(*COMPILED_STEP_S, COMPILED_STEP_S_PAST_L2, batch)  # one thread (two were slower)
     if mode == "scan":
         chunk = SCAN_CHUNK if chunk is None else chunk
-        n = scan_chunks(batch, chunk)
-        per_chunk = linear(*SCAN_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk))
+        n = scan_chunks(batch, chunk, threads)
+        per_chunk = linear(*SCAN_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
         return n * per_chunk / gain(min(threads, n))
     raise ValueError(f"mode must be eager, step or scan, got {mode!r}")
 
@@ -298,13 +298,12 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
     from .scan import SCAN_CHUNK, scan_chunks
 
     chunk = SCAN_CHUNK if chunk is None else chunk
-    n_chunks = scan_chunks(batch, chunk)
     if threads is None:
-        eager_threads = scan_threads = torch.get_num_threads()
+        eager_threads = cores = torch.get_num_threads()
     else:
         eager_threads = choose_threads(threads, batch, concurrent_jobs)
-        scan_threads = choose_threads(threads, batch, concurrent_jobs, chunks=n_chunks)
-    scan_threads = min(scan_threads, n_chunks)  # no more threads than chunks
+        cores = choose_threads(threads, batch, concurrent_jobs, chunks=batch)  # the scan's, at most one a rollout
+    scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
     mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
                             robot=robot, chunk=chunk)
     return mode, why, scan_threads if mode == "scan" else eager_threads

@@ -56,6 +56,10 @@ from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
+# A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
+# so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
+# times as fast as one chunk on one thread; the gain grows with the chunk).
+SCAN_SPLIT_MIN = 8
 # Inductor's on-disk graph cache passes over any graph holding a scan ("Can't cache
 # HigherOrderOperator: scan", torch 2.13) unless the scan is marked cacheable, so every run
 # compiled again from scratch. The mark is safe here: a graph's cache key holds the code of its
@@ -128,17 +132,22 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
     return getattr(sig, name).clone()
 
 
-def scan_chunks(batch: int, chunk: int) -> int:
-    """How many chunks ScanBlock cuts a batch into (chunk 0: the whole batch at once)."""
-    return 1 if not chunk or chunk >= batch else -(-batch // chunk)
+def scan_chunks(batch: int, chunk: int, cores: int = 1) -> int:
+    """How many chunks ScanBlock cuts a batch into: as few as chunks of at most ``chunk``
+    allow (chunk 0: the whole batch at once, whatever the cores), and, where that leaves
+    ``cores`` threads without a chunk, more, down to chunks of SCAN_SPLIT_MIN rollouts (so that
+    32 rollouts on two free cores run as two chunks of 16, one a thread)."""
+    if not chunk:
+        return 1
+    n = 1 if chunk >= batch else -(-batch // chunk)
+    return max(n, min(cores, batch // SCAN_SPLIT_MIN))
 
 
-def scan_chunk_size(batch: int, chunk: int) -> int:
-    """The rollouts in each of those chunks: at most ``chunk``, as even as the count allows
-    (33 rollouts in chunks of at most 32: two of 17, the second padded by one rollout, rather
-    than 32 and 1 padded to 32, which would compute 64)."""
-    n = scan_chunks(batch, chunk)
-    return batch if n == 1 else -(-batch // n)
+def scan_chunk_size(batch: int, chunk: int, cores: int = 1) -> int:
+    """The rollouts in each of those chunks, as even as the count allows (33 rollouts in chunks
+    of at most 32: two of 17, the second padded by one rollout, rather than 32 and 1 padded to
+    32, which would compute 64)."""
+    return -(-batch // scan_chunks(batch, chunk, cores))
 
 
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
@@ -169,9 +178,10 @@ class ScanBlock:
     checkpoint or another block can follow). The first call compiles (``compile_s``: that call,
     its K steps included, and setting up dynamo).
 
-    chunk: the most rollouts per call of the compiled program (0 or >= B: the whole batch at
-    once). A batch of more is cut into as few chunks as that allows, of equal size
-    (:func:`scan_chunk_size`; ``self.chunk``), each its own
+    chunk: the most rollouts per call of the compiled program (0: the whole batch at once). A
+    batch of more is cut into as few chunks as that allows, and a batch of fewer chunks than
+    ``workers`` into more, down to SCAN_SPLIT_MIN rollouts each, of equal size
+    (:func:`scan_chunks`, :func:`scan_chunk_size`; ``self.chunk``), each its own
     :meth:`ClosedLoop.select` and carry slice, all through the same compiled program (the loop
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
@@ -206,7 +216,7 @@ class ScanBlock:
         # What this loop does not produce (d unless asked for, alpha without a compensator) is
         # None, as in the eager StepSignals.
         self._sig = [n for n in (have if signals is None else signals) if n in have]
-        self._parts = self._split(loop, chunk)
+        self._parts = self._split(loop, chunk, workers)
         self.chunk, self.workers = self._parts[0][2], max(1, min(workers, len(self._parts)))
 
         names, sig, unpack = self._names, self._sig, self._unpack
@@ -233,12 +243,12 @@ class ScanBlock:
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
     @staticmethod
-    def _split(loop: ClosedLoop, chunk: int) -> list:
+    def _split(loop: ClosedLoop, chunk: int, workers: int) -> list:
         """(index or None, loop, rollouts it holds, constants) per chunk."""
         B, comp = loop.batch, loop.compensator
-        if scan_chunks(B, chunk) == 1:
+        if scan_chunks(B, chunk, workers) == 1:
             return [(None, _traceable(loop), B, _Constants(comp) if comp is not None else None)]
-        size, parts = scan_chunk_size(B, chunk), []
+        size, parts = scan_chunk_size(B, chunk, workers), []
         for lo in range(0, B, size):
             real = min(size, B - lo)
             idx = torch.arange(lo, lo + size).clamp(max=B - 1)  # padded with the last rollout
