@@ -94,14 +94,15 @@ BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
 def parallel_cpp_build():
     """While inductor builds a program as two C++ files (BUILD_OPTIONS): compile both at once,
     then link, instead of one after the other (inductor's own worker, torch 2.13). GCC on the
-    wrapper and on the kernels takes most of a cold compile, and the two files take about as
-    long each, so on two cores this shortens the build by close to the shorter one's time. Does
+    wrapper and on the kernels takes most of a cold compile, a good part of it on each file, so
+    on two cores this shortens the build by the shorter one's time (docs/speed.md). Does
     nothing where inductor's worker is not there (another torch) or only one core is usable.
     Process-wide while it lasts: the scan's first call, which runs alone (ScanBlock)."""
     try:
         from torch._inductor import codecache
 
         original = codecache._worker_compile_cpp
+        codecache.LOCK_TIMEOUT  # noqa: B018  (what _compile_two_then_link reads)
     except (ImportError, AttributeError):
         original = None
     if original is None or usable_cores() < 2:
