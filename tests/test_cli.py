@@ -47,6 +47,10 @@ def test_a_compiled_run_says_so_and_matches_the_eager_one(tmp_path):
         assert ("compiled step" if mode == "true" else "eager step") in p.stdout.splitlines()[0]
         timing = json.loads((tmp_path / mode / "timing.json").read_text())
         assert timing["compiled"] is (mode == "true") and (timing["compile_s"] > 0) is (mode == "true")
+        # the rate after the compile counts neither the compile's time nor the step it ran
+        assert timing["compile_steps"] == (1 if mode == "true" else 0)
+        assert timing["rollout_steps_per_s_after_compile"] == pytest.approx(
+            3 * (40 - timing["compile_steps"]) / (timing["wall_time_s"] - timing["compile_s"]))
         runs[mode] = json.loads((tmp_path / mode / "metrics.json").read_text())["rollouts"]
     assert len(runs["true"]) == len(runs["false"]) == 3  # PD and two PD+RNN seeds
     for a, b in zip(runs["true"], runs["false"]):

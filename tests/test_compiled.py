@@ -53,6 +53,7 @@ def test_compiled_equals_eager_case2():
     traces = dynamo_traces()
     comp, comp_c = run(B, case2_early(B), True, use_rnn=use)
     assert comp.compiled and not eager.compiled and comp.compile_s > 0
+    assert (comp.compile_steps, eager.compile_steps) == (1, 0)  # the compiling call ran one step
     # torch's own counter: dynamo traced a graph for this run (a 'compiled' flag alone proves nothing)
     assert counters["stats"]["unique_graphs"] > graphs
     # ... in one trace: no restart of dynamo's analysis over the shared gains (compiled._traceable)

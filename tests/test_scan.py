@@ -61,6 +61,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
                   threads=2)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
+    assert (scanned.compile_steps, eager.compile_steps) == (SCAN_BLOCK, 0)  # the compiling call ran a block
     assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
     # ... traced once: no restart of dynamo's analysis over the shared gains (compiled._traceable)
     assert dynamo_traces() == (traces[0] + 1, traces[1])

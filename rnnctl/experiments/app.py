@@ -109,11 +109,13 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     write_json(out / "timing.json", {"wall_time_s": res.wall_time, "batch": batch.size, "steps": steps,
                                      "plant": cfg.plant.kind,
                                      "torch_threads": res.threads, "compiled": res.compiled,
-                                     "compile_s": res.compile_s,
+                                     "compile_s": res.compile_s, "compile_steps": res.compile_steps,
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None,
-                                     # the same without the compile time (= the above when eager)
-                                     "rollout_steps_per_s_after_compile": batch.size * steps / (res.wall_time - res.compile_s)
-                                     if res.wall_time - res.compile_s > 0 else None})
+                                     # the same without the compile time and the steps run while compiling
+                                     # (= the above when eager)
+                                     "rollout_steps_per_s_after_compile":
+                                         batch.size * (steps - res.compile_steps) / (res.wall_time - res.compile_s)
+                                         if res.wall_time - res.compile_s > 0 else None})
     save_signals(out / "rollout.npz", res, batch.specs)
     if cfg.experiment.plots:
         from . import plots  # matplotlib only when figures are wanted

@@ -49,8 +49,10 @@ class RolloutResult:
     final_state: the LoopState after the last step (theta(steps), ...).
     dt: Ts (s); record_every: the recording stride (samples are k = 0, every, 2 every, ...).
     compiled: whether the step ran compiled (sim.compile); compile_s: s spent on compiling
-        (importing inductor, finding a C++ compiler, and the first step, which traces and
-        compiles; part of wall_time; 0 eager).
+        (importing inductor, finding a C++ compiler, and the first call, which traces and
+        compiles; part of wall_time; 0 eager); compile_steps: the steps that first call ran
+        (1 for the compiled step, a block of the scan's; 0 eager), so that the rate after the
+        compile is (steps - compile_steps) / (wall_time - compile_s).
     threads: torch's intra-op threads during the run (read back); with the scan, the threads
         that took its chunks (each chunk's kernels on one).
     scan_chunk: the scan's rollouts per call of its compiled program (the batch when it
@@ -72,6 +74,7 @@ class RolloutResult:
     compile_s: float = 0.0
     threads: int = 1
     scan_chunk: int | None = None
+    compile_steps: int = 0
 
 
 class _Recorder:
@@ -356,7 +359,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     compile_s = step.compile_s + (scan.compile_s if scan is not None else 0.0)
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
                          compiled, compile_s, scan.workers if scan is not None else torch.get_num_threads(),
-                         scan.chunk if scan is not None else None)
+                         scan.chunk if scan is not None else None,
+                         int(step.compiled) + (scan.block if scan is not None and scan.warm else 0))
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,
