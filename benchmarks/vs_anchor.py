@@ -124,8 +124,9 @@ def markdown(rows: list[dict], steps: int) -> str:
              f"rollout, {steps} steps, rollout-steps/s (compile times excluded), each measurement in its own process, "
              f"the anchor and rnnctl alternating, the median of {max(r['rounds'] for r in rows) if rows else 0} "
              "round(s); rnnctl's rows on the torch threads shown, the anchor as its "
-             "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into chunks "
-             "of rnnctl's SCAN_CHUNK rollouts; on 2 threads they take the chunks in turn (only where there are two "
+             "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into equal "
+             "chunks of at most rnnctl's SCAN_CHUNK rollouts, and on 2 threads a batch of one such chunk into two "
+             "(down to SCAN_SPLIT_MIN rollouts each); the threads take the chunks in turn (only where there are two "
              "or more). Compile s: the compiled step's first "
              "step, the scan's first block of 100 steps (inductor's cache warm where the configuration ran before).",
              "",
