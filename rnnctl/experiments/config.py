@@ -306,8 +306,9 @@ class SimConfig:
     # (experimental): blocks of 100 steps as one compiled scan each (rnnctl/sim/scan.py).
     compile: str = "auto"
     # the scan's most rollouts per call of its compiled program: a larger batch runs in as few
-    # equal chunks as that allows, one thread per free core taking them (null: the measured default,
-    # rnnctl/sim/scan.py; 0: the whole batch at once)
+    # equal chunks as that allows (a smaller one in one a free core, of 8 or more rollouts), one
+    # thread per free core taking them (null: the measured default, rnnctl/sim/scan.py; 0: the
+    # whole batch at once)
     scan_chunk: Optional[int] = None
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals

@@ -18,7 +18,8 @@ other processes put on the machine.
 
 The compiled scan (rnnctl.sim.scan) uses its threads otherwise: each takes whole chunks of
 rollouts, its kernels on one intra-op thread, and the threads meet only at the end of a block
-of 100 steps, so they pay from two chunks on (the same free-core rule caps them).
+of 100 steps, so they pay from two chunks on (the same free-core rule caps them); a batch of
+fewer chunks than free cores is cut into more, one a core (rnnctl.sim.scan.scan_chunks).
 """
 from __future__ import annotations
 
