@@ -150,6 +150,9 @@ def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch
     # fewer chunks than cores: cut further, one a core, down to SCAN_SPLIT_MIN (8) rollouts
     assert [scan_module.scan_chunks(b, 32, cores=2) for b in (1, 15, 16, 32, 33, 1024)] == [1, 1, 2, 2, 2, 32]
     assert scan_module.scan_chunk_size(32, 32, cores=2) == 16 and scan_module.scan_chunks(64, 32, cores=8) == 8
+    # on several cores a multiple of them, where chunks stay of 8 or more: 65 on two, 4 x 17
+    assert [scan_module.scan_chunks(b, 32, cores=2) for b in (65, 129, 1025)] == [4, 6, 34]
+    assert scan_module.scan_chunks(65, 32, cores=1) == 3 and scan_module.scan_chunks(17, 8, cores=2) == 3
     model, ctl = biped_and_pd()
     gains = torch.linspace(1.0, 2.0, 33, dtype=torch.float64)
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 33, FaultSet([make_fault("sensor", bias=gains)], 33))

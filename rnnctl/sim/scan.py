@@ -136,11 +136,14 @@ def scan_chunks(batch: int, chunk: int, cores: int = 1) -> int:
     """How many chunks ScanBlock cuts a batch into: as few as chunks of at most ``chunk``
     allow (chunk 0: the whole batch at once, whatever the cores), and, where that leaves
     ``cores`` threads without a chunk, more, down to chunks of SCAN_SPLIT_MIN rollouts (so that
-    32 rollouts on two free cores run as two chunks of 16, one a thread)."""
+    32 rollouts on two free cores run as two chunks of 16, one a thread); on several cores, a
+    multiple of them where the chunks stay that large (65 rollouts on two: four chunks of 17,
+    not three of 22, of which the last would run alone)."""
     if not chunk:
         return 1
-    n = 1 if chunk >= batch else -(-batch // chunk)
-    return max(n, min(cores, batch // SCAN_SPLIT_MIN))
+    n = max(1 if chunk >= batch else -(-batch // chunk), min(cores, batch // SCAN_SPLIT_MIN))
+    even = -(-n // cores) * cores  # a multiple of the cores: no core idles in the last round
+    return even if cores > 1 and batch // even >= SCAN_SPLIT_MIN else n
 
 
 def scan_chunk_size(batch: int, chunk: int, cores: int = 1) -> int:
