@@ -83,9 +83,9 @@ AUTO_MARGIN = 1.5
 # well under half the time for the Panda, a little less for the biped, and runs within a few
 # per cent as fast (at -O1, inductor's default for a separate wrapper, the Panda's ran slower;
 # at -O3 the compile took as long as the one file): benchmarks/compile_times.py,
-# outputs/reference/compile_times.md, README (Speed). Not for the compiled step, one call per
+# outputs/reference/compile_times.md, docs/speed.md. Not for the compiled step, one call per
 # step: two files cut its cold compile by a tenth and lowered the Panda's rate by several per
-# cent (README, Speed).
+# cent (docs/speed.md).
 BUILD_OPTIONS = {"cpp_wrapper": True, "cpp_wrapper_build_separate": True,
                  "aot_inductor.compile_wrapper_opt_level": "O2"}
 
@@ -279,7 +279,7 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     options = {"scan": steps * estimate_step_s("scan", batch, threads if scan_threads is None else scan_threads,
                                                chunk),
                "step": steps * estimate_step_s("step", batch)}
-    if threads > 1:  # the compiled step is measured on one thread (on two it was slower: README, Speed)
+    if threads > 1:  # the compiled step is measured on one thread (on two it was slower: docs/speed.md)
         del options["step"]
     cold = {m: cold_compile_s(m, robot) for m in options}
     paying = {m: run + cold[m] for m, run in options.items() if eager - run >= AUTO_MARGIN * cold[m]}

@@ -25,7 +25,7 @@ benchmarks/compile_times.py, outputs/reference/compile_times.md.
 
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
 so the 6-wide joint loops vectorize poorly). Making only the compensator's carried state
-batch-last gained nothing (README, Speed): inductor reads the loop's batch-first values into
+batch-last gained nothing (docs/speed.md): inductor reads the loop's batch-first values into
 the batch-last loops as strided loads, so the whole step would have to change layout. At small
 B most of a scanned step is not arithmetic but the buffers the compiled body allocates in every
 step (about 50 at B = 1, half of them one number per rollout: the reductions; inductor's
