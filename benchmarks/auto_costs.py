@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_rollout  # noqa: E402
-from speed_table import _torch_version  # noqa: E402
+from speed_table import _torch_version, read_measurements, write_reference  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_THREAD = {"closed_loop": (1, 4, 16, 64, 256, 1024), "closed_loop_compiled": (1, 4, 16, 64, 256, 1024),
@@ -146,10 +146,11 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print the measurements as JSON lines")
     p.add_argument("--from-json", type=Path, nargs="+", help="fit these measurements (one or more runs' files; "
                    "the median over the runs) instead of measuring")
-    p.add_argument("--write", action="store_true", help="write outputs/reference/auto_costs.md")
+    p.add_argument("--write", action="store_true",
+                   help="write outputs/reference/auto_costs.md (and the measurements beside it)")
     a = p.parse_args(argv)
     if a.from_json:
-        records = [json.loads(line) for f in a.from_json for line in f.read_text().splitlines() if line.strip()]
+        records = read_measurements(*a.from_json)
     else:
         records = measure(a)
     if a.json:
@@ -157,9 +158,8 @@ def main(argv=None) -> int:
     text = markdown(records)
     print(text)
     if a.write:
-        out = ROOT / "outputs" / "reference" / "auto_costs.md"
-        out.write_text(text)
-        print(f"wrote {out}")
+        out = write_reference("auto_costs.md", text, records)
+        print(f"wrote {out.relative_to(ROOT)} and the measurements beside it")
     return 0
 
 

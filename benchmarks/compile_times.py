@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_rollout  # noqa: E402
-from speed_table import _torch_version  # noqa: E402
+from speed_table import _torch_version, read_measurements, write_reference  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # (robot, B, dtype): the anchor's batch sizes in float64, its float32 row, and the Panda
@@ -92,14 +92,12 @@ def main(argv=None) -> int:
     if a.repeat < 1:
         raise SystemExit(f"--repeat must be at least 1, got {a.repeat}")
     if a.from_json:
-        records = [json.loads(line) for line in a.from_json.read_text().splitlines() if line.strip()]
+        records = read_measurements(a.from_json)
     else:
         records = measure(a)
     text = markdown(records)
     if a.write:
-        out = ROOT / "outputs" / "reference" / "compile_times.md"
-        out.write_text(text)
-        out.with_name("compile_times_measurements.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+        out = write_reference("compile_times.md", text, records)
         print(f"wrote {out.relative_to(ROOT)}", file=sys.stderr)
     if not a.json:
         print(text)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_rollout  # noqa: E402
-from speed_table import _torch_version  # noqa: E402
+from speed_table import _torch_version, read_measurements, write_reference  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CHUNKS = (8, 16, 32, 64, 128)
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     if a.batch < 2 or a.steps <= 100 or any(c < 1 for c in a.chunk) or any(t < 1 for t in a.threads):
         ap.error("--batch must be at least 2, --steps more than one block (100), --chunk and --threads positive")
     if a.from_json:
-        records = [json.loads(ln) for ln in a.from_json.read_text().splitlines() if ln.startswith("{")]
+        records = read_measurements(a.from_json)
         for r in records:  # bench_rollout's own lines carry the chunk and the threads the run had
             r.setdefault("requested_threads", r.get("threads"))
     else:
@@ -94,8 +94,7 @@ def main(argv=None) -> int:
     text = markdown(records)
     print("\n" + text)
     if a.write:
-        out = ROOT / "outputs" / "reference" / "scan_chunks.md"
-        out.write_text(text)
+        out = write_reference("scan_chunks.md", text)
         print(f"wrote {out.relative_to(ROOT)}")
     return 0
 

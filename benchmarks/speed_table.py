@@ -208,6 +208,28 @@ def paste(text: str, out: Path, markers: tuple[str, str] = (BEGIN, END)) -> int:
     return 0
 
 
+def read_measurements(*paths: Path) -> list[dict]:
+    """The measurements in these files of --json lines (one JSON object a line; other lines,
+    such as a header or a blank, skipped)."""
+    import json
+
+    return [json.loads(line) for path in paths for line in Path(path).read_text().splitlines()
+            if line.startswith("{")]
+
+
+def write_reference(name: str, text: str, records: list[dict] | None = None) -> Path:
+    """Write outputs/reference/<name> (and, given the records, <stem>_measurements.jsonl beside it:
+    one JSON object a line, what --from-json reads back); the path written."""
+    import json
+
+    out = ROOT / "outputs" / "reference" / name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    if records is not None:
+        out.with_name(f"{out.stem}_measurements.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    return out
+
+
 def _torch_version() -> str:
     import torch
 
