@@ -60,9 +60,9 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     # jobs beside this one (rnnctl/sim/threads.py); simulate sets them for the run and
     # restores them afterwards.
     chunk = SCAN_CHUNK if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
-    mode, _, threads = plan_run("false" if batch.plant is not None else cfg.sim.compile, cfg.sim.threads, batch.size,
-                                steps - (start_state or {}).get("k", 0), batch.model.device.type, batch.model, chunk,
-                                concurrent_jobs)
+    mode, _, threads, _ = plan_run(cfg.sim.compile, cfg.sim.threads, batch.size, steps - (start_state or {}).get("k", 0),
+                                   batch.model.device.type, batch.model, chunk, concurrent_jobs,
+                                   mujoco=batch.plant is not None)
     chunks = scan_chunks(batch.size, chunk, threads) if mode == "scan" else None
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)

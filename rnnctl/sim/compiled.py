@@ -38,6 +38,7 @@ import time
 import types
 import warnings
 from dataclasses import fields
+from typing import NamedTuple
 
 import torch
 
@@ -290,14 +291,28 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
                      f"{batch} x {steps} steps")
 
 
+class RunPlan(NamedTuple):
+    """plan_run's answer: the mode and why (choose_mode's), the run's threads (the eager step's
+    intra-op threads or, for the scan, the threads taking its chunks) and the eager threads
+    (what eager steps run on either way: a scan's fallback and the steps between its blocks)."""
+
+    mode: str
+    why: str
+    threads: int
+    eager_threads: int
+
+
 def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: int, device: str = "cpu",
-             robot=None, chunk: int | None = None, concurrent_jobs: int = 1) -> tuple[str, str, int]:
-    """How simulate runs: (mode, why, threads), mode and why from :func:`choose_mode`, threads
-    the eager step's intra-op threads or, for the scan, the threads taking its chunks
-    (rnnctl.sim.threads.choose_threads under the ``threads`` setting; None: torch's own count).
-    The app calls it for its header with what it passes to simulate, so both agree."""
+             robot=None, chunk: int | None = None, concurrent_jobs: int = 1, mujoco: bool = False) -> RunPlan:
+    """How simulate runs (:class:`RunPlan`), by :func:`choose_mode` and
+    rnnctl.sim.threads.choose_threads under the ``threads`` setting (None: torch's own count).
+    mujoco: MuJoCo is the plant, which steps outside torch: eager under auto (true and scan
+    are obeyed, and fall back with a word). The app calls it for its header with what it passes
+    to simulate, so both agree."""
     from .scan import SCAN_CHUNK, scan_chunks
 
+    if mujoco and normalize_setting(compile) == "auto":
+        compile = "false"
     chunk = SCAN_CHUNK if chunk is None else chunk
     if threads is None:
         eager_threads = cores = torch.get_num_threads()
@@ -307,7 +322,7 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
     scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
     mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
                             robot=robot, chunk=chunk)
-    return mode, why, scan_threads if mode == "scan" else eager_threads
+    return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
 
 
 def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:

@@ -28,7 +28,6 @@ from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
 from .scan import SCAN_CHUNK, make_scan
-from .threads import choose_threads
 from .trajectory import Trajectory
 
 SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
@@ -259,13 +258,11 @@ def simulate(
     B = loop.batch
     scan_chunk = SCAN_CHUNK if scan_chunk is None else scan_chunk
     k0 = int(start_state.get("k", 0)) if isinstance(start_state, dict) else 0
-    # (auto with MuJoCo as the plant: eager, nothing to compile around it; true and scan say why not)
-    setting = "false" if loop.plant is not None and normalize_setting(compile) == "auto" else compile
-    plan = plan_run(setting, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
-                    concurrent_jobs)
+    plan = plan_run(compile, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
+                    concurrent_jobs, mujoco=loop.plant is not None)
     caller_threads = torch.get_num_threads()
     if threads is not None:
-        torch.set_num_threads(plan[2] if plan[0] != "scan" else choose_threads(threads, B, concurrent_jobs))
+        torch.set_num_threads(plan.eager_threads)
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
                       on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk)
@@ -296,7 +293,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
 
     bar = _progress_bar(steps, k0, progress)
     t_start = time.perf_counter()
-    mode, why, plan_threads = plan
+    mode, why, plan_threads, _ = plan
     step = Stepper(loop, compile, steps - k0, verbose=not bar.disable, plan=(mode, why))
     checkpointing = bool(checkpoint_every) and on_checkpoint is not None
     scan = None
