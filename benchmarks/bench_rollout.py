@@ -55,6 +55,7 @@ def _peak_rss_mb() -> float:
 ROBOT = "biped"  # set by --robot (passed on to each worker)
 PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
 SCAN_CHUNK = None  # set by --scan-chunk (the scan row's rollouts per chunk; None: rnnctl's default)
+SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None: the robot's, scan.scan_unroll)
 
 
 def _setup(B, dtype_name, threads):
@@ -111,8 +112,11 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
     the rate is over the other steps; metrics as in closed_loop, nothing recorded."""
     torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
     from rnnctl import simulate
+    from rnnctl.sim import scan
     from rnnctl.sim.scan import SCAN_BLOCK
 
+    if SCAN_UNROLL is not None:
+        scan.scan_unroll = lambda robot: SCAN_UNROLL
     if steps <= SCAN_BLOCK:
         raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
     res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan", threads=threads,
@@ -121,7 +125,7 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
         raise RuntimeError("the scan fell back to eager (see the warning above)")
     return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
         "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
-        "scan_chunk": res.scan_chunk}
+        "scan_chunk": res.scan_chunk, "scan_unroll": scan.scan_unroll(model)}
 
 
 
@@ -285,7 +289,8 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     inductor cache (to measure a second run against the first's); else the user's."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
            "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)] + \
-        (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else [])
+        (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else []) + \
+        (["--scan-unroll", str(SCAN_UNROLL)] if SCAN_UNROLL is not None else [])
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
@@ -315,10 +320,14 @@ def main(argv=None):
     ap.add_argument("--plant-threads", type=int, default=1, help="MuJoCo threads of the mujoco rows (default 1)")
     ap.add_argument("--scan-chunk", type=int, default=None,
                     help="closed_loop_scan: rollouts per chunk (default rnnctl's SCAN_CHUNK; 0: the whole batch)")
+    ap.add_argument("--scan-unroll", type=int, default=None,
+                    help="closed_loop_scan: steps per iteration of the scan (default: the robot's, 2 for the biped)")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT, PLANT_THREADS, SCAN_CHUNK
-    ROBOT, PLANT_THREADS, SCAN_CHUNK = a.robot, a.plant_threads, a.scan_chunk
+    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL
+    ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL = a.robot, a.plant_threads, a.scan_chunk, a.scan_unroll
+    if a.scan_unroll is not None and a.scan_unroll < 1:
+        ap.error("--scan-unroll must be a positive integer that divides the block of 100 steps")
     if a._worker:
         what, B, steps, dtype, threads = a._worker
         print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))

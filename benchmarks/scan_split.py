@@ -28,8 +28,13 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=10100, help="steps (more than one block of 100)")
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
+    p.add_argument("--unroll", type=int, default=None,
+                   help="steps per iteration of the scan (default: the robot's, rnnctl.sim.scan.scan_unroll)")
     a = p.parse_args(argv)
     from rnnctl.sim import scan as scan_module
+
+    if a.unroll is not None:
+        scan_module.scan_unroll = lambda robot: a.unroll
 
     if a.steps <= scan_module.SCAN_BLOCK:
         p.error(f"--steps must exceed one block ({scan_module.SCAN_BLOCK})")

@@ -133,9 +133,38 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
             ScanBlock(loop, 8, chunk=bad)
     with pytest.raises(ValueError, match="workers"):
         ScanBlock(loop, 8, workers=0)
+    for bad in (0, 3, True):  # 3 does not divide the block of 8
+        with pytest.raises(ValueError, match="unroll"):
+            ScanBlock(loop, 8, unroll=bad)
     assert prefetched == [1]  # (refused before any work)
     with pytest.raises(ValueError, match="scan_chunk"):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
+
+
+def test_the_biped_scans_two_steps_an_iteration_and_copies_only_what_it_must(monkeypatch):
+    """Two steps per iteration for the biped, one for a rigid-body robot (scan.scan_unroll); a
+    carry leaves the body as the tensor it is unless it is one of the inputs or an earlier
+    carry; a block's outputs that share memory are copied before the next call gets them."""
+    from rnnctl.robots import make_robot
+    from rnnctl.sim import scan as scan_module
+
+    monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: None)
+    model, ctl = biped_and_pd()
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
+    assert ScanBlock(loop, 8).unroll == scan_module.SCAN_UNROLL == 2 and ScanBlock(loop, 8, unroll=1).unroll == 1
+    assert scan_module.scan_unroll(make_robot("panda")) == scan_module.RIGID_SCAN_UNROLL == 1
+    a, b, fresh = torch.zeros(3), torch.ones(3), torch.full((3,), 2.0)
+    taken = [a, b]
+    assert scan_module._distinct(fresh, taken) is fresh  # computed in the body: no copy
+    copy = scan_module._distinct(a, taken)  # an input: a copy
+    assert copy is not a and torch.equal(copy, a)
+    again = scan_module._distinct(fresh, taken)  # a carry already given: a copy
+    assert again is not fresh and torch.equal(again, fresh)
+    shared = torch.arange(6.0)
+    state, comp = scan_module._unshared([shared, shared[:3], b], 1)
+    assert state[0] is shared and comp[1] is b
+    assert comp[0].untyped_storage().data_ptr() != shared.untyped_storage().data_ptr()
+    assert torch.equal(comp[0], shared[:3])
 
 
 def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch):

@@ -69,7 +69,7 @@ THREAD_GAIN = 0.65
 # rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
 # (unmeasured: its code grows with the joint pairs).
 COLD_COMPILE_S = 22.0
-SCAN_COLD_COMPILE_S = 22.0
+SCAN_COLD_COMPILE_S = 28.0  # two steps an iteration (rnnctl.sim.scan.SCAN_UNROLL)
 RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 40.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm

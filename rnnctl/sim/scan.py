@@ -55,6 +55,13 @@ from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _trace
 from .loop import ClosedLoop, LoopState, StepSignals
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
+# Steps per iteration of the scan's loop (the body runs them one after the other). With two, the
+# values a step shifts (P(k-1) <- P(k), theta(k-1) <- theta(k), ...) leave the body as tensors
+# it computed, where with one each is a copy of its carried input (a scan's carry may not alias
+# its inputs): for the biped's paper network, 1800 numbers per rollout and step. The biped takes
+# two (docs/speed.md: 1.1-1.25 times the rate from B = 32, a longer compile); a rigid-body
+# robot keeps one, as twice its body nearly doubled its cold compile (41 -> 75 s for the Panda).
+SCAN_UNROLL, RIGID_SCAN_UNROLL = 2, 1
 SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
@@ -132,6 +139,36 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
     return getattr(sig, name).clone()
 
 
+def scan_unroll(robot) -> int:
+    """Steps per iteration of the scan for ``robot`` (a RobotModel): SCAN_UNROLL for the biped's
+    closed form, RIGID_SCAN_UNROLL for the rigid-body model."""
+    from ..robots.biped import BipedModel
+
+    return SCAN_UNROLL if isinstance(robot, BipedModel) else RIGID_SCAN_UNROLL
+
+
+def _distinct(t: Tensor, taken: list) -> Tensor:
+    """t, or a copy of it where it is one of ``taken`` (then added to them)."""
+    if any(t is x for x in taken):
+        t = t.clone()
+    taken.append(t)
+    return t
+
+
+def _unshared(tensors: list, n_state: int) -> tuple[list, list]:
+    """The block's carried outputs, with a copy of any that shares memory with one before it.
+    The body's carries are distinct tensors (:func:`_distinct`), but inductor may still merge
+    two equal ones (seen with copies of one value, torch 2.13), and the next call must not get
+    aliased inputs (dynamo compiles again for them, and a scan refuses them)."""
+    seen = set()
+    for i, t in enumerate(tensors):
+        ptr = t.untyped_storage().data_ptr()
+        if ptr in seen:
+            tensors[i] = t.clone()
+        seen.add(ptr)
+    return tensors[:n_state], tensors[n_state:]
+
+
 def scan_chunks(batch: int, chunk: int, cores: int = 1) -> int:
     """How many chunks ScanBlock cuts a batch into: as few as chunks of at most ``chunk``
     allow (chunk 0: the whole batch at once, whatever the cores), and, where that leaves
@@ -192,10 +229,13 @@ class ScanBlock:
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
-                 workers: int = 1):
+                 workers: int = 1, unroll: int | None = None):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
+        unroll = scan_unroll(loop.model) if unroll is None else unroll
+        if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1 or block % unroll:
+            raise ValueError(f"unroll must be a positive integer that divides the block ({block}), got {unroll!r}")
         for name, v in (("chunk", chunk), ("workers", workers)):
             if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "chunk" else 1):
                 raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
@@ -228,16 +268,25 @@ class ScanBlock:
         carried = self._carried = carried_names(comp) if comp is not None else ()
         fixed = self._fixed = tuple(n for n in CARRIED if n not in carried) if comp is not None else ()  # read
 
+        U = self.unroll = unroll
+
         def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
             def body(carry, xs):
                 state_t, comp_t = carry
-                k_t, rows = xs
+                k_t, rows = xs  # (U,), (U, 3, n)
                 s = unpack(state_t)
                 view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
-                new, out = loop.advance(s, k_t, loop.phase_at(loop.time_of(k_t)), rows, comp=view)
-                out_state = tuple(getattr(new, n).clone() for n in names)  # a carry may not alias its input
-                out_comp = tuple(getattr(view, n).clone() for n in carried) if view is not None else ()
-                return (out_state, out_comp), tuple(_signal(out, view, n, s.theta) for n in sig)
+                outs = []
+                for j in range(U):
+                    s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
+                    outs.append(tuple(_signal(out, view, n, s.theta) for n in sig))
+                # A carry may not alias the body's inputs nor another carry: copy only those
+                # (after U >= 2 steps, P(k-1) is a tensor of this body, not the carried one).
+                taken = list(state_t) + list(comp_t) + list(fixed_t)
+                out_state = tuple(_distinct(getattr(s, n), taken) for n in names)
+                out_comp = tuple(_distinct(getattr(view, n), taken) for n in carried) if view is not None else ()
+                ys = outs[0] if U == 1 else tuple(torch.stack(col) for col in zip(*outs))
+                return (out_state, out_comp), ys
 
             return scan(body, (state_t, comp_t), (ks, rows))
 
@@ -273,7 +322,9 @@ class ScanBlock:
         fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
-        ks, rows = self._ks[k0:k0 + K].clone(), self._rows[k0:k0 + K].clone()
+        U = self.unroll
+        ks = self._ks[k0:k0 + K].reshape(K // U, U).clone()
+        rows = self._rows[k0:k0 + K].reshape(K // U, U, *self._rows.shape[1:]).clone()
 
         def part(i: int):
             idx, sub, _, consts = self._parts[i]
@@ -299,6 +350,8 @@ class ScanBlock:
                 results = first + [part(i) for i in rest]
         if not self.warm:
             self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
+        if U > 1:  # the stacked signals (K / U, U, ...) as (K, ...)
+            results = [(c, tuple(y.flatten(0, 1) for y in ys)) for c, ys in results]
         if len(results) == 1:
             (state_out, comp_out), ys = results[0]
         else:  # the chunks back into one batch, without the padding
@@ -311,6 +364,8 @@ class ScanBlock:
             comp_out = [join(i, 0, lambda r: r[0][1]) for i in range(len(comp_t))]
             ys = [results[0][1][i] if n == "theta_d" else join(i, 1, lambda r: r[1])  # theta_d: one row for all
                   for i, n in enumerate(self._sig)]
+        if len(results) == 1:  # (joined chunks are new tensors already)
+            state_out, comp_out = _unshared(list(state_out) + list(comp_out), len(state_out))
         new = self._unpack(state_out)
         new.k = k0 + K
         if comp is not None:
