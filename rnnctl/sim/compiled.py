@@ -58,7 +58,7 @@ L2_BATCH, EAGER_STEP_S_PAST_L2, COMPILED_STEP_S_PAST_L2 = 256, 2.0e-5, 1.65e-5
 # The scan: a + c b per chunk of b rollouts on one thread (a batch runs as scan_chunks chunks of
 # scan_chunk_size), c_past per rollout of a chunk beyond L2_BATCH (a chunk that large: only
 # with sim.scan_chunk=0 or a large sim.scan_chunk).
-SCAN_STEP_S = (2.9e-5, 9.7e-6)
+SCAN_STEP_S = (2.6e-5, 9.3e-6)
 SCAN_STEP_S_PAST_L2 = 2.2e-5
 # n threads run the eager step (from 256 rollouts: rnnctl/sim/threads.py) or the scan's chunks
 # (from two chunks) 1 + THREAD_GAIN (n - 1) times as fast: fitted to 2 threads on the 2-core VM;

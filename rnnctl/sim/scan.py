@@ -9,7 +9,8 @@ are the step signals, which the driver records and the metrics take a block at a
 slice assignment per signal, one reduction per stretch between fault onsets:
 ``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
 the scan against it; ``sim.compile=auto`` chooses it where the measured costs say it pays
-(rnnctl.sim.compiled.choose_mode).
+(rnnctl.sim.compiled.choose_mode). The body runs :func:`scan_unroll` steps (the biped: two),
+so that what a step shifts (P(k-1) <- P(k), ...) is not copied out of its carried input.
 
 A batch of more than ``chunk`` rollouts (``sim.scan_chunk``, default :data:`SCAN_CHUNK`) runs in
 chunks: each chunk a :meth:`ClosedLoop.select` of its rollouts, all through the same compiled
@@ -225,7 +226,9 @@ class ScanBlock:
     :meth:`ClosedLoop.select` and carry slice, all through the same compiled program (the loop
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
-    (inductor's kernels release the GIL), each kernel on one intra-op thread.
+    (inductor's kernels release the GIL), each kernel on one intra-op thread. unroll: steps per
+    iteration of the scan's loop, a divisor of ``block`` (None: :func:`scan_unroll` of the
+    loop's robot).
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
