@@ -56,6 +56,7 @@ ROBOT = "biped"  # set by --robot (passed on to each worker)
 PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
 SCAN_CHUNK = None  # set by --scan-chunk (the scan row's rollouts per chunk; None: rnnctl's default)
 SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None: the robot's, scan.scan_unroll)
+SCAN_POOL = True  # --no-scan-pool: the scan's buffers from torch's allocator, not rnnctl.sim.pool's
 
 
 def _setup(B, dtype_name, threads):
@@ -117,6 +118,7 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
 
     if SCAN_UNROLL is not None:
         scan.scan_unroll = lambda robot: SCAN_UNROLL
+    scan.SCAN_POOL = SCAN_POOL
     if steps <= SCAN_BLOCK:
         raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
     res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan", threads=threads,
@@ -125,7 +127,7 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
         raise RuntimeError("the scan fell back to eager (see the warning above)")
     return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
         "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
-        "scan_chunk": res.scan_chunk, "scan_unroll": scan.scan_unroll(model)}
+        "scan_chunk": res.scan_chunk, "scan_unroll": scan.scan_unroll(model), "scan_pool": SCAN_POOL}
 
 
 
@@ -290,7 +292,8 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
            "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)] + \
         (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else []) + \
-        (["--scan-unroll", str(SCAN_UNROLL)] if SCAN_UNROLL is not None else [])
+        (["--scan-unroll", str(SCAN_UNROLL)] if SCAN_UNROLL is not None else []) + \
+        ([] if SCAN_POOL else ["--no-scan-pool"])
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
@@ -322,10 +325,13 @@ def main(argv=None):
                     help="closed_loop_scan: rollouts per chunk (default rnnctl's SCAN_CHUNK; 0: the whole batch)")
     ap.add_argument("--scan-unroll", type=int, default=None,
                     help="closed_loop_scan: steps per iteration of the scan (default: the robot's, 2 for the biped)")
+    ap.add_argument("--no-scan-pool", action="store_true",
+                    help="closed_loop_scan: its buffers from torch's allocator, not rnnctl.sim.pool's")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL
+    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL
     ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL = a.robot, a.plant_threads, a.scan_chunk, a.scan_unroll
+    SCAN_POOL = not a.no_scan_pool
     if a.scan_unroll is not None and a.scan_unroll < 1:
         ap.error("--scan-unroll must be a positive integer that divides the block of 100 steps")
     if a._worker:

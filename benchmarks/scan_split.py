@@ -30,8 +30,11 @@ def main(argv=None) -> None:
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     p.add_argument("--unroll", type=int, default=None,
                    help="steps per iteration of the scan (default: the robot's, rnnctl.sim.scan.scan_unroll)")
+    p.add_argument("--no-pool", action="store_true", help="torch's allocator, not rnnctl.sim.pool's (scan.SCAN_POOL)")
     a = p.parse_args(argv)
     from rnnctl.sim import scan as scan_module
+
+    scan_module.SCAN_POOL = not a.no_pool
 
     if a.unroll is not None:
         scan_module.scan_unroll = lambda robot: a.unroll

@@ -53,13 +53,17 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
 
     from rnnctl.sim import scan as scan_module
 
+    from rnnctl.sim import pool
+
     monkeypatch.setattr(scan_module, "ThreadPoolExecutor", _RecordingPool)
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
     traces = dynamo_traces()
+    pooled = pool.stats()["hits"]
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
                   threads=2)
+    assert pool.stats()["hits"] > pooled + 1000  # its buffers came from rnnctl.sim.pool (50-odd a step)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert (scanned.compile_steps, eager.compile_steps) == (SCAN_BLOCK, 0)  # the compiling call ran a block
     assert counters["stats"]["unique_graphs"] == graphs + 1  # one graph for both chunks
@@ -88,6 +92,14 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     for name, v in scanned.signals.items():
         assert torch.equal(v, resumed.signals[name]), name
     assert scanned.metrics == resumed.metrics
+    # torch's own allocator instead of the pool: the same program, the same bits
+    monkeypatch.setattr(scan_module, "SCAN_POOL", False)
+    pooled = pool.stats()["hits"]
+    unpooled = run("scan", checkpoint_every=100, scan_chunk=3, threads=2)
+    assert pool.stats()["hits"] == pooled
+    for name, v in scanned.signals.items():
+        assert torch.equal(v, unpooled.signals[name]), name
+    assert scanned.metrics == unpooled.metrics
 
 
 @pytest.mark.slow

@@ -54,6 +54,7 @@ from ..control.compensator import RNNCompensator
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, inductor_options, pack_state,
                        parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
+from .pool import pooled_buffers
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Steps per iteration of the scan's loop (the body runs them one after the other). With two, the
@@ -63,6 +64,9 @@ SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run len
 # two (docs/speed.md: 1.1-1.25 times the rate from B = 32, a longer compile); a rigid-body
 # robot keeps one, as twice its body nearly doubled its cold compile (41 -> 75 s for the Panda).
 SCAN_UNROLL, RIGID_SCAN_UNROLL = 2, 1
+# The compiled calls take their small buffers from rnnctl.sim.pool (the most of a step at small
+# batches was allocating them: docs/speed.md); False: torch's allocator.
+SCAN_POOL = True
 SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
@@ -337,7 +341,7 @@ class ScanBlock:
                             tuple(t[idx] for t in fixed_t), ks, rows)
 
         t0 = time.perf_counter()
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), pooled_buffers(SCAN_POOL and loop.model.device.type == "cpu"):
             warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
             if self.warm:

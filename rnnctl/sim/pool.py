@@ -1,0 +1,114 @@
+"""A pool of small CPU buffers in front of torch's allocator while a compiled scan runs.
+
+At small batches most of a scanned step is allocating and freeing the buffers inductor's
+compiled body makes in every step (docs/speed.md: glibc's malloc and free took about half of
+the samples at B = 1, the kernel 12-15%). ``pool.cpp`` keeps freed buffers of up to 1 MiB in
+lists by size (at most 64 MiB in all) and hands them out again; :func:`pooled_buffers` installs it for the duration of
+a block (rnnctl.sim.scan.ScanBlock) and, at its end, gives torch its allocator back and frees
+what the pool held. It changes where buffers live, not what is computed: a run with it equals
+one without bit for bit (tests/test_scan.py).
+
+The library is built once per torch version and source (a few seconds; the compiler is the one
+inductor uses, which the scan needs anyway) into rnnctl's cache directory. If it cannot be
+built or loaded, the scan runs with torch's own allocator after one line on stderr.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("pool.cpp")
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_problem: str | None = None
+_depth = 0  # nested pooled_buffers() contexts (the pool is installed while > 0)
+
+
+def cache_dir() -> Path:
+    """Where the built library goes: $RNNCTL_CACHE_DIR, else $XDG_CACHE_HOME/rnnctl, else
+    ~/.cache/rnnctl."""
+    if os.environ.get("RNNCTL_CACHE_DIR"):
+        return Path(os.environ["RNNCTL_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rnnctl"
+
+
+def _build(target: Path) -> None:
+    from torch._inductor.cpp_builder import get_cpp_compiler
+    from torch.utils.cpp_extension import include_paths, library_paths
+
+    lib_dir = library_paths()[0]
+    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC",
+           f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
+           *(f"-I{p}" for p in include_paths()), str(SOURCE), f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:  # built aside, then moved: no half files
+        out = Path(tmp) / target.name
+        done = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{cmd[0]} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+        os.replace(out, target)
+
+
+def library() -> ctypes.CDLL | None:
+    """The pool's library (built the first time), or None after one line on stderr saying why."""
+    global _lib, _problem
+    with _lock:
+        if _lib is not None or _problem is not None:
+            return _lib
+        try:
+            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+            target = cache_dir() / f"rnnctl_pool_{key}.so"
+            if not target.exists():
+                _build(target)
+            lib = ctypes.CDLL(str(target))
+            lib.rnnctl_pool_install.restype = ctypes.c_int
+            lib.rnnctl_pool_uninstall.restype = ctypes.c_int
+            lib.rnnctl_pool_stats.argtypes = [ctypes.POINTER(ctypes.c_ulonglong)]
+            _lib = lib
+        except Exception as exc:  # any failure: torch's own allocator, as before the pool
+            from .compiled import warn
+
+            _problem = f"{type(exc).__name__}: {exc}"
+            warn(f"the scan's buffer pool is off ({_problem}); torch's own allocator serves the scan")
+        return _lib
+
+
+def stats() -> dict[str, int]:
+    """hits (buffers handed out again), misses (new ones), installs, cached (bytes held now);
+    zeros without the library."""
+    lib = library()
+    out = (ctypes.c_ulonglong * 4)()
+    if lib is not None:
+        lib.rnnctl_pool_stats(out)
+    return dict(zip(("hits", "misses", "installs", "cached"), (int(v) for v in out)))
+
+
+@contextlib.contextmanager
+def pooled_buffers(enabled: bool = True):
+    """Torch's CPU buffers of up to 1 MiB from the pool while the context lasts (process-wide:
+    every thread's). Nested contexts share one installation. Does nothing where the library is
+    not there (``library`` said why) or ``enabled`` is false."""
+    global _depth
+    lib = library() if enabled else None
+    if lib is None:
+        yield
+        return
+    with _lock:
+        _depth += 1
+        if _depth == 1:
+            lib.rnnctl_pool_install()
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                lib.rnnctl_pool_uninstall()
