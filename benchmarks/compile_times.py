@@ -39,7 +39,8 @@ def measure(a) -> list[dict]:
         for robot, B, dtype in CONFIGS:
             if (a.robot and robot not in a.robot) or (a.batch and B not in a.batch):
                 continue
-            bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL = robot, a.scan_unroll  # passed on to the worker
+            # passed on to the worker processes
+            bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL, bench_rollout.SCAN_POOL = robot, a.scan_unroll, not a.no_scan_pool
             with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
@@ -86,6 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=1200, help="seconds per run")
     ap.add_argument("--scan-unroll", type=int, default=None,
                     help="steps per iteration of the scan (default: the robot's, rnnctl.sim.scan.scan_unroll)")
+    ap.add_argument("--no-scan-pool", action="store_true",
+                    help="the scan without rnnctl.sim.pool (whose first build is part of a cold compile)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",

@@ -56,6 +56,7 @@ def test_threads_allocate_from_the_pool_at_once():
 
 
 def test_a_pool_that_cannot_be_built_is_left_out_after_one_line(monkeypatch, tmp_path, capsys):
+    pool.library()  # (waits for a build that a ScanBlock may have started in the background)
     monkeypatch.setattr(pool, "_lib", None)
     monkeypatch.setattr(pool, "_problem", None)
     monkeypatch.setattr(pool, "SOURCE", tmp_path / "missing.cpp")

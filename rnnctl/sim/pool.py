@@ -9,7 +9,7 @@ what the pool held. It changes where buffers live, not what is computed: a run w
 one without bit for bit (tests/test_scan.py).
 
 The library is built once per torch version and source (a few seconds; the compiler is the one
-inductor uses, which the scan needs anyway) into rnnctl's cache directory. If it cannot be
+inductor uses, which the scan needs anyway) into inductor's cache directory (:func:`cache_dir`). If it cannot be
 built or loaded, the scan runs with torch's own allocator after one line on stderr.
 """
 from __future__ import annotations
@@ -26,18 +26,21 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("pool.cpp")
-_lock = threading.Lock()
+_lock = threading.Lock()  # _depth
+_build_lock = threading.Lock()  # _lib, _problem
 _lib: ctypes.CDLL | None = None
 _problem: str | None = None
 _depth = 0  # nested pooled_buffers() contexts (the pool is installed while > 0)
 
 
 def cache_dir() -> Path:
-    """Where the built library goes: $RNNCTL_CACHE_DIR, else $XDG_CACHE_HOME/rnnctl, else
-    ~/.cache/rnnctl."""
+    """Where the built library goes: $RNNCTL_CACHE_DIR, else rnnctl/ in inductor's cache
+    directory (so that an empty inductor cache, a machine's first compile, builds it too)."""
     if os.environ.get("RNNCTL_CACHE_DIR"):
         return Path(os.environ["RNNCTL_CACHE_DIR"])
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rnnctl"
+    from torch._inductor.runtime.cache_dir_utils import cache_dir as inductor_cache_dir
+
+    return Path(inductor_cache_dir()) / "rnnctl"
 
 
 def _build(target: Path) -> None:
@@ -60,7 +63,7 @@ def _build(target: Path) -> None:
 def library() -> ctypes.CDLL | None:
     """The pool's library (built the first time), or None after one line on stderr saying why."""
     global _lib, _problem
-    with _lock:
+    with _build_lock:
         if _lib is not None or _problem is not None:
             return _lib
         try:
@@ -79,6 +82,13 @@ def library() -> ctypes.CDLL | None:
             _problem = f"{type(exc).__name__}: {exc}"
             warn(f"the scan's buffer pool is off ({_problem}); torch's own allocator serves the scan")
         return _lib
+
+
+def prefetch() -> None:
+    """Build or load the library on a background thread (ScanBlock: while dynamo traces, so
+    that a machine's first compile does not wait for it); :func:`library` waits for it."""
+    if _lib is None and _problem is None:
+        threading.Thread(target=library, name="rnnctl-pool-build", daemon=True).start()
 
 
 def stats() -> dict[str, int]:

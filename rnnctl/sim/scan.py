@@ -31,7 +31,8 @@ the batch-last loops as strided loads, so the whole step would have to change la
 B most of a scanned step is not arithmetic but the buffers the compiled body allocates in every
 step (about 50 at B = 1, half of them one number per rollout: the reductions; inductor's
 ``memory_planning``, which would pool them, gives wrong results inside a scan in torch 2.13, and
-with ``cpp_wrapper`` the scan does not compile with it).
+with ``cpp_wrapper`` the scan does not compile with it); so the compiled calls take them from
+a pool of their own (rnnctl.sim.pool, :data:`SCAN_POOL`).
 Packing the carry into one tensor per dtype takes only the carry's share away and adds a copy:
 it was slower, and is not done.
 
@@ -55,6 +56,7 @@ from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _trace
                        parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
 from .pool import pooled_buffers
+from .pool import prefetch as prefetch_pool
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Steps per iteration of the scan's loop (the body runs them one after the other). With two, the
@@ -250,6 +252,8 @@ class ScanBlock:
             raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
         if loop.model.device.type == "cpu":
             prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
+            if SCAN_POOL:
+                prefetch_pool()  # the pool's library too (built once: a few seconds)
         self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
