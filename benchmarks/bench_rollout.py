@@ -55,7 +55,7 @@ def _peak_rss_mb() -> float:
 ROBOT = "biped"  # set by --robot (passed on to each worker)
 PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
 SCAN_CHUNK = None  # set by --scan-chunk (the scan row's rollouts per chunk; None: rnnctl's default)
-SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None: the robot's, scan.scan_unroll)
+SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None: rnnctl's default)
 SCAN_POOL = True  # --no-scan-pool: the scan's buffers from torch's allocator, not rnnctl.sim.pool's
 
 
@@ -116,18 +116,16 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
     from rnnctl.sim import scan
     from rnnctl.sim.scan import SCAN_BLOCK
 
-    if SCAN_UNROLL is not None:
-        scan.scan_unroll = lambda robot: SCAN_UNROLL
     scan.SCAN_POOL = SCAN_POOL
     if steps <= SCAN_BLOCK:
         raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
     res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan", threads=threads,
-                   scan_chunk=SCAN_CHUNK)
+                   scan_chunk=SCAN_CHUNK, scan_unroll=SCAN_UNROLL)
     if not res.compiled:
         raise RuntimeError("the scan fell back to eager (see the warning above)")
     return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
         "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
-        "scan_chunk": res.scan_chunk, "scan_unroll": scan.scan_unroll(model), "scan_pool": SCAN_POOL}
+        "scan_chunk": res.scan_chunk, "scan_unroll": scan.check_unroll(SCAN_UNROLL), "scan_pool": SCAN_POOL}
 
 
 
@@ -324,7 +322,7 @@ def main(argv=None):
     ap.add_argument("--scan-chunk", type=int, default=None,
                     help="closed_loop_scan: rollouts per chunk (default rnnctl's SCAN_CHUNK; 0: the whole batch)")
     ap.add_argument("--scan-unroll", type=int, default=None,
-                    help="closed_loop_scan: steps per iteration of the scan (default: the robot's, 2 for the biped)")
+                    help="closed_loop_scan: steps per iteration of the scan (default: rnnctl's, scan.SCAN_UNROLL)")
     ap.add_argument("--no-scan-pool", action="store_true",
                     help="closed_loop_scan: its buffers from torch's allocator, not rnnctl.sim.pool's")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)

@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, nargs="+", help="only these batch sizes' configurations")
     ap.add_argument("--timeout", type=float, default=1200, help="seconds per run")
     ap.add_argument("--scan-unroll", type=int, default=None,
-                    help="steps per iteration of the scan (default: the robot's, rnnctl.sim.scan.scan_unroll)")
+                    help="steps per iteration of the scan (default: rnnctl's, rnnctl.sim.scan.SCAN_UNROLL)")
     ap.add_argument("--no-scan-pool", action="store_true",
                     help="the scan without rnnctl.sim.pool (whose first build is part of a cold compile)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")

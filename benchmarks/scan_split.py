@@ -29,7 +29,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=10100, help="steps (more than one block of 100)")
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     p.add_argument("--unroll", type=int, default=None,
-                   help="steps per iteration of the scan (default: the robot's, rnnctl.sim.scan.scan_unroll)")
+                   help="steps per iteration of the scan (default: rnnctl.sim.scan.SCAN_UNROLL)")
     p.add_argument("--no-pool", action="store_true", help="torch's allocator, not rnnctl.sim.pool's (scan.SCAN_POOL)")
     a = p.parse_args(argv)
     from rnnctl.sim import scan as scan_module
@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     scan_module.SCAN_POOL = not a.no_pool
 
     if a.unroll is not None:
-        scan_module.scan_unroll = lambda robot: a.unroll
+        scan_module.SCAN_UNROLL = a.unroll
 
     if a.steps <= scan_module.SCAN_BLOCK:
         p.error(f"--steps must exceed one block ({scan_module.SCAN_BLOCK})")

@@ -69,6 +69,7 @@ MISTAKES = [
     (["sim.progress=maybe"], ["sim.progress", "true or false"]),
     (["sim.compile=maybe"], ["sim.compile", "auto, true, false or scan"]),
     (["sim.scan_chunk=-1"], ["sim.scan_chunk", "an integer >= 0"]),
+    (["sim.scan_unroll=3"], ["sim.scan_unroll", "divides the scan's block of"]),
     (["sweep.beta=0.5"], ["sweep.beta", "a list"]),
     (["rnn.beta=1.5"], ["rnn.beta", "(0, 1]"]),
     (["-m", "rnn.beta=0.5,1.5"], ["rnn.beta=1.5", "(0, 1]"]),

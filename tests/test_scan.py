@@ -47,22 +47,30 @@ class _RecordingPool(ThreadPoolExecutor):
 @pytest.mark.slow  # compiles (about 50 s with an empty inductor cache)
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
 def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monkeypatch):
-    """In chunks of 3 (the second padded with a copy of rollout 4) on two threads: one
-    compiled program for both chunks, the chunks run by the pool's threads."""
+    """In chunks of 3 (the second padded with a copy of rollout 4) on two threads, two steps an
+    iteration (sim.scan_unroll=2; the other scan tests run one): one compiled program for both
+    chunks, the chunks run by the pool's threads."""
     from torch._dynamo.utils import counters
 
+    from rnnctl.sim import pool
     from rnnctl.sim import scan as scan_module
 
-    from rnnctl.sim import pool
-
     monkeypatch.setattr(scan_module, "ThreadPoolExecutor", _RecordingPool)
+    unrolls, init = [], ScanBlock.__init__
+
+    def noting_init(self, *args, **kw):
+        init(self, *args, **kw)
+        unrolls.append(self.unroll)
+
+    monkeypatch.setattr(ScanBlock, "__init__", noting_init)
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
     traces = dynamo_traces()
     pooled = pool.stats()["hits"]
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
-                  threads=2)
+                  threads=2, scan_unroll=2)
+    assert unrolls == [2]
     assert pool.stats()["hits"] > pooled + 1000  # its buffers came from rnnctl.sim.pool (50-odd a step)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert (scanned.compile_steps, eager.compile_steps) == (SCAN_BLOCK, 0)  # the compiling call ran a block
@@ -86,7 +94,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     # resumed inside the run at a block boundary: the same blocks, the same bits; and the same
     # graph, which this second compile finds in inductor's on-disk cache (scan.CACHE_SCAN)
     hits = counters["inductor"]["fxgraph_cache_hit"]
-    resumed = run("scan", checkpoint_every=100, start_state=saved[100], scan_chunk=3, threads=2)
+    resumed = run("scan", checkpoint_every=100, start_state=saved[100], scan_chunk=3, threads=2, scan_unroll=2)
     if torch._inductor.config.fx_graph_cache:  # (unless this machine turned the cache off)
         assert counters["inductor"]["fxgraph_cache_hit"] == hits + 1
     for name, v in scanned.signals.items():
@@ -95,7 +103,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     # torch's own allocator instead of the pool: the same program, the same bits
     monkeypatch.setattr(scan_module, "SCAN_POOL", False)
     pooled = pool.stats()["hits"]
-    unpooled = run("scan", checkpoint_every=100, scan_chunk=3, threads=2)
+    unpooled = run("scan", checkpoint_every=100, scan_chunk=3, threads=2, scan_unroll=2)
     assert pool.stats()["hits"] == pooled
     for name, v in scanned.signals.items():
         assert torch.equal(v, unpooled.signals[name]), name
@@ -146,25 +154,28 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
     with pytest.raises(ValueError, match="workers"):
         ScanBlock(loop, 8, workers=0)
     for bad in (0, 3, True):  # 3 does not divide the block of 8
-        with pytest.raises(ValueError, match="unroll"):
+        with pytest.raises(ValueError, match="scan_unroll"):
             ScanBlock(loop, 8, unroll=bad)
     assert prefetched == [1]  # (refused before any work)
     with pytest.raises(ValueError, match="scan_chunk"):
         simulate(model, ctl, GaitTrajectory(), 10, 1, scan_chunk=-2)
+    for bad in (0, 3, 1.0):  # 3 does not divide the block of 100
+        with pytest.raises(ValueError, match="scan_unroll must be a positive integer that divides"):
+            simulate(model, ctl, GaitTrajectory(), 10, 1, scan_unroll=bad)
 
 
-def test_the_biped_scans_two_steps_an_iteration_and_copies_only_what_it_must(monkeypatch):
-    """Two steps per iteration for the biped, one for a rigid-body robot (scan.scan_unroll); a
-    carry leaves the body as the tensor it is unless it is one of the inputs or an earlier
-    carry; a block's outputs that share memory are copied before the next call gets them."""
-    from rnnctl.robots import make_robot
+def test_the_scan_unrolls_as_asked_and_copies_only_what_it_must(monkeypatch):
+    """One step per iteration by default, more as asked (sim.scan_unroll; a divisor of the
+    block); a carry leaves the body as the tensor it is unless it is one of the inputs or an
+    earlier carry; a block's outputs that share memory are copied before the next call."""
     from rnnctl.sim import scan as scan_module
 
     monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: None)
     model, ctl = biped_and_pd()
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
-    assert ScanBlock(loop, 8).unroll == scan_module.SCAN_UNROLL == 2 and ScanBlock(loop, 8, unroll=1).unroll == 1
-    assert scan_module.scan_unroll(make_robot("panda")) == scan_module.RIGID_SCAN_UNROLL == 1
+    assert ScanBlock(loop, 8).unroll == scan_module.SCAN_UNROLL == 1 and ScanBlock(loop, 8, unroll=2).unroll == 2
+    assert compiled.cold_compile_s("scan", model, unroll=2) > compiled.cold_compile_s("scan", model)
+    assert compiled.cold_compile_s("step", model, unroll=2) == compiled.cold_compile_s("step", model)
     a, b, fresh = torch.zeros(3), torch.ones(3), torch.full((3,), 2.0)
     taken = [a, b]
     assert scan_module._distinct(fresh, taken) is fresh  # computed in the body: no copy

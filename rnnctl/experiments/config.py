@@ -310,6 +310,9 @@ class SimConfig:
     # thread per free core taking them (null: the measured default, rnnctl/sim/scan.py; 0: the
     # whole batch at once)
     scan_chunk: Optional[int] = None
+    # the scan's steps per iteration, a divisor of its block of 100 (null: 1). 2: about 1.1-1.25
+    # times as fast for the biped from 32 rollouts, about 6 s more to compile (docs/speed.md)
+    scan_unroll: Optional[int] = None
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
@@ -348,6 +351,10 @@ class SimConfig:
         _need(self.scan_chunk is None or (isinstance(self.scan_chunk, int) and not isinstance(self.scan_chunk, bool)
                                           and self.scan_chunk >= 0),
               f"sim.scan_chunk must be null (the default) or an integer >= 0 (0: the whole batch), got {self.scan_chunk!r}")
+        _need(self.scan_unroll is None or (isinstance(self.scan_unroll, int) and not isinstance(self.scan_unroll, bool)
+                                           and self.scan_unroll >= 1 and 100 % self.scan_unroll == 0),
+              f"sim.scan_unroll must be null (the default, 1) or a positive integer that divides the scan's block of "
+              f"100 steps (1, 2, 4, 5, ...), got {self.scan_unroll!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

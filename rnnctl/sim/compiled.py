@@ -58,7 +58,7 @@ L2_BATCH, EAGER_STEP_S_PAST_L2, COMPILED_STEP_S_PAST_L2 = 256, 2.0e-5, 1.65e-5
 # The scan: a + c b per chunk of b rollouts on one thread (a batch runs as scan_chunks chunks of
 # scan_chunk_size), c_past per rollout of a chunk beyond L2_BATCH (a chunk that large: only
 # with sim.scan_chunk=0 or a large sim.scan_chunk).
-SCAN_STEP_S = (2.6e-5, 9.3e-6)
+SCAN_STEP_S = (2.9e-5, 9.7e-6)
 SCAN_STEP_S_PAST_L2 = 2.2e-5
 # n threads run the eager step (from 256 rollouts: rnnctl/sim/threads.py) or the scan's chunks
 # (from two chunks) 1 + THREAD_GAIN (n - 1) times as fast: fitted to 2 threads on the 2-core VM;
@@ -69,7 +69,10 @@ THREAD_GAIN = 0.65
 # rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
 # (unmeasured: its code grows with the joint pairs).
 COLD_COMPILE_S = 22.0
-SCAN_COLD_COMPILE_S = 28.0  # two steps an iteration (rnnctl.sim.scan.SCAN_UNROLL)
+SCAN_COLD_COMPILE_S = 22.0  # one step an iteration (sim.scan_unroll's default)
+# Each further step an iteration of the scan's body adds this share of its cold compile (two:
+# 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so long for two).
+UNROLL_COMPILE_GROWTH = 0.5
 RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 40.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
@@ -245,19 +248,21 @@ def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None =
     raise ValueError(f"mode must be eager, step or scan, got {mode!r}")
 
 
-def cold_compile_s(mode: str, robot=None) -> float:
+def cold_compile_s(mode: str, robot=None, unroll: int = 1) -> float:
     """The estimated cold compile (s) of the compiled ``mode`` ("step" or "scan") for ``robot``
-    (a RobotModel; None: the biped)."""
+    (a RobotModel; None: the biped); unroll: the scan's steps an iteration."""
     from ..robots.biped import BipedModel
 
+    grow = 1.0 + UNROLL_COMPILE_GROWTH * (unroll - 1) if mode == "scan" else 1.0
     if robot is None or isinstance(robot, BipedModel):
-        return SCAN_COLD_COMPILE_S if mode == "scan" else COLD_COMPILE_S
+        return grow * (SCAN_COLD_COMPILE_S if mode == "scan" else COLD_COMPILE_S)
     base = RIGID_SCAN_COLD_COMPILE_S if mode == "scan" else RIGID_COLD_COMPILE_S
-    return base * max(1.0, (int(getattr(robot, "n", 7)) / 7) ** 2)
+    return grow * base * max(1.0, (int(getattr(robot, "n", 7)) / 7) ** 2)
 
 
 def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu", threads: int = 1,
-                scan_threads: int | None = None, robot=None, chunk: int | None = None) -> tuple[str, str]:
+                scan_threads: int | None = None, robot=None, chunk: int | None = None,
+                unroll: int = 1) -> tuple[str, str]:
     """How to run ``batch`` rollouts x ``steps`` steps: "eager", "step" (the compiled step) or
     "scan" (rnnctl.sim.scan), and why (one phrase).
 
@@ -267,7 +272,8 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     eager is at least AUTO_MARGIN cold compiles (:func:`estimate_step_s`, :func:`cold_compile_s`).
     threads: the eager run's intra-op threads; scan_threads: the threads that would take the
     scan's chunks (default: threads); robot: the RobotModel (its cold compile); chunk: the
-    scan's sim.scan_chunk (None: SCAN_CHUNK). The step costs are the biped's: for a heavier
+    scan's sim.scan_chunk (None: SCAN_CHUNK); unroll: its sim.scan_unroll (a longer compile;
+    the run is estimated as with one step an iteration, at most slower). The step costs are the biped's: for a heavier
     robot both eager and compiled steps cost more, so its saving is underestimated (auto is
     then only more careful).
     """
@@ -282,7 +288,7 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
                "step": steps * estimate_step_s("step", batch)}
     if threads > 1:  # the compiled step is measured on one thread (on two it was slower: docs/speed.md)
         del options["step"]
-    cold = {m: cold_compile_s(m, robot) for m in options}
+    cold = {m: cold_compile_s(m, robot, unroll) for m in options}
     paying = {m: run + cold[m] for m, run in options.items() if eager - run >= AUTO_MARGIN * cold[m]}
     if paying:
         mode = min(paying, key=paying.get)
@@ -303,7 +309,8 @@ class RunPlan(NamedTuple):
 
 
 def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: int, device: str = "cpu",
-             robot=None, chunk: int | None = None, concurrent_jobs: int = 1, mujoco: bool = False) -> RunPlan:
+             robot=None, chunk: int | None = None, concurrent_jobs: int = 1, mujoco: bool = False,
+             unroll: int = 1) -> RunPlan:
     """How simulate runs (:class:`RunPlan`), by :func:`choose_mode` and
     rnnctl.sim.threads.choose_threads under the ``threads`` setting (None: torch's own count).
     mujoco: MuJoCo is the plant, which steps outside torch: eager under auto (true and scan
@@ -321,7 +328,7 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
         cores = choose_threads(threads, batch, concurrent_jobs, chunks=batch)  # the scan's, at most one a rollout
     scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
     mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
-                            robot=robot, chunk=chunk)
+                            robot=robot, chunk=chunk, unroll=unroll)
     return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
 
 

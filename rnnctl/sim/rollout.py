@@ -27,7 +27,7 @@ from .compiled import Stepper, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import SCAN_CHUNK, make_scan
+from .scan import SCAN_CHUNK, check_unroll, make_scan
 from .trajectory import Trajectory
 
 SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
@@ -161,6 +161,7 @@ def simulate(
     compile: str | bool = "auto",
     threads: str | int | None = "auto",
     scan_chunk: int | None = None,
+    scan_unroll: int | None = None,
     concurrent_jobs: int = 1,
     **loop_options,
 ) -> RolloutResult:
@@ -210,6 +211,10 @@ def simulate(
             larger batch runs in as few chunks as that allows, of equal size, through one
             compiled program (None: SCAN_CHUNK, the measured best; 0: the whole batch at
             once). Only with the scan.
+        scan_unroll: steps per iteration of the compiled scan, a divisor of its block of 100
+            (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped about 1.1-1.25 times
+            as fast from 32 rollouts and compile about 6 s longer (docs/speed.md). Only with
+            the scan.
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
@@ -218,6 +223,7 @@ def simulate(
     if scan_chunk is not None and not (isinstance(scan_chunk, int) and not isinstance(scan_chunk, bool)
                                        and scan_chunk >= 0):
         raise ValueError(f"scan_chunk must be an integer >= 0 (0: the whole batch at once) or None, got {scan_chunk!r}")
+    scan_unroll = check_unroll(scan_unroll)
     if threads is not None and not (threads == "auto" or str(threads).isdigit()):
         raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
@@ -259,19 +265,19 @@ def simulate(
     scan_chunk = SCAN_CHUNK if scan_chunk is None else scan_chunk
     k0 = int(start_state.get("k", 0)) if isinstance(start_state, dict) else 0
     plan = plan_run(compile, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
-                    concurrent_jobs, mujoco=loop.plant is not None)
+                    concurrent_jobs, mujoco=loop.plant is not None, unroll=scan_unroll)
     caller_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(plan.eager_threads)
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk)
+                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-           on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk) -> RolloutResult:
+           on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll) -> RolloutResult:
     """simulate's loop over the steps, with the eager thread count set; plan: plan_run's."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
@@ -304,7 +310,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),
-                         chunk=scan_chunk, workers=workers)
+                         chunk=scan_chunk, workers=workers, unroll=scan_unroll)
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
     k = k0

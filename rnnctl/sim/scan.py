@@ -9,8 +9,9 @@ are the step signals, which the driver records and the metrics take a block at a
 slice assignment per signal, one reduction per stretch between fault onsets:
 ``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
 the scan against it; ``sim.compile=auto`` chooses it where the measured costs say it pays
-(rnnctl.sim.compiled.choose_mode). The body runs :func:`scan_unroll` steps (the biped: two),
-so that what a step shifts (P(k-1) <- P(k), ...) is not copied out of its carried input.
+(rnnctl.sim.compiled.choose_mode). With ``unroll`` (``sim.scan_unroll``) of two or more, the
+body runs that many steps, so that what a step shifts (P(k-1) <- P(k), ...) is not copied out
+of its carried input (:data:`SCAN_UNROLL`).
 
 A batch of more than ``chunk`` rollouts (``sim.scan_chunk``, default :data:`SCAN_CHUNK`) runs in
 chunks: each chunk a :meth:`ClosedLoop.select` of its rollouts, all through the same compiled
@@ -59,13 +60,14 @@ from .pool import pooled_buffers
 from .pool import prefetch as prefetch_pool
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
-# Steps per iteration of the scan's loop (the body runs them one after the other). With two, the
-# values a step shifts (P(k-1) <- P(k), theta(k-1) <- theta(k), ...) leave the body as tensors
-# it computed, where with one each is a copy of its carried input (a scan's carry may not alias
-# its inputs): for the biped's paper network, 1800 numbers per rollout and step. The biped takes
-# two (docs/speed.md: 1.1-1.25 times the rate from B = 32, a longer compile); a rigid-body
-# robot keeps one, as twice its body nearly doubled its cold compile (41 -> 75 s for the Panda).
-SCAN_UNROLL, RIGID_SCAN_UNROLL = 2, 1
+# Steps per iteration of the scan's loop by default (sim.scan_unroll: null). With two, the values
+# a step shifts (P(k-1) <- P(k), theta(k-1) <- theta(k), ...) leave the body as tensors it
+# computed, where with one each is a copy of its carried input (a scan's carry may not alias its
+# inputs): for the biped's paper network, 1800 numbers per rollout and step. Two ran the biped
+# 1.1-1.25 times as fast from B = 32 but compiled about 6 s longer (28-30 s cold, past the 30 s
+# that a first compile should stay under in a slow spell of the VM), and doubled the Panda's
+# compile (docs/speed.md); so one by default, two on request.
+SCAN_UNROLL = 1
 # The compiled calls take their small buffers from rnnctl.sim.pool (the most of a step at small
 # batches was allocating them: docs/speed.md); False: torch's allocator.
 SCAN_POOL = True
@@ -146,14 +148,6 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
     return getattr(sig, name).clone()
 
 
-def scan_unroll(robot) -> int:
-    """Steps per iteration of the scan for ``robot`` (a RobotModel): SCAN_UNROLL for the biped's
-    closed form, RIGID_SCAN_UNROLL for the rigid-body model."""
-    from ..robots.biped import BipedModel
-
-    return SCAN_UNROLL if isinstance(robot, BipedModel) else RIGID_SCAN_UNROLL
-
-
 def _distinct(t: Tensor, taken: list) -> Tensor:
     """t, or a copy of it where it is one of ``taken`` (then added to them)."""
     if any(t is x for x in taken):
@@ -197,8 +191,18 @@ def scan_chunk_size(batch: int, chunk: int, cores: int = 1) -> int:
     return -(-batch // scan_chunks(batch, chunk, cores))
 
 
+def check_unroll(unroll, block: int = SCAN_BLOCK) -> int:
+    """A scan's steps per iteration (None: SCAN_UNROLL); ValueError unless a positive integer
+    that divides the block."""
+    unroll = SCAN_UNROLL if unroll is None else unroll
+    if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1 or block % unroll:
+        raise ValueError(f"scan_unroll must be a positive integer that divides the scan's block of {block} steps "
+                         f"(1, 2, 4, 5, ...) or None (the default, {SCAN_UNROLL}), got {unroll!r}")
+    return unroll
+
+
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
-              workers: int = 1) -> "ScanBlock | None":
+              workers: int = 1, unroll: int | None = None) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -211,7 +215,7 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan",
         if loop.plant is None or setting == "scan":
             warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
-    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers)
+    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
     return scan
 
@@ -233,8 +237,7 @@ class ScanBlock:
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
     (inductor's kernels release the GIL), each kernel on one intra-op thread. unroll: steps per
-    iteration of the scan's loop, a divisor of ``block`` (None: :func:`scan_unroll` of the
-    loop's robot).
+    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL).
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
@@ -242,9 +245,7 @@ class ScanBlock:
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
-        unroll = scan_unroll(loop.model) if unroll is None else unroll
-        if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1 or block % unroll:
-            raise ValueError(f"unroll must be a positive integer that divides the block ({block}), got {unroll!r}")
+        unroll = check_unroll(unroll, block)
         for name, v in (("chunk", chunk), ("workers", workers)):
             if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "chunk" else 1):
                 raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
