@@ -27,8 +27,8 @@ CHECKPOINT_FORMAT = "rnnctl-checkpoint-2"
 RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
                ("experiment", "plots"), ("plant", "threads")}
 # ... and those a resumption may change on purpose: a longer run (extending one), the compiled
-# or eager step and the scan's chunks and steps per iteration (equal to 1e-12 rad where the loop is not chaotic; see the
-# README).
+# or eager step, and the scan's chunks and steps per iteration (equal to 1e-12 rad where the
+# loop is not chaotic; see the README).
 RESUME_CHANGES = {("sim", "steps"), ("sim", "compile"), ("sim", "scan_chunk"), ("sim", "scan_unroll")}
 GROUPS = ("robot", "plant", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
 

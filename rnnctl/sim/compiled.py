@@ -71,7 +71,7 @@ THREAD_GAIN = 0.65
 COLD_COMPILE_S = 22.0
 SCAN_COLD_COMPILE_S = 22.0  # one step an iteration (sim.scan_unroll's default)
 # Each further step an iteration of the scan's body adds this share of its cold compile (two:
-# 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so long for two).
+# 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so it overestimates two).
 UNROLL_COMPILE_GROWTH = 0.5
 RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 40.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
@@ -273,9 +273,9 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     threads: the eager run's intra-op threads; scan_threads: the threads that would take the
     scan's chunks (default: threads); robot: the RobotModel (its cold compile); chunk: the
     scan's sim.scan_chunk (None: SCAN_CHUNK); unroll: its sim.scan_unroll (a longer compile;
-    the run is estimated as with one step an iteration, at most slower). The step costs are the biped's: for a heavier
-    robot both eager and compiled steps cost more, so its saving is underestimated (auto is
-    then only more careful).
+    the run is estimated as with one step an iteration, which is at most slower). The step
+    costs are the biped's: for a heavier robot both eager and compiled steps cost more, so its
+    saving is underestimated (auto is then only more careful).
     """
     s = normalize_setting(setting)
     if s != "auto":
