@@ -310,8 +310,8 @@ class SimConfig:
     # thread per free core taking them (null: the measured default, rnnctl/sim/scan.py; 0: the
     # whole batch at once)
     scan_chunk: Optional[int] = None
-    # the scan's steps per iteration, a divisor of its block of 100 (null: 1). 2: about 1.1-1.25
-    # times as fast for the biped from 32 rollouts, about 6 s more to compile (docs/speed.md)
+    # the scan's steps per iteration, a divisor of its block of 100 (null: 1). 2: faster for the
+    # biped (from 32 rollouts, and at B = 1 with the buffer pool), a longer compile (docs/speed.md)
     scan_unroll: Optional[int] = None
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals

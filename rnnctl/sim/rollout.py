@@ -212,9 +212,8 @@ def simulate(
             compiled program (None: SCAN_CHUNK, the measured best; 0: the whole batch at
             once). Only with the scan.
         scan_unroll: steps per iteration of the compiled scan, a divisor of its block of 100
-            (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped about 1.1-1.25 times
-            as fast from 32 rollouts and compile about 6 s longer (docs/speed.md). Only with
-            the scan.
+            (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped faster and compile
+            longer (docs/speed.md). Only with the scan.
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """

@@ -64,12 +64,13 @@ SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run len
 # a step shifts (P(k-1) <- P(k), theta(k-1) <- theta(k), ...) leave the body as tensors it
 # computed, where with one each is a copy of its carried input (a scan's carry may not alias its
 # inputs): for the biped's paper network, 1800 numbers per rollout and step. Two ran the biped
-# 1.1-1.25 times as fast from B = 32 but compiled about 6 s longer (28-30 s cold, past the 30 s
-# that a first compile should stay under in a slow spell of the VM), and doubled the Panda's
-# compile (docs/speed.md); so one by default, two on request.
+# faster from 32 rollouts but compiled longer, taking its first compile to or past the issue's
+# 30 s, and nearly doubled the Panda's (docs/speed.md, "Two steps per iteration"); so one by
+# default, two on request.
 SCAN_UNROLL = 1
-# The compiled calls take their small buffers from rnnctl.sim.pool (the most of a step at small
-# batches was allocating them: docs/speed.md); False: torch's allocator.
+# The compiled calls take their small buffers from rnnctl.sim.pool (much of a step at small
+# batches was allocating them; it pays with two steps an iteration: docs/speed.md); False:
+# torch's allocator.
 SCAN_POOL = True
 SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
