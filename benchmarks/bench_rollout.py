@@ -330,8 +330,13 @@ def main(argv=None):
     global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL
     ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL = a.robot, a.plant_threads, a.scan_chunk, a.scan_unroll
     SCAN_POOL = not a.no_scan_pool
-    if a.scan_unroll is not None and a.scan_unroll < 1:
-        ap.error("--scan-unroll must be a positive integer that divides the block of 100 steps")
+    if a.scan_unroll is not None:
+        from rnnctl.sim.scan import check_unroll
+
+        try:
+            check_unroll(a.scan_unroll)
+        except ValueError as exc:
+            ap.error(f"--scan-unroll: {exc}")
     if a._worker:
         what, B, steps, dtype, threads = a._worker
         print(json.dumps(_worker(what, int(B), int(steps), dtype, int(threads))))

@@ -19,6 +19,7 @@ from ..control.compensator import INITS, LAWS
 from ..control.controller import JURY_REGION, gains_from_frequency, in_jury_region
 from ..sim.faults import FAULT_TYPES, make_fault
 from ..sim.rollout import DEFAULT_RECORD, SIGNALS
+from ..sim.scan import SCAN_BLOCK, SCAN_UNROLL, check_unroll
 from ..robots import KINDS, ROBOTS, make_robot
 from ..sim.faults import RobotSpec
 from ..sim.trajectory import GAIT_AMPLITUDE, THETA0_PAPER
@@ -351,10 +352,12 @@ class SimConfig:
         _need(self.scan_chunk is None or (isinstance(self.scan_chunk, int) and not isinstance(self.scan_chunk, bool)
                                           and self.scan_chunk >= 0),
               f"sim.scan_chunk must be null (the default) or an integer >= 0 (0: the whole batch), got {self.scan_chunk!r}")
-        _need(self.scan_unroll is None or (isinstance(self.scan_unroll, int) and not isinstance(self.scan_unroll, bool)
-                                           and self.scan_unroll >= 1 and 100 % self.scan_unroll == 0),
-              f"sim.scan_unroll must be null (the default, 1) or a positive integer that divides the scan's block of "
-              f"100 steps (1, 2, 4, 5, ...), got {self.scan_unroll!r}")
+        try:
+            check_unroll(self.scan_unroll)  # the scan's own check (its block, its default)
+        except ValueError:
+            raise ConfigError(f"sim.scan_unroll must be null (the default, {SCAN_UNROLL}) or a positive integer that "
+                              f"divides the scan's block of {SCAN_BLOCK} steps (1, 2, 4, 5, ...), "
+                              f"got {self.scan_unroll!r}") from None
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

@@ -310,17 +310,18 @@ class RunPlan(NamedTuple):
 
 def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: int, device: str = "cpu",
              robot=None, chunk: int | None = None, concurrent_jobs: int = 1, mujoco: bool = False,
-             unroll: int = 1) -> RunPlan:
+             unroll: int | None = None) -> RunPlan:
     """How simulate runs (:class:`RunPlan`), by :func:`choose_mode` and
     rnnctl.sim.threads.choose_threads under the ``threads`` setting (None: torch's own count).
     mujoco: MuJoCo is the plant, which steps outside torch: eager under auto (true and scan
     are obeyed, and fall back with a word). The app calls it for its header with what it passes
-    to simulate, so both agree."""
-    from .scan import SCAN_CHUNK, scan_chunks
+    to simulate, so both agree. unroll: the scan's sim.scan_unroll (None: its default)."""
+    from .scan import SCAN_CHUNK, check_unroll, scan_chunks
 
     if mujoco and normalize_setting(compile) == "auto":
         compile = "false"
     chunk = SCAN_CHUNK if chunk is None else chunk
+    unroll = check_unroll(unroll)
     if threads is None:
         eager_threads = cores = torch.get_num_threads()
     else:

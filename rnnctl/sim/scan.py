@@ -56,8 +56,7 @@ from ..control.compensator import RNNCompensator
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, inductor_options, pack_state,
                        parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
-from .pool import pooled_buffers
-from .pool import prefetch as prefetch_pool
+from .pool import pooled_buffers, prefetch as prefetch_pool
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Steps per iteration of the scan's loop by default (sim.scan_unroll: null). With two, the values
