@@ -12,6 +12,18 @@ The pieces, in the order data flows through them (one subpackage each):
                  (the only part that imports Hydra, OmegaConf and matplotlib)
     ops          small batched linear algebra, eager and fusable (shared by all)
 """
+import os as _os
+
+# MKL's conditional numerical reproducibility (CNR), unless the caller chose a mode: the eager
+# step's small batched products and Cholesky solves are MKL calls, and by default MKL picks its
+# code for the CPU at hand, which rounds differently from one CPU to another; the paper's case
+# with the RNN amplifies such last-bit differences into other per-rollout outcomes (on one
+# machine, four MKL settings gave four different metrics.json; README, "Reproducibility").
+# In CNR mode these calls gave the same bits for every instruction-set branch MKL offers here
+# (tests/test_app.py checks a branch other than the default), at no measurable cost. MKL reads
+# the setting when it first runs, which in a fresh process is after this.
+_os.environ.setdefault("MKL_CBWR", "AUTO")
+
 from .robots import RigidBodyModel, RobotModel, load_mjcf, make_robot
 from .robots.biped import BipedModel
 from .sim.compiled import CompiledStep

@@ -239,13 +239,53 @@ def test_the_recorded_signals_default_is_one_list(compose_cfg):
     assert tuple(compose_cfg().sim.record) == DEFAULT_RECORD
 
 
+REFERENCE_METRICS = ROOT / "outputs" / "reference" / "paper_case2" / "metrics.json"
+
+
 @pytest.mark.slow
 def test_a_fresh_default_run_reproduces_the_stored_reference_metrics(compose_cfg, tmp_path):
     """outputs/reference/paper_case2/metrics.json is what `python train_sim.py` writes, byte for
-    byte: a change of any number needs a deliberate regeneration (scripts/make_reference.sh)."""
+    byte: a change of any number needs a deliberate regeneration (scripts/make_reference.sh).
+    On another CPU too, as far as the next test can tell (README, "Reproducibility")."""
+    assert os.environ.get("MKL_CBWR"), "importing rnnctl sets MKL's reproducible mode unless the caller chose one"
     run(compose_cfg("experiment.plots=false", "sim.progress=false"), tmp_path)
-    ref = ROOT / "outputs" / "reference" / "paper_case2" / "metrics.json"
-    assert (tmp_path / "metrics.json").read_bytes() == ref.read_bytes()
+    assert (tmp_path / "metrics.json").read_bytes() == REFERENCE_METRICS.read_bytes()
+
+
+def default_run_on_other_code_paths(out: str) -> None:
+    """The default run with MKL on its SSE4.2 branch (its oldest x86-64 code) and ATen's vector
+    kernels at AVX2 width: the code another CPU would take. metrics.json's text (or the
+    failure) to ``out``."""
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    env = {**os.environ, "MKL_CBWR": "SSE4_2", "ATEN_CPU_CAPABILITY": "avx2"}
+    with tempfile.TemporaryDirectory() as d:
+        p = subprocess.run([sys.executable, "train_sim.py", f"hydra.run.dir={d}", "experiment.plots=false",
+                            "sim.progress=false"], cwd=ROOT, env=env, capture_output=True, text=True)
+        metrics = (Path(d) / "metrics.json").read_text() if p.returncode == 0 else ""
+    torch.save({"rc": p.returncode, "output": (p.stdout + p.stderr)[-3000:], "metrics": metrics}, out)
+
+
+def _vector_width_settable() -> bool:
+    import platform
+
+    import torch
+
+    return platform.machine() in ("x86_64", "AMD64") and torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _vector_width_settable(), reason="needs an x86-64 CPU with AVX2 (ATen's vector width is set)")
+@pytest.mark.background("tests.test_app:default_run_on_other_code_paths")
+def test_the_default_run_does_not_depend_on_mkls_branch_or_atens_vector_width(background_result):
+    """The stored reference run's bytes come out again when MKL runs its SSE4.2 code and ATen its
+    AVX2 kernels (on an AVX-512 machine: both differ from what it takes by itself). Without MKL's
+    reproducible mode, MKL's own choice gave other bytes, and other per-rollout outcomes."""
+    assert background_result["rc"] == 0, background_result["output"]
+    assert background_result["metrics"] == REFERENCE_METRICS.read_text()
 
 
 def test_a_sweep_over_onsets_names_segments_by_index_and_each_figure_its_fault_setting(compose_cfg, tmp_path, capsys):

@@ -249,4 +249,18 @@ def provenance() -> dict:
     from .. import __version__
 
     return {"rnnctl": __version__, "torch": torch.__version__, "numpy": np.__version__,
-            "python": platform.python_version(), "git_rev": rev, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "python": platform.python_version(), "git_rev": rev, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            # what the last bits of a run depend on (README, "Reproducibility")
+            "machine": platform.machine(), "cpu": _cpu_name(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "mkl_cbwr": os.environ.get("MKL_CBWR")}
+
+
+def _cpu_name() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo; elsewhere what platform says)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"

@@ -28,9 +28,17 @@ robot:
   - 1.0
   - 1.0
   - 1.0
+plant:
+  kind: torch
+  integrator: implicitfast
+  exact: false
+  joint_limits: true
+  torque_limits: true
+  threads: 1
 controller:
   kp: null
   kd: null
+  model_path: ''
   omega_n: 20.0
   zeta: 1.0
 rnn:
@@ -93,6 +101,8 @@ sim:
   dtype: float64
   threads: auto
   compile: auto
+  scan_chunk: null
+  scan_unroll: null
   record:
   - theta
   - theta_d

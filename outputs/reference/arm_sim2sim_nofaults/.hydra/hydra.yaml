@@ -66,20 +66,20 @@ hydra:
       \   rad: a rollout whose max |e| passes it has failed\n  sim.threads=auto  \
       \       torch intra-op threads: auto (1 below 256 rollouts) | 0 (all cores)\
       \ | n\n  sim.compile=auto         torch.compile the step: auto (where it pays)\
-      \ | true | false\n  sim.checkpoint_every=0   steps between checkpoints; resume=<checkpoint\
-      \ .pt>\n  faults=paper_case2       fault sets: paper_case1 | paper_case2 | actuator\
-      \ | none | arm_case2 |\n                           two_link_case2; joints and\
-      \ links by number (-1: last) or name\n  faults.items.1.onset=1.7 s; each item:\
-      \ {type: friction|mass|nonlinear|actuator|bias|sensor, ...}\n  trajectory=gait\
-      \          gait | hold | file (trajectory.path=my.csv: time s + one angle rad\
-      \ per joint)\n  seed=0                   base seed of the weights and the measurement\
-      \ noise\n\n== Sweep axes, expanded into the batch of one job ==\n  sweep.beta=[0.2,0.5,0.8]\
-      \   sweep.seeds=32   sweep.fault=1 (which faults.items entry)\n  sweep.onset=[1.0,1.7]\
-      \      sweep.magnitude=[1.25,1.5] (the fault's main parameter)\n\n== Launchers\
-      \ (with -m; pip install -e \".[sweep]\") ==\n  hydra/launcher=basic (one job\
-      \ after another) | joblib | submitit_local | slurm\n  then: python -m rnnctl.report\
-      \ outputs/multirun/<date>/<time>\n\n== Config groups ==\n$APP_CONFIG_GROUPS\n\
-      \n${hydra.help.footer}\n"
+      \ | true | false | scan\n  sim.checkpoint_every=0   steps between checkpoints;\
+      \ resume=<checkpoint .pt>\n  faults=paper_case2       fault sets: paper_case1\
+      \ | paper_case2 | actuator | none | arm_case2 |\n                          \
+      \ two_link_case2; joints and links by number (-1: last) or name\n  faults.items.1.onset=1.7\
+      \ s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor, ...}\n\
+      \  trajectory=gait          gait | hold | file (trajectory.path=my.csv: time\
+      \ s + one angle rad per joint)\n  seed=0                   base seed of the\
+      \ weights and the measurement noise\n\n== Sweep axes, expanded into the batch\
+      \ of one job ==\n  sweep.beta=[0.2,0.5,0.8]   sweep.seeds=32   sweep.fault=1\
+      \ (which faults.items entry)\n  sweep.onset=[1.0,1.7]      sweep.magnitude=[1.25,1.5]\
+      \ (the fault's main parameter)\n\n== Launchers (with -m; pip install -e \".[sweep]\"\
+      ) ==\n  hydra/launcher=basic (one job after another) | joblib | submitit_local\
+      \ | slurm\n  then: python -m rnnctl.report outputs/multirun/<date>/<time>\n\n\
+      == Config groups ==\n$APP_CONFIG_GROUPS\n\n${hydra.help.footer}\n"
   hydra_help:
     template: 'Hydra (${hydra.runtime.version})
 

@@ -89,6 +89,8 @@ sim:
   dtype: float64
   threads: auto
   compile: auto
+  scan_chunk: null
+  scan_unroll: null
   record:
   - theta
   - theta_d

@@ -40,34 +40,41 @@ hydra:
       \ once, PD+RNN over 32 weight seeds\n  paper_case1   friction only (Eq. 35)\n\
       \  beta_sweep    Fig. 11: beta = 0.2 ... 1.0, 32 seeds each, in one batch\n\
       \  arm_case2     the Franka Panda under the case-2 faults carried over (faults/arm_case2)\n\
-      \n== Robots (robot=...; MJCF robots need pip install -e \".[mujoco]\") ==\n\
-      \  biped (default; the paper's, closed form)   two_link   panda   iiwa14\n \
-      \ biped_mjcf (the biped through the generic rigid-body algorithm)\n  mjcf robot.path=my_arm.xml\
-      \ (any MJCF or URDF of hinge and slide joints)\n  menagerie robot.name=universal_robots_ur5e\
-      \ (needs mujoco-menagerie and the network)\n  per robot: robot.home, robot.gait_amplitude,\
-      \ robot.omega_n, robot.mass_scale, robot.damping\n\n== Main keys (key=default)\
-      \ ==\n  rnn.beta=0.8             scaling factor of Eq. 22, in (0, 1]\n  rnn.law=conic\
-      \            conic (Eq. 23) | nlms (no bracket) | fixed (rate rnn.lr)\n  rnn=nlms\
-      \                 the nlms group\n  rnn.rate_scale=2         the constant c\
-      \ of Eq. 23, in (0, 2]; 1: the proof's reading\n  rnn.bracket_max=null     cap\
-      \ on Eq. 23's bracket (>= 1; 1: rnnctl's robust setting)\n  rnn.hidden=50  \
-      \          hidden units; rnn.init=zero_output | paper\n  controller.omega_n=20\
-      \    closed-loop natural frequency, rad/s (robot.omega_n; controller.zeta=1),\n\
-      \                           or controller.kp=... controller.kd=... (discrete\
-      \ gains)\n  sim.steps=1000           steps of sim.dt=0.005 s (Ts); a short run:\
-      \ sim.steps=100\n  sim.dtype=float64        float64 | float32; sim.device=cpu\
-      \ | cuda\n  sim.failure_tol=0.3      rad: a rollout whose max |e| passes it\
-      \ has failed\n  sim.threads=auto         torch intra-op threads: auto (1 below\
-      \ 256 rollouts) | 0 (all cores) | n\n  sim.compile=auto         torch.compile\
-      \ the step: auto (where it pays) | true | false\n  sim.checkpoint_every=0  \
-      \ steps between checkpoints; resume=<checkpoint .pt>\n  faults=paper_case2 \
-      \      fault sets: paper_case1 | paper_case2 | actuator | none | arm_case2 |\n\
-      \                           two_link_case2; joints and links by number (-1:\
-      \ last) or name\n  faults.items.1.onset=1.7 s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor,\
-      \ ...}\n  trajectory=gait          gait | hold | file (trajectory.path=my.csv:\
-      \ time s + one angle rad per joint)\n  seed=0                   base seed of\
-      \ the weights and the measurement noise\n\n== Sweep axes, expanded into the\
-      \ batch of one job ==\n  sweep.beta=[0.2,0.5,0.8]   sweep.seeds=32   sweep.fault=1\
+      \  arm_sim2sim   the same, with MuJoCo as the true robot (its damping unknown\
+      \ to the controller)\n\n== Robots (robot=...; MJCF robots need pip install -e\
+      \ \".[mujoco]\") ==\n  biped (default; the paper's, closed form)   two_link\
+      \   panda   iiwa14\n  biped_mjcf (the biped through the generic rigid-body algorithm)\n\
+      \  mjcf robot.path=my_arm.xml (any MJCF or URDF of hinge and slide joints)\n\
+      \  menagerie robot.name=universal_robots_ur5e (needs mujoco-menagerie and the\
+      \ network)\n  per robot: robot.home, robot.gait_amplitude, robot.omega_n, robot.mass_scale,\
+      \ robot.damping\n  controller.model_path=nominal.xml: the controller's own model\
+      \ of the robot (a model error)\n\n== The true robot (plant=...) ==\n  torch\
+      \ (default) Eq. 11 on the robot's model | mujoco: the robot's MJCF file in MuJoCo\n\
+      \  plant.integrator=implicitfast (euler | implicit | rk4), plant.exact=false\
+      \ (true: Eq. 11\n  exactly), plant.joint_limits=true, plant.torque_limits=true,\
+      \ plant.threads=1\n\n== Main keys (key=default) ==\n  rnn.beta=0.8         \
+      \    scaling factor of Eq. 22, in (0, 1]\n  rnn.law=conic            conic (Eq.\
+      \ 23) | nlms (no bracket) | fixed (rate rnn.lr)\n  rnn=nlms                \
+      \ the nlms group\n  rnn.rate_scale=2         the constant c of Eq. 23, in (0,\
+      \ 2]; 1: the proof's reading\n  rnn.bracket_max=null     cap on Eq. 23's bracket\
+      \ (>= 1; 1: rnnctl's robust setting)\n  rnn.hidden=50            hidden units;\
+      \ rnn.init=zero_output | paper\n  controller.omega_n=20    closed-loop natural\
+      \ frequency, rad/s (robot.omega_n; controller.zeta=1),\n                   \
+      \        or controller.kp=... controller.kd=... (discrete gains)\n  sim.steps=1000\
+      \           steps of sim.dt=0.005 s (Ts); a short run: sim.steps=100\n  sim.dtype=float64\
+      \        float64 | float32; sim.device=cpu | cuda\n  sim.failure_tol=0.3   \
+      \   rad: a rollout whose max |e| passes it has failed\n  sim.threads=auto  \
+      \       torch intra-op threads: auto (1 below 256 rollouts) | 0 (all cores)\
+      \ | n\n  sim.compile=auto         torch.compile the step: auto (where it pays)\
+      \ | true | false | scan\n  sim.checkpoint_every=0   steps between checkpoints;\
+      \ resume=<checkpoint .pt>\n  faults=paper_case2       fault sets: paper_case1\
+      \ | paper_case2 | actuator | none | arm_case2 |\n                          \
+      \ two_link_case2; joints and links by number (-1: last) or name\n  faults.items.1.onset=1.7\
+      \ s; each item: {type: friction|mass|nonlinear|actuator|bias|sensor, ...}\n\
+      \  trajectory=gait          gait | hold | file (trajectory.path=my.csv: time\
+      \ s + one angle rad per joint)\n  seed=0                   base seed of the\
+      \ weights and the measurement noise\n\n== Sweep axes, expanded into the batch\
+      \ of one job ==\n  sweep.beta=[0.2,0.5,0.8]   sweep.seeds=32   sweep.fault=1\
       \ (which faults.items entry)\n  sweep.onset=[1.0,1.7]      sweep.magnitude=[1.25,1.5]\
       \ (the fault's main parameter)\n\n== Launchers (with -m; pip install -e \".[sweep]\"\
       ) ==\n  hydra/launcher=basic (one job after another) | joblib | submitit_local\
@@ -183,6 +190,7 @@ hydra:
       trajectory: gait
       rnn: nlms
       controller: pd
+      plant: torch
       robot: biped
       hydra/env: default
       hydra/callbacks: null
