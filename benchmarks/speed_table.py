@@ -31,7 +31,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import _run_isolated  # noqa: E402
 
-from rnnctl.sim.scan import SCAN_CHUNK, scan_chunks  # noqa: E402
+import torch  # noqa: E402
+
+from rnnctl.sim.scan import default_chunk, scan_chunks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCHES = (1, 16, 256, 1024, 4096)
@@ -91,7 +93,7 @@ def main(argv=None) -> int:
                 res[dtype, B, "eager", threads] = measure("closed_loop", B, STEPS, dtype, threads)
             res[dtype, B, "compiled", 1] = measure("closed_loop_compiled", B, STEPS, dtype, 1)
             res[dtype, B, "scan", 1] = measure("closed_loop_scan", B, STEPS, dtype, 1)
-            if scan_chunks(B, SCAN_CHUNK, 2) >= 2:
+            if scan_chunks(B, default_chunk(getattr(torch, dtype)), 2) >= 2:
                 res[dtype, B, "scan", 2] = measure("closed_loop_scan", B, STEPS, dtype, 2)
     # --- a busy machine: two other processes spinning on the two cores
     busy: dict = {}
@@ -114,7 +116,7 @@ def main(argv=None) -> int:
                  f"{os.cpu_count()} cores, torch {_torch_version()}; rollout-steps per second over "
                  f"{STEPS} steps (the compiled step: over the steps after the first; the scan: after its first "
                  "block of 100, which compiles), each in its own process; the scan's 2 threads take its chunks of "
-                 f"at most {SCAN_CHUNK} rollouts (-: one chunk). The XLA anchor's rates are in the side-by-side "
+                 f"at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in float32 (-: one chunk). The XLA anchor's rates are in the side-by-side "
                  "table below.")
     lines.append("")
     for dtype in ("float64", "float32"):

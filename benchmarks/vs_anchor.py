@@ -33,7 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import _run_isolated  # noqa: E402
 from speed_table import _torch_version, paste  # noqa: E402
 
-from rnnctl.sim.scan import SCAN_CHUNK, scan_chunks  # noqa: E402
+import torch  # noqa: E402
+
+from rnnctl.sim.scan import default_chunk, scan_chunks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ANCHOR = ROOT.parent / "shared" / "anchor" / "jax"
@@ -76,7 +78,7 @@ def measure(cases, a, py) -> list[dict]:
             _show(r, a.json)
             records.append(r)
             for what, threads in ROWS:
-                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, SCAN_CHUNK, 2) < 2:
+                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, default_chunk(getattr(torch, dtype)), 2) < 2:
                     continue
                 r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
                 r.update(rnnctl_threads=threads, round=rnd)
@@ -125,7 +127,8 @@ def markdown(rows: list[dict], steps: int) -> str:
              f"the anchor and rnnctl alternating, the median of {max(r['rounds'] for r in rows) if rows else 0} "
              "round(s); rnnctl's rows on the torch threads shown, the anchor as its "
              "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into equal "
-             "chunks of at most rnnctl's SCAN_CHUNK rollouts, and on 2 threads a batch of one such chunk into two "
+             f"chunks of at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in float32 "
+             "(rnnctl.sim.scan.default_chunk), and on 2 threads a batch of one such chunk into two "
              "(down to SCAN_SPLIT_MIN rollouts each); the threads take the chunks in turn (only where there are two "
              "or more). Compile s: the compiled step's first "
              "step, the scan's first block of 100 steps (inductor's cache warm where the configuration ran before).",

@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 
 from .batch import Batch, build
 from ..sim.compiled import plan_run
-from ..sim.scan import SCAN_CHUNK, scan_chunk_size, scan_chunks
+from ..sim.scan import default_chunk, scan_chunk_size, scan_chunks
 from .config import AppConfig, ConfigError, sampling_warning
 from .io import (CHECKPOINT_FORMAT, atomic_torch_save, checkpoint_path, claim_run_dir, config_fingerprint,
                  provenance, read_checkpoint, resumed_config, save_signals, write_json, write_text)
@@ -59,7 +59,7 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     # job (joblib reuses worker processes), from the batch size (the scan: its chunks) and the
     # jobs beside this one (rnnctl/sim/threads.py); simulate sets them for the run and
     # restores them afterwards.
-    chunk = SCAN_CHUNK if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
+    chunk = default_chunk(batch.model.dtype) if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
     mode, _, threads, _ = plan_run(cfg.sim.compile, cfg.sim.threads, batch.size, steps - (start_state or {}).get("k", 0),
                                    batch.model.device.type, batch.model, chunk, concurrent_jobs,
                                    mujoco=batch.plant is not None, unroll=cfg.sim.scan_unroll)

@@ -316,11 +316,12 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
     mujoco: MuJoCo is the plant, which steps outside torch: eager under auto (true and scan
     are obeyed, and fall back with a word). The app calls it for its header with what it passes
     to simulate, so both agree. unroll: the scan's sim.scan_unroll (None: its default)."""
-    from .scan import SCAN_CHUNK, check_unroll, scan_chunks
+    from .scan import check_unroll, default_chunk, scan_chunks
 
     if mujoco and normalize_setting(compile) == "auto":
         compile = "false"
-    chunk = SCAN_CHUNK if chunk is None else chunk
+    if chunk is None:
+        chunk = default_chunk(robot.dtype if robot is not None else torch.float64)
     unroll = check_unroll(unroll)
     if threads is None:
         eager_threads = cores = torch.get_num_threads()

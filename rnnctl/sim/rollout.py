@@ -27,7 +27,7 @@ from .compiled import Stepper, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import SCAN_CHUNK, check_unroll, make_scan
+from .scan import check_unroll, default_chunk, make_scan
 from .trajectory import Trajectory
 
 SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
@@ -209,7 +209,7 @@ def simulate(
             core from two chunks on.
         scan_chunk: the most rollouts per call of the compiled scan (rnnctl.sim.scan): a
             larger batch runs in as few chunks as that allows, of equal size, through one
-            compiled program (None: SCAN_CHUNK, the measured best; 0: the whole batch at
+            compiled program (None: rnnctl.sim.scan.default_chunk, the measured best for the dtype; 0: the whole batch at
             once). Only with the scan.
         scan_unroll: steps per iteration of the compiled scan, a divisor of its block of 100
             (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped faster and compile
@@ -261,7 +261,7 @@ def simulate(
             loop_options["seeds"] = list(seeds)
         loop = ClosedLoop(model, controller, ref, batch, faults, compensator, need_d="d" in record, **loop_options)
     B = loop.batch
-    scan_chunk = SCAN_CHUNK if scan_chunk is None else scan_chunk
+    scan_chunk = default_chunk(loop.model.dtype) if scan_chunk is None else scan_chunk
     k0 = int(start_state.get("k", 0)) if isinstance(start_state, dict) else 0
     plan = plan_run(compile, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
                     concurrent_jobs, mujoco=loop.plant is not None, unroll=scan_unroll)

@@ -13,13 +13,13 @@ the scan against it; ``sim.compile=auto`` chooses it where the measured costs sa
 body runs that many steps, so that what a step shifts (P(k-1) <- P(k), ...) is not copied out
 of its carried input (:data:`SCAN_UNROLL`).
 
-A batch of more than ``chunk`` rollouts (``sim.scan_chunk``, default :data:`SCAN_CHUNK`) runs in
+A batch of more than ``chunk`` rollouts (``sim.scan_chunk``, default :func:`default_chunk`) runs in
 chunks: each chunk a :meth:`ClosedLoop.select` of its rollouts, all through the same compiled
 program (the loop is its argument, so one compile serves every chunk), so that a chunk's
 sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in turn, since
 inductor's kernels release the GIL and the chunks share nothing but the end of the block.
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
-(outputs/reference/scan_chunks.md). A configuration compiled once is loaded from inductor's
+(outputs/reference/scan_chunks.md) in float64; float32 takes the same bytes, 64 rollouts. A configuration compiled once is loaded from inductor's
 on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
 (:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
 (rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
@@ -71,7 +71,16 @@ SCAN_UNROLL = 1
 # batches was allocating them; it pays with two steps an iteration: docs/speed.md); False:
 # torch's allocator.
 SCAN_POOL = True
-SCAN_CHUNK = 32  # rollouts per call of the compiled program: the best measured (module docstring)
+SCAN_CHUNK = 32  # float64 rollouts per call of the compiled program: the best measured (module docstring)
+
+
+def default_chunk(dtype: torch.dtype) -> int:
+    """The scan's rollouts per chunk by default (``sim.scan_chunk: null``) for a run in ``dtype``:
+    SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (64
+    in float32), since what a chunk must keep in L2 is its sensitivity buffers. float32 at
+    B = 1024 on two threads ran faster in chunks of 64 than of 32 (docs/speed.md, "float32 in
+    chunks of 64")."""
+    return max(1, SCAN_CHUNK * 8 // dtype.itemsize)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
 # times as fast as one chunk on one thread; the gain grows with the chunk).
