@@ -116,7 +116,8 @@ def main(argv=None) -> int:
                  f"{os.cpu_count()} cores, torch {_torch_version()}; rollout-steps per second over "
                  f"{STEPS} steps (the compiled step: over the steps after the first; the scan: after its first "
                  "block of 100, which compiles), each in its own process; the scan's 2 threads take its chunks of "
-                 f"at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in float32 (-: one chunk). The XLA anchor's rates are in the side-by-side "
+                 f"at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in "
+                 "float32 (-: one chunk). The XLA anchor's rates are in the side-by-side "
                  "table below.")
     lines.append("")
     for dtype in ("float64", "float32"):

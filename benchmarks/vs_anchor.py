@@ -78,7 +78,8 @@ def measure(cases, a, py) -> list[dict]:
             _show(r, a.json)
             records.append(r)
             for what, threads in ROWS:
-                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, default_chunk(getattr(torch, dtype)), 2) < 2:
+                chunk = default_chunk(getattr(torch, dtype))
+                if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, chunk, 2) < 2:
                     continue
                 r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
                 r.update(rnnctl_threads=threads, round=rnd)
@@ -127,7 +128,8 @@ def markdown(rows: list[dict], steps: int) -> str:
              f"the anchor and rnnctl alternating, the median of {max(r['rounds'] for r in rows) if rows else 0} "
              "round(s); rnnctl's rows on the torch threads shown, the anchor as its "
              "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into equal "
-             f"chunks of at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in float32 "
+             f"chunks of at most {default_chunk(torch.float64)} rollouts in float64 and "
+             f"{default_chunk(torch.float32)} in float32 "
              "(rnnctl.sim.scan.default_chunk), and on 2 threads a batch of one such chunk into two "
              "(down to SCAN_SPLIT_MIN rollouts each); the threads take the chunks in turn (only where there are two "
              "or more). Compile s: the compiled step's first "

@@ -251,8 +251,8 @@ def provenance() -> dict:
     return {"rnnctl": __version__, "torch": torch.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "git_rev": rev, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
             # what the last bits of a run depend on (README, "Reproducibility")
-            "machine": platform.machine(), "cpu": _cpu_name(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "mkl_cbwr": os.environ.get("MKL_CBWR")}
+            "machine": platform.machine(), "cpu": _cpu_name(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "mkl_cbwr": os.environ.get("MKL_CBWR")}
 
 
 def _cpu_name() -> str:

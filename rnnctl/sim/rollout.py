@@ -209,8 +209,8 @@ def simulate(
             core from two chunks on.
         scan_chunk: the most rollouts per call of the compiled scan (rnnctl.sim.scan): a
             larger batch runs in as few chunks as that allows, of equal size, through one
-            compiled program (None: rnnctl.sim.scan.default_chunk, the measured best for the dtype; 0: the whole batch at
-            once). Only with the scan.
+            compiled program (None: rnnctl.sim.scan.default_chunk, the measured best for the
+            dtype; 0: the whole batch at once). Only with the scan.
         scan_unroll: steps per iteration of the compiled scan, a divisor of its block of 100
             (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped faster and compile
             longer (docs/speed.md). Only with the scan.

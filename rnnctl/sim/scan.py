@@ -19,8 +19,8 @@ program (the loop is its argument, so one compile serves every chunk), so that a
 sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in turn, since
 inductor's kernels release the GIL and the chunks share nothing but the end of the block.
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
-(outputs/reference/scan_chunks.md) in float64; float32 takes the same bytes, 64 rollouts. A configuration compiled once is loaded from inductor's
-on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
+(outputs/reference/scan_chunks.md) in float64; float32 takes the same bytes, 64 rollouts. A
+configuration compiled once is loaded from inductor's on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
 (:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
 (rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
 benchmarks/compile_times.py, outputs/reference/compile_times.md.
@@ -72,15 +72,6 @@ SCAN_UNROLL = 1
 # torch's allocator.
 SCAN_POOL = True
 SCAN_CHUNK = 32  # float64 rollouts per call of the compiled program: the best measured (module docstring)
-
-
-def default_chunk(dtype: torch.dtype) -> int:
-    """The scan's rollouts per chunk by default (``sim.scan_chunk: null``) for a run in ``dtype``:
-    SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (64
-    in float32), since what a chunk must keep in L2 is its sensitivity buffers. float32 at
-    B = 1024 on two threads ran faster in chunks of 64 than of 32 (docs/speed.md, "float32 in
-    chunks of 64")."""
-    return max(1, SCAN_CHUNK * 8 // dtype.itemsize)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
 # times as fast as one chunk on one thread; the gain grows with the chunk).
@@ -177,6 +168,15 @@ def _unshared(tensors: list, n_state: int) -> tuple[list, list]:
             tensors[i] = t.clone()
         seen.add(ptr)
     return tensors[:n_state], tensors[n_state:]
+
+
+def default_chunk(dtype: torch.dtype) -> int:
+    """The scan's rollouts per chunk by default (``sim.scan_chunk: null``) for a run in ``dtype``:
+    SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (64
+    in float32), since what a chunk must keep in L2 is its sensitivity buffers. float32 at
+    B = 1024 on two threads ran faster in chunks of 64 than of 32 (docs/speed.md, "float32 in
+    chunks of 64")."""
+    return max(1, SCAN_CHUNK * 8 // dtype.itemsize)
 
 
 def scan_chunks(batch: int, chunk: int, cores: int = 1) -> int:
