@@ -53,6 +53,9 @@ def _peak_rss_mb() -> float:
 
 
 ROBOT = "biped"  # set by --robot (passed on to each worker)
+# set by --repeats: timed runs after one warm-up run in the worker, the best reported (the XLA
+# anchor's method: its bench.py, best of 3 after a warm-up); None: one run, no warm-up
+REPEATS = None
 PLANT_THREADS = 1  # set by --plant-threads (MuJoCo's threads in the mujoco rows)
 SCAN_CHUNK = None  # set by --scan-chunk (the scan row's rollouts per chunk; None: rnnctl's default)
 SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None: rnnctl's default)
@@ -274,7 +277,13 @@ KINDS = {
 
 
 def _worker(what, B, steps, dtype, threads):
-    el, n, extras = KINDS[what](B, steps, dtype, threads)
+    runs = [KINDS[what](B, steps, dtype, threads) for _ in range(1 + REPEATS if REPEATS else 1)]
+    timed = runs[1:] if REPEATS else runs  # (the warm-up run dropped)
+    el, n, extras = min(timed, key=lambda r: r[0] / r[1])  # the fastest per rollout-step
+    if REPEATS:
+        extras = {**extras, "repeats": REPEATS, "all_seconds": [r[0] for r in timed]}
+        if "compile_s" in extras:  # the process's own compile: the warm-up run's (later runs find it in memory)
+            extras["compile_s"] = runs[0][2]["compile_s"]
     import torch
 
     out = {"what": what, "robot": ROBOT, "batch": B, "steps": steps, "dtype": dtype,
@@ -289,6 +298,7 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     inductor cache (to measure a second run against the first's); else the user's."""
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", what, str(B), str(steps), dtype, str(threads),
            "--robot", ROBOT, "--plant-threads", str(PLANT_THREADS)] + \
+        (["--repeats", str(REPEATS)] if REPEATS else []) + \
         (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else []) + \
         (["--scan-unroll", str(SCAN_UNROLL)] if SCAN_UNROLL is not None else []) + \
         ([] if SCAN_POOL else ["--no-scan-pool"])
@@ -325,10 +335,16 @@ def main(argv=None):
                     help="closed_loop_scan: steps per iteration of the scan (default: rnnctl's, scan.SCAN_UNROLL)")
     ap.add_argument("--no-scan-pool", action="store_true",
                     help="closed_loop_scan: its buffers from torch's allocator, not rnnctl.sim.pool's")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="timed runs per measurement after one warm-up run in the same process, the best reported "
+                         "(the XLA anchor's bench.py: 3); default: one run without a warm-up")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL
+    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL, REPEATS
     ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL = a.robot, a.plant_threads, a.scan_chunk, a.scan_unroll
+    if a.repeats is not None and a.repeats < 1:
+        ap.error("--repeats must be a positive integer")
+    REPEATS = a.repeats
     SCAN_POOL = not a.no_scan_pool
     if a.scan_unroll is not None:
         from rnnctl.sim.scan import check_unroll

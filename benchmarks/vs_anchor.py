@@ -13,9 +13,10 @@ anchor and then each rnnctl row (eager on 1 and 2 torch threads, compiled step o
 a fresh process, so that the two see the same machine at nearly the same time; it prints each
 measurement and then, per (dtype, B), the median over rounds of the anchor, of rnnctl's best
 row, and their ratio (rnnctl / anchor: 1.0 or more is at or above the anchor). Rates are
-rollout-steps per second over ``--steps`` steps, compile times excluded from both (the
-anchor's best of 3 runs after a warm-up; rnnctl's compiled rate over the steps after the
-first). Keep the machine otherwise idle.
+rollout-steps per second over ``--steps`` steps, compile times excluded from both, each the
+best of ``--repeats`` runs after a warm-up run in its process (default 3, the anchor's own
+method; rnnctl's compiled rows rate each run over its steps after the first, which compiles or
+loads the program). Keep the machine otherwise idle.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_rollout  # noqa: E402
 from bench_rollout import _run_isolated  # noqa: E402
 from speed_table import _torch_version, paste  # noqa: E402
 
@@ -57,8 +59,9 @@ def anchor_python() -> str:
     return py
 
 
-def run_anchor(py: str, anchor_dir: Path, B: int, dtype: str, steps: int, timeout: float) -> dict:
-    cmd = [py, str(anchor_dir / "bench.py"), "--batch", str(B), "--dtype", dtype, "--steps", str(steps)]
+def run_anchor(py: str, anchor_dir: Path, B: int, dtype: str, steps: int, timeout: float, repeats: int = 3) -> dict:
+    cmd = [py, str(anchor_dir / "bench.py"), "--batch", str(B), "--dtype", dtype, "--steps", str(steps),
+           "--repeats", str(repeats)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     lines = [ln for ln in p.stdout.splitlines() if ln.strip().startswith("{")]
     if p.returncode != 0 or not lines:
@@ -73,7 +76,7 @@ def measure(cases, a, py) -> list[dict]:
     records = []
     for dtype, B in cases:
         for rnd in range(a.rounds):
-            r = run_anchor(py, a.anchor_dir, B, dtype, a.steps, a.timeout)
+            r = run_anchor(py, a.anchor_dir, B, dtype, a.steps, a.timeout, a.repeats)
             r["round"] = rnd
             _show(r, a.json)
             records.append(r)
@@ -118,7 +121,7 @@ def summarize(records: list[dict]) -> list[dict]:
     return out
 
 
-def markdown(rows: list[dict], steps: int) -> str:
+def markdown(rows: list[dict], steps: int, repeats: int = 1) -> str:
     def f(x):
         return "-" if x is None else f"{x:,.0f}"
 
@@ -126,7 +129,10 @@ def markdown(rows: list[dict], steps: int) -> str:
              f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}; paper case 2, PD+RNN on every "
              f"rollout, {steps} steps, rollout-steps/s (compile times excluded), each measurement in its own process, "
              f"the anchor and rnnctl alternating, the median of {max(r['rounds'] for r in rows) if rows else 0} "
-             "round(s); rnnctl's rows on the torch threads shown, the anchor as its "
+             "round(s); rnnctl's rows on the torch threads shown, "
+             + (f"each the best of {repeats} runs after a warm-up run in its process, as the anchor's; "
+                if repeats > 1 else "one run each (the anchor: the best of 3 after a warm-up); ")
+             + "the anchor as its "
              "bench.py runs it (one device per core, chunks of 16/32 rollouts). The scan cuts a batch into equal "
              f"chunks of at most {default_chunk(torch.float64)} rollouts in float64 and "
              f"{default_chunk(torch.float32)} in float32 "
@@ -154,6 +160,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", nargs="+", choices=("float64", "float32"), help="dtypes (default: the issue's cases)")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=1, help="alternations of anchor and rnnctl per case")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs per measurement after a warm-up, the best taken, for the anchor and rnnctl alike "
+                         "(default 3, the anchor's bench.py default)")
     ap.add_argument("--anchor-dir", type=Path, default=DEFAULT_ANCHOR)
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
     ap.add_argument("--json", action="store_true", help="one JSON object per measurement and per summary line")
@@ -161,6 +170,9 @@ def main(argv=None) -> int:
     ap.add_argument("--paste", action="store_true", help="write outputs/reference/vs_anchor.md and paste it into "
                     "README.md between the anchor markers")
     a = ap.parse_args(argv)
+    if a.repeats < 1:
+        ap.error("--repeats must be a positive integer")
+    bench_rollout.REPEATS = a.repeats  # passed on to each rnnctl worker
     if a.from_json:
         records = [json.loads(ln) for ln in a.from_json.read_text().splitlines()
                    if ln.startswith("{") and '"summary"' not in ln]
@@ -185,7 +197,8 @@ def main(argv=None) -> int:
               f"{row['ratio_before']:>6.2f}x {row['ratio_now']:>6.2f}x", flush=True)
     if a.paste:
         steps = next((r["steps"] for r in records if "steps" in r), a.steps)
-        text = markdown(rows, steps)
+        repeats = max([r.get("repeats") or 1 for r in records if r.get("what") != "anchor"] or [1])
+        text = markdown(rows, steps, repeats)
         out = ROOT / "outputs" / "reference" / "vs_anchor.md"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
