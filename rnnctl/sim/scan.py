@@ -20,8 +20,9 @@ sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in 
 inductor's kernels release the GIL and the chunks share nothing but the end of the block.
 SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
 (outputs/reference/scan_chunks.md) in float64; float32 takes the same bytes, 64 rollouts. A
-configuration compiled once is loaded from inductor's on-disk cache the next time (:data:`CACHE_SCAN`); the first time, it is built as two C++ files
-(:data:`SCAN_OPTIONS`, rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
+configuration compiled once is loaded from inductor's on-disk cache the next time
+(:data:`CACHE_SCAN`); the first time, it is built as two C++ files (:data:`SCAN_OPTIONS`,
+rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
 (rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
 benchmarks/compile_times.py, outputs/reference/compile_times.md.
 
