@@ -69,11 +69,11 @@ THREAD_GAIN = 0.65
 # rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
 # (unmeasured: its code grows with the joint pairs).
 COLD_COMPILE_S = 22.0
-SCAN_COLD_COMPILE_S = 22.0  # one step an iteration (sim.scan_unroll's default)
+SCAN_COLD_COMPILE_S = 23.0  # one step an iteration (sim.scan_unroll's default)
 # Each further step an iteration of the scan's body adds this share of its cold compile (two:
 # 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so it overestimates two).
 UNROLL_COMPILE_GROWTH = 0.5
-RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 40.0
+RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 52.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
 # inductor cache makes a compile a few seconds, so a run that compiles gains more than estimated.
