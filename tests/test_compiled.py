@@ -139,7 +139,7 @@ def test_auto_takes_the_path_that_ends_soonest_among_those_that_pay(monkeypatch)
     """Over a grid of runs: auto's mode is eager unless a compiled path saves AUTO_MARGIN of
     its cold compile, and then the one whose run plus cold compile is the shortest; the
     compiled step only on one thread; a rigid-body robot's longer compile makes it more
-    careful (the Panda: 50 s cold against the biped's 27)."""
+    careful (its cold compile, RIGID_SCAN_COLD_COMPILE_S, is the longer)."""
     from types import SimpleNamespace
 
     from rnnctl.sim.compiled import AUTO_MARGIN, cold_compile_s, estimate_step_s
