@@ -43,7 +43,7 @@ def test_two_runs_into_one_named_directory_one_runs_and_the_other_stops(tmp_path
     procs = [start(tmp_path, f"rnn.beta={b}", "hydra.run.dir=shared") for b in (0.5, 0.8)]
     outs = [p.communicate(timeout=300) for p in procs]
     codes = sorted(p.returncode for p in procs)
-    assert codes == [0, 2], outs
+    assert codes == [0, 2], "\n----\n".join(f"exit {p.returncode}:\n{err}" for p, (_, err) in zip(procs, outs))
     loser = outs[[p.returncode for p in procs].index(2)][1]
     assert "being written by another run" in loser or "already holds the results" in loser, loser
     assert len(loser.strip().splitlines()) == 1, loser
@@ -67,3 +67,42 @@ def test_a_claim_is_exclusive_and_a_dead_runs_claim_is_taken_over(tmp_path):
     with claim_run_dir(out):
         assert json.loads((out / CLAIM).read_text())["pid"] == os.getpid()
     assert out.exists() and not (out / CLAIM).exists()
+
+
+def test_a_refused_run_leaves_a_directory_another_run_writes_in_alone(tmp_path, monkeypatch):
+    """remove_if_clutter (a refused run tidying its run directory) never touches a directory
+    that another run holds, nor fails when that run's files come and go while it looks (its
+    temporary files renamed into place): seen as a refused run's exit 1 instead of 2."""
+    import time
+    from pathlib import Path
+
+    from rnnctl.experiments.cli import remove_if_clutter
+
+    since = time.time()
+    held = tmp_path / "held"
+    (held / ".hydra").mkdir(parents=True)
+    (held / "train_sim.log").write_text("")
+    (held / CLAIM).write_text("{}")
+    remove_if_clutter(held, since)
+    assert (held / ".hydra").is_dir() and (held / CLAIM).exists()
+
+    busy = tmp_path / "busy"
+    (busy / ".hydra").mkdir(parents=True)
+    (busy / ".metrics.json.abc.tmp").write_text("")
+    real_stat = Path.stat
+
+    def stat(self, *a, **kw):  # the other run renames its temporary file away meanwhile
+        if self.name.endswith(".tmp"):
+            raise FileNotFoundError(self)
+        return real_stat(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "stat", stat)
+    remove_if_clutter(busy, since)
+    monkeypatch.undo()
+    assert (busy / ".hydra").is_dir()
+
+    mine = tmp_path / "mine"  # only what Hydra made for the refused run: removed, as before
+    (mine / ".hydra").mkdir(parents=True)
+    (mine / "train_sim.log").write_text("")
+    remove_if_clutter(mine, since)
+    assert not mine.exists()

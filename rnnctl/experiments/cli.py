@@ -198,12 +198,20 @@ def _culprit(err: Exception, ovs: list[str]) -> str:
 
 def remove_if_clutter(run_dir: str | Path, since: float) -> None:
     """Delete a run directory that holds nothing but what Hydra made for this refused run
-    (``.hydra/`` and log files written after ``since``), so a refused run leaves nothing."""
+    (``.hydra/`` and log files written after ``since``), so a refused run leaves nothing. A
+    directory another run holds (its claim file, rnnctl.experiments.io.CLAIM) or whose entries
+    change while they are read (that run writing its files through temporary names) is left as
+    it is: the refused run's own ``.hydra/`` there is that run's business."""
+    from .io import CLAIM
+
     d = Path(run_dir)
-    if not d.is_dir():
+    if not d.is_dir() or (d / CLAIM).exists():
         return
-    entries = list(d.iterdir())
-    made_now = all(p.stat().st_mtime >= since - 1 for p in entries)
+    try:
+        entries = list(d.iterdir())
+        made_now = all(p.stat().st_mtime >= since - 1 for p in entries)
+    except FileNotFoundError:  # an entry went between listing and reading: another run writes here
+        return
     if made_now and all(p.name == ".hydra" or p.suffix == ".log" for p in entries):
         shutil.rmtree(d, ignore_errors=True)
         # and the outputs/<date>/ folder of the default layout, if that is now empty
