@@ -89,17 +89,22 @@ def test_a_refused_run_leaves_a_directory_another_run_writes_in_alone(tmp_path, 
     busy = tmp_path / "busy"
     (busy / ".hydra").mkdir(parents=True)
     (busy / ".metrics.json.abc.tmp").write_text("")
+
+    gone = tmp_path / "gone"  # a log that another process removes between listing and reading
+    (gone / ".hydra").mkdir(parents=True)
+    (gone / "gone.log").write_text("")
     real_stat = Path.stat
 
     def stat(self, *a, **kw):  # the other run renames its temporary file away meanwhile
-        if self.name.endswith(".tmp"):
+        if self.name.endswith(".tmp") or self.name == "gone.log":
             raise FileNotFoundError(self)
         return real_stat(self, *a, **kw)
 
     monkeypatch.setattr(Path, "stat", stat)
     remove_if_clutter(busy, since)
+    remove_if_clutter(gone, since)
     monkeypatch.undo()
-    assert (busy / ".hydra").is_dir()
+    assert (busy / ".hydra").is_dir() and (gone / ".hydra").is_dir()
 
     mine = tmp_path / "mine"  # only what Hydra made for the refused run: removed, as before
     (mine / ".hydra").mkdir(parents=True)

@@ -199,20 +199,19 @@ def _culprit(err: Exception, ovs: list[str]) -> str:
 def remove_if_clutter(run_dir: str | Path, since: float) -> None:
     """Delete a run directory that holds nothing but what Hydra made for this refused run
     (``.hydra/`` and log files written after ``since``), so a refused run leaves nothing. A
-    directory another run holds (its claim file, rnnctl.experiments.io.CLAIM) or whose entries
-    change while they are read (that run writing its files through temporary names) is left as
-    it is: the refused run's own ``.hydra/`` there is that run's business."""
-    from .io import CLAIM
-
+    directory another run writes in (its claim file, its outputs, their temporary names, which
+    come and go while this looks) is left as it is."""
     d = Path(run_dir)
-    if not d.is_dir() or (d / CLAIM).exists():
+    if not d.is_dir():
+        return
+    entries = list(d.iterdir())
+    if not all(p.name == ".hydra" or p.suffix == ".log" for p in entries):
         return
     try:
-        entries = list(d.iterdir())
         made_now = all(p.stat().st_mtime >= since - 1 for p in entries)
     except FileNotFoundError:  # an entry went between listing and reading: another run writes here
         return
-    if made_now and all(p.name == ".hydra" or p.suffix == ".log" for p in entries):
+    if made_now:
         shutil.rmtree(d, ignore_errors=True)
         # and the outputs/<date>/ folder of the default layout, if that is now empty
         up = d.parent
