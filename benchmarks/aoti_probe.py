@@ -1,0 +1,166 @@
+"""Probe: one block of the compiled scan as an AOTInductor package, and what loading it costs.
+
+    python benchmarks/aoti_probe.py build --robot biped --batch 1    # export + compile (tens of s)
+    python benchmarks/aoti_probe.py load --robot biped --batch 1     # a fresh process: load, run, compare
+
+Not a path of rnnctl: a measurement for issue 18's warm-compile target (at most 5 s with a warm
+cache). A warm ``torch.compile`` pays for importing torch's compile stack and for dynamo's trace
+of the step in every process; a package built once by ``torch._inductor.aoti_compile_and_package``
+is loaded without either. ``build`` takes the first ScanBlock that ``simulate(compile="scan")``
+makes (paper case 2 with PD+RNN, as ``bench_rollout.py``'s closed_loop_scan, one chunk, one
+thread), exports its traced function (strict export) and compiles the package; it saves the
+block's inputs and the eager scan's outputs beside it. ``load`` times, in a fresh process, the
+import of the package loader, the load, the first call and the fastest of 20 further calls
+(one block each), and prints the largest difference from the eager outputs, as one JSON line.
+
+Why the loop's tensors are registered as buffers of the exported module: read through the loop
+object they are lifted as constants, and AOTInductor's lowering (torch 2.13) then fails in the
+scan's retrace ("Cannot access data pointer of Tensor"). As buffers it builds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+T_START = time.perf_counter()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+OUT = Path(os.environ.get("RNNCTL_AOTI_PROBE_DIR", Path(tempfile.gettempdir()) / "rnnctl-aoti-probe"))
+
+
+def _tensors_of(*objects) -> list:
+    """Every tensor reachable from rnnctl objects through attributes, lists, tuples and dicts."""
+    import torch
+
+    seen, found = set(), []
+
+    def walk(o, depth: int) -> None:
+        if depth > 8 or id(o) in seen:
+            return
+        seen.add(id(o))
+        if isinstance(o, torch.Tensor):
+            found.append(o)
+        elif isinstance(o, (list, tuple)):
+            for x in o:
+                walk(x, depth + 1)
+        elif isinstance(o, dict):
+            for x in o.values():
+                walk(x, depth + 1)
+        elif hasattr(o, "__dict__") and not isinstance(o, type) and type(o).__module__.startswith("rnnctl"):
+            for x in vars(o).values():
+                walk(x, depth + 1)
+
+    for o in objects:
+        walk(o, 0)
+    return found
+
+
+def build(robot: str, B: int) -> dict:
+    import torch
+
+    import bench_rollout
+    from rnnctl import simulate
+    from rnnctl.sim import scan as scan_module
+    from rnnctl.sim.compiled import pack_state
+
+    bench_rollout.ROBOT = robot
+    _, model, ctl, faults, comp, traj = bench_rollout._setup(B, "float64", 1)
+    got = {}
+
+    class Captured(Exception):
+        pass
+
+    def capture(self, s, k0):  # the first block's ScanBlock and state, before anything compiles
+        got.update(block=self, s=s, k0=k0)
+        raise Captured
+
+    call = scan_module.ScanBlock.__call__
+    scan_module.ScanBlock.__call__ = capture
+    try:
+        simulate(model, ctl, traj, 2 * scan_module.SCAN_BLOCK, B, faults, comp, record=(), compile="scan",
+                 threads=1, scan_chunk=max(B, 1))
+    except Captured:
+        pass
+    finally:
+        scan_module.ScanBlock.__call__ = call
+    blk, s, k0 = got["block"], got["s"], got["k0"]
+    K, U = blk.block, blk.unroll
+    net = blk.loop.compensator
+    args = (pack_state(s, blk._names), tuple(getattr(net, n) for n in blk._carried),
+            tuple(getattr(net, n) for n in blk._fixed), blk._ks[k0:k0 + K].reshape(K // U, U).clone(),
+            blk._rows[k0:k0 + K].reshape(K // U, U, *blk._rows.shape[1:]).clone())
+    idx, sub, _, consts = blk._parts[0]
+    if idx is not None:
+        raise SystemExit("the probe takes one chunk: --batch at most the chunk")
+    traced = blk._fn._torchdynamo_orig_callable  # the function ScanBlock hands torch.compile
+    tensors = _tensors_of(sub, consts)
+
+    class Block(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            for i, t in enumerate(tensors):
+                self.register_buffer(f"t{i}", t, persistent=False)
+
+        def forward(self, state_t, comp_t, fixed_t, ks, rows):
+            return traced(sub, consts, state_t, comp_t, fixed_t, ks, rows)
+
+    copies = [tuple(t.clone() for t in a) if isinstance(a, tuple) else a.clone() for a in args]
+    with torch.no_grad():
+        eager = Block()(*copies)
+    t = time.perf_counter()
+    exported = torch.export.export(Block(), args, strict=True)
+    export_s = time.perf_counter() - t
+    OUT.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    torch._inductor.aoti_compile_and_package(exported, package_path=str(OUT / f"scan_{robot}_{B}.pt2"))
+    package_s = time.perf_counter() - t
+    torch.save({"args": args, "eager": eager}, OUT / f"io_{robot}_{B}.pt")
+    return {"robot": robot, "batch": B, "export_s": export_s, "package_s": package_s,
+            "nodes": len(exported.graph.nodes), "buffers": len(tensors)}
+
+
+def load(robot: str, B: int) -> dict:
+    import torch
+
+    t = time.perf_counter()
+    import torch._inductor.package  # noqa: F401  (the loader's own imports, timed)
+    import_s = time.perf_counter() - t
+    t = time.perf_counter()
+    program = torch._inductor.aoti_load_package(str(OUT / f"scan_{robot}_{B}.pt2"))
+    load_s = time.perf_counter() - t
+    io = torch.load(OUT / f"io_{robot}_{B}.pt", weights_only=False)
+    t = time.perf_counter()
+    out = program(*io["args"])
+    first_s = time.perf_counter() - t
+    leaves = torch.utils._pytree.tree_leaves
+    diff = max((a - b).abs().max().item() if a.is_floating_point() else float(not torch.equal(a, b))
+               for a, b in zip(leaves(out), leaves(io["eager"])))
+    times = []
+    for _ in range(20):
+        t = time.perf_counter()
+        program(*io["args"])
+        times.append(time.perf_counter() - t)
+    steps = io["args"][3].numel()
+    return {"robot": robot, "batch": B, "threads": torch.get_num_threads(), "import_loader_s": import_s,
+            "load_s": load_s, "first_block_s": first_s, "since_process_start_s": time.perf_counter() - T_START,
+            "max_abs_diff_from_eager": diff, "rollout_steps_per_s": B * steps / min(times)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("mode", choices=("build", "load"))
+    ap.add_argument("--robot", default="biped")
+    ap.add_argument("--batch", type=int, default=1)
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    print(json.dumps(build(a.robot, a.batch) if a.mode == "build" else load(a.robot, a.batch)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
