@@ -129,7 +129,8 @@ def _start_background(nodeid: str, target: str) -> None:
     with open(folder / "output.txt", "w") as log:
         proc = subprocess.Popen([sys.executable, "-c", _RUNNER.format(module=module, fn=fn), str(folder)], cwd=ROOT,
                                 stdout=log, stderr=subprocess.STDOUT)
-    (folder / "pid").write_text(str(proc.pid))
+    (folder / "pid.part").write_text(str(proc.pid))
+    os.replace(folder / "pid.part", folder / "pid")  # whole or absent for a worker reading it
 
 
 def pytest_collection_finish(session):
