@@ -13,9 +13,15 @@ block's inputs and the eager scan's outputs beside it. ``load`` times, in a fres
 import of the package loader, the load, the first call and the fastest of 20 further calls
 (one block each), and prints the largest difference from the eager outputs, as one JSON line.
 
-Why the loop's tensors are registered as buffers of the exported module: read through the loop
-object they are lifted as constants, and AOTInductor's lowering (torch 2.13) then fails in the
-scan's retrace ("Cannot access data pointer of Tensor"). As buffers it builds.
+The loop's tensors (the robot's parameters, the gains, the faults' tables, ...) are inputs of
+the package, not constants baked into it: read through the loop object, dynamo lifts them as
+constants, and AOTInductor's lowering (torch 2.13) then fails in the scan's retrace ("Cannot
+access data pointer of Tensor"). So the exported module takes them as one more argument and
+puts them into the loop's objects before calling the traced function: one input per distinct
+tensor (dynamo makes one graph input of a tensor met twice), and none that is already an
+argument of the block. ``build`` then checks that the package follows the values it is given:
+it runs the package and the eager scan with every floating-point loop tensor scaled by 1.001
+and prints the largest difference.
 """
 from __future__ import annotations
 
@@ -32,8 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 OUT = Path(os.environ.get("RNNCTL_AOTI_PROBE_DIR", Path(tempfile.gettempdir()) / "rnnctl-aoti-probe"))
 
 
-def _tensors_of(*objects) -> list:
-    """Every tensor reachable from rnnctl objects through attributes, lists, tuples and dicts."""
+def _places_of(*objects) -> list:
+    """(owner, key, is_attribute) of every tensor reachable from rnnctl objects through
+    attributes, lists, tuples and dicts."""
     import torch
 
     seen, found = set(), []
@@ -42,21 +49,33 @@ def _tensors_of(*objects) -> list:
         if depth > 8 or id(o) in seen:
             return
         seen.add(id(o))
-        if isinstance(o, torch.Tensor):
-            found.append(o)
-        elif isinstance(o, (list, tuple)):
+        if isinstance(o, (list, dict)):
+            for k, x in list(enumerate(o) if isinstance(o, list) else o.items()):
+                if isinstance(x, torch.Tensor):
+                    found.append((o, k, False))
+                else:
+                    walk(x, depth + 1)
+        elif isinstance(o, tuple):
             for x in o:
                 walk(x, depth + 1)
-        elif isinstance(o, dict):
-            for x in o.values():
-                walk(x, depth + 1)
         elif hasattr(o, "__dict__") and not isinstance(o, type) and type(o).__module__.startswith("rnnctl"):
-            for x in vars(o).values():
-                walk(x, depth + 1)
+            for k, x in list(vars(o).items()):
+                if isinstance(x, torch.Tensor):
+                    found.append((o, k, True))
+                else:
+                    walk(x, depth + 1)
 
     for o in objects:
         walk(o, 0)
     return found
+
+
+def _largest_difference(a, b) -> float:
+    import torch
+
+    leaves = torch.utils._pytree.tree_leaves
+    return max((x - y).abs().max().item() if x.is_floating_point() else float(not torch.equal(x, y))
+               for x, y in zip(leaves(a), leaves(b)))
 
 
 def build(robot: str, B: int) -> dict:
@@ -97,30 +116,53 @@ def build(robot: str, B: int) -> dict:
     if idx is not None:
         raise SystemExit("the probe takes one chunk: --batch at most the chunk")
     traced = blk._fn._torchdynamo_orig_callable  # the function ScanBlock hands torch.compile
-    tensors = _tensors_of(sub, consts)
+    arg_ids = {id(t) for a in args for t in (a if isinstance(a, tuple) else (a,))}
+    groups = {}  # id -> (tensor, its places)
+    for o, k, attr in _places_of(sub, consts):
+        t = getattr(o, k) if attr else o[k]
+        if id(t) not in arg_ids:
+            groups.setdefault(id(t), (t, []))[1].append((o, k, attr))
+    tensors = tuple(t for t, _ in groups.values())
+
+    def put(values) -> None:
+        for (_, places), v in zip(groups.values(), values):
+            for o, k, attr in places:
+                if attr:
+                    object.__setattr__(o, k, v)  # (frozen dataclasses too)
+                else:
+                    o[k] = v
 
     class Block(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            for i, t in enumerate(tensors):
-                self.register_buffer(f"t{i}", t, persistent=False)
+        def forward(self, state_t, comp_t, fixed_t, ks, rows, loop_t):
+            put(loop_t)
+            out = traced(sub, consts, state_t, comp_t, fixed_t, ks, rows)
+            put(tensors)
+            return out
 
-        def forward(self, state_t, comp_t, fixed_t, ks, rows):
-            return traced(sub, consts, state_t, comp_t, fixed_t, ks, rows)
+    def fresh():
+        return [tuple(t.clone() for t in a) if isinstance(a, tuple) else a.clone() for a in args]
 
-    copies = [tuple(t.clone() for t in a) if isinstance(a, tuple) else a.clone() for a in args]
     with torch.no_grad():
-        eager = Block()(*copies)
+        eager = Block()(*fresh(), tensors)
     t = time.perf_counter()
-    exported = torch.export.export(Block(), args, strict=True)
+    exported = torch.export.export(Block(), (*args, tensors), strict=True)
     export_s = time.perf_counter() - t
     OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"scan_{robot}_{B}.pt2"
     t = time.perf_counter()
-    torch._inductor.aoti_compile_and_package(exported, package_path=str(OUT / f"scan_{robot}_{B}.pt2"))
+    torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
     package_s = time.perf_counter() - t
-    torch.save({"args": args, "eager": eager}, OUT / f"io_{robot}_{B}.pt")
+    torch.save({"args": (*args, tensors), "eager": eager}, OUT / f"io_{robot}_{B}.pt")
+    program = torch._inductor.aoti_load_package(str(path))
+    other = tuple(t * 1.001 if t.is_floating_point() else t for t in tensors)
+    with torch.no_grad():
+        eager_other = Block()(*fresh(), other)
+    kinds = sorted({str(spec.kind).split(".")[-1] for spec in exported.graph_signature.input_specs})
     return {"robot": robot, "batch": B, "export_s": export_s, "package_s": package_s,
-            "nodes": len(exported.graph.nodes), "buffers": len(tensors)}
+            "nodes": len(exported.graph.nodes), "loop_tensors": len(tensors), "input_kinds": kinds,
+            "same_values_diff": _largest_difference(program(*fresh(), tensors), eager),
+            "other_values_diff": _largest_difference(program(*fresh(), other), eager_other),
+            "other_values_effect": _largest_difference(eager_other, eager)}
 
 
 def load(robot: str, B: int) -> dict:
@@ -136,9 +178,7 @@ def load(robot: str, B: int) -> dict:
     t = time.perf_counter()
     out = program(*io["args"])
     first_s = time.perf_counter() - t
-    leaves = torch.utils._pytree.tree_leaves
-    diff = max((a - b).abs().max().item() if a.is_floating_point() else float(not torch.equal(a, b))
-               for a, b in zip(leaves(out), leaves(io["eager"])))
+    diff = _largest_difference(out, io["eager"])
     times = []
     for _ in range(20):
         t = time.perf_counter()
