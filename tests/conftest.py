@@ -62,6 +62,8 @@ def pytest_xdist_auto_num_workers(config):
 # exit status there when it ends, and whichever worker runs the test waits for that file. The
 # main process stops what is still running and removes the directory when the run ends.
 _RUN_DIR = "RNNCTL_TEST_BACKGROUND_DIR"
+# The status is written without rnnctl (not its io.write_text), so that a check whose imports
+# fail still reports their traceback as a status, not as a process gone without one.
 _RUNNER = """
 import os, sys, traceback
 from pathlib import Path
@@ -118,6 +120,8 @@ def _start_background(nodeid: str, target: str) -> None:
     import subprocess
     import sys
 
+    from rnnctl.experiments.io import write_text
+
     folder = _check_dir(nodeid)
     try:
         folder.mkdir(parents=True)
@@ -129,8 +133,7 @@ def _start_background(nodeid: str, target: str) -> None:
     with open(folder / "output.txt", "w") as log:
         proc = subprocess.Popen([sys.executable, "-c", _RUNNER.format(module=module, fn=fn), str(folder)], cwd=ROOT,
                                 stdout=log, stderr=subprocess.STDOUT)
-    (folder / "pid.part").write_text(str(proc.pid))
-    os.replace(folder / "pid.part", folder / "pid")  # whole or absent for a worker reading it
+    write_text(folder / "pid", str(proc.pid))  # whole or absent for a worker reading it
 
 
 def pytest_collection_finish(session):
