@@ -41,6 +41,7 @@ def measure(a) -> list[dict]:
                 continue
             # passed on to the worker processes
             bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL, bench_rollout.SCAN_POOL = robot, a.scan_unroll, not a.no_scan_pool
+            bench_rollout.SCAN_PACKAGE = a.scan_package
             with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
@@ -52,10 +53,15 @@ def measure(a) -> list[dict]:
 
 
 def _line(r: dict) -> str:
-    head = f"{r['robot']:<6} B={r['batch']:<5} {r['dtype']:<8} {r['cache']}"
+    head = f"{r['robot']:<6} B={r['batch']:<5} {r['dtype']:<8} {_program(r):<13} {r['cache']}"
     if "error" in r:
         return f"{head}: error {r['error']}"
     return f"{head}: compile {r['compile_s']:.1f} s, then {r['rollout_steps_per_s']:,.0f} rollout-steps/s"
+
+
+def _program(r: dict) -> str:
+    """Which compiled program a run had: torch.compile's, or an AOTInductor package's."""
+    return "package" if r.get("scan_package") else "torch.compile"
 
 
 def markdown(records: list[dict]) -> str:
@@ -64,14 +70,16 @@ def markdown(records: list[dict]) -> str:
             f"{platform.machine()}, {os.cpu_count()} cores, torch {_torch_version()}; closed_loop_scan, paper case 2, "
             "PD+RNN, one thread, each run in its own process. `compile_s` is a run's first block (importing "
             "inductor, tracing, compiling or loading from inductor's cache, and 100 steps). Cold: an empty "
-            "inductor cache; warm: a run of another length on the cache the cold run left. Median [min, max] "
-            "over the repeats.\n\n")
-    lines = ["| robot | B | dtype | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|"]
-    for robot, B, dtype in dict.fromkeys((r["robot"], r["batch"], r["dtype"]) for r in ok):
-        times = {cache_state: [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], r["cache"]) ==
-                               (robot, B, dtype, cache_state)] for cache_state in ("cold", "warm")}
+            "inductor cache; warm: a run of another length on the cache the cold run left. Program: the scan "
+            "compiled by torch.compile, or taken from an AOTInductor package (`--scan-package`, "
+            "rnnctl.sim.package: cold, built and stored; warm, loaded). Median [min, max] over the repeats.\n\n")
+    lines = ["| robot | B | dtype | program | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|---|"]
+    for robot, B, dtype, prog in dict.fromkeys((r["robot"], r["batch"], r["dtype"], _program(r)) for r in ok):
+        times = {cache_state: [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], _program(r),
+                                                              r["cache"]) == (robot, B, dtype, prog, cache_state)]
+                 for cache_state in ("cold", "warm")}
         cells = [f"{statistics.median(xs):.1f} [{min(xs):.1f}, {max(xs):.1f}]" if xs else "-" for xs in times.values()]
-        lines.append(f"| {robot} | {B} | {dtype} | {cells[0]} | {cells[1]} | {len(times['cold'])} |")
+        lines.append(f"| {robot} | {B} | {dtype} | {prog} | {cells[0]} | {cells[1]} | {len(times['cold'])} |")
     failed = [r for r in records if "error" in r]
     if failed:
         lines.append("")
@@ -89,6 +97,8 @@ def main(argv=None) -> int:
                     help="steps per iteration of the scan (default: rnnctl's, rnnctl.sim.scan.SCAN_UNROLL)")
     ap.add_argument("--no-scan-pool", action="store_true",
                     help="the scan without rnnctl.sim.pool (whose first build is part of a cold compile)")
+    ap.add_argument("--scan-package", action="store_true",
+                    help="the scan's program from an AOTInductor package (rnnctl.sim.package): cold builds it, warm loads it")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",

@@ -12,6 +12,8 @@ few ulps); tests/test_compiled.py checks the compiled loop against the eager one
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import Tensor
 
@@ -25,9 +27,26 @@ from torch import Tensor
 UNROLL_MAX = 32
 
 
+_traced_forms = False  # traced_forms() is on
+
+
 def tracing() -> bool:
-    """Whether torch.compile is tracing the caller (choose the fusable form)."""
-    return torch.compiler.is_compiling()
+    """Whether torch.compile is tracing the caller (choose the fusable form), or the caller
+    asked for the traced forms eagerly (:func:`traced_forms`)."""
+    return _traced_forms or torch.compiler.is_compiling()
+
+
+@contextlib.contextmanager
+def traced_forms():
+    """Run the traced forms eagerly, so that an eager run computes what a compiled program of
+    the same code computes, to rounding (rnnctl.sim.package checks its programs so). Not
+    thread-safe: for one eager run at a time."""
+    global _traced_forms
+    before, _traced_forms = _traced_forms, True
+    try:
+        yield
+    finally:
+        _traced_forms = before
 
 
 def matmul(A: Tensor, B: Tensor) -> Tensor:

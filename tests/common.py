@@ -1,5 +1,6 @@
 """What many tests build the same way: the sampling period and the default gains, the paper's
 biped with its PD controller, and seeded compensators (one generator per rollout)."""
+import pytest
 import torch
 
 from rnnctl import BipedModel, ComputedTorquePD, RNNCompensator, gains_from_frequency
@@ -25,3 +26,21 @@ def dynamo_traces() -> tuple[int, int]:
     from torch._dynamo.utils import compilation_time_metrics
 
     return tuple(len(compilation_time_metrics.get(f"compile_attempt_{i}", [])) for i in (0, 1))
+
+
+def assert_scan_matches_eager(eager, scanned) -> None:
+    """A compiled run (the scan, its package) against the eager one: angles and errors within
+    1e-12 rad, the other signals within 1e-9 of their scale (tauc is M yhat / Ts^2: 4e4 times the
+    rounding of yhat), the same guard counts and divergence steps, the metrics within 1e-9."""
+    assert scanned.compiled and not eager.compiled
+    for name in ("theta", "e"):  # rad
+        assert (eager.signals[name] - scanned.signals[name]).abs().max() < 1e-12, name
+    for name in ("tau0", "tauc", "y_hat", "r", "alpha"):
+        ref = eager.signals[name]
+        assert (ref - scanned.signals[name]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item()), name
+    assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
+    assert torch.equal(eager.diverged_step, scanned.diverged_step)
+    for a, b in zip(eager.metrics, scanned.metrics):
+        assert (a["mse"] is None) == (b["mse"] is None)
+        if a["mse"] is not None:
+            assert b["mse"] == pytest.approx(a["mse"], rel=1e-9)

@@ -11,7 +11,7 @@ import torch
 from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, make_fault, simulate
 from rnnctl.sim import compiled
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
-from tests.common import DT, biped_and_pd, dynamo_traces, seeded_net
+from tests.common import DT, assert_scan_matches_eager, biped_and_pd, dynamo_traces, seeded_net
 
 pytest.importorskip("torch._higher_order_ops.scan")
 HAVE_COMPILER = compiled.compiler_problem() is None
@@ -79,18 +79,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     assert dynamo_traces() == (traces[0] + 1, traces[1])
     assert scanned.scan_chunk == 3 and scanned.threads == 2
     assert _RecordingPool.threads and threading.get_ident() not in _RecordingPool.threads
-    assert not eager.compiled
-    for name in ("theta", "e"):  # rad
-        assert (eager.signals[name] - scanned.signals[name]).abs().max() < 1e-12, name
-    for name in ("tau0", "tauc", "y_hat", "r", "alpha"):  # tauc is M yhat / Ts^2: 4e4 times the rounding of yhat
-        ref = eager.signals[name]
-        assert (ref - scanned.signals[name]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item()), name
-    assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
-    assert torch.equal(eager.diverged_step, scanned.diverged_step)
-    for a, b in zip(eager.metrics, scanned.metrics):
-        assert (a["mse"] is None) == (b["mse"] is None)
-        if a["mse"] is not None:
-            assert b["mse"] == pytest.approx(a["mse"], rel=1e-9)
+    assert_scan_matches_eager(eager, scanned)
     # resumed inside the run at a block boundary: the same blocks, the same bits; and the same
     # graph, which this second compile finds in inductor's on-disk cache (scan.CACHE_SCAN)
     hits = counters["inductor"]["fxgraph_cache_hit"]
@@ -201,7 +190,7 @@ def test_the_default_chunk_is_the_same_bytes_in_each_dtype_and_simulate_takes_it
     assert scan_module.default_chunk(torch.float32) == 64
     seen = []
 
-    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None):
+    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False):
         seen.append((loop.model.dtype, chunk))
         return None  # (simulate then steps eagerly, as where the scan cannot work)
 

@@ -314,6 +314,10 @@ class SimConfig:
     # the scan's steps per iteration, a divisor of its block of 100 (null: 1). 2: faster for the
     # biped (from 32 rollouts, and at B = 1 with the buffer pool), a longer compile (docs/speed.md)
     scan_unroll: Optional[int] = None
+    # with the scan, take its compiled program from an AOTInductor package kept on disk, built the
+    # first time a configuration runs (rnnctl/sim/package.py: a warm start of a few seconds, without
+    # torch.compile's trace); false: torch.compile's program
+    scan_package: bool = False
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
@@ -358,6 +362,7 @@ class SimConfig:
             raise ConfigError(f"sim.scan_unroll must be null (the default, {SCAN_UNROLL}) or a positive integer that "
                               f"divides the scan's block of {SCAN_BLOCK} steps (1, 2, 4, 5, ...), "
                               f"got {self.scan_unroll!r}") from None
+        _need(isinstance(self.scan_package, bool), f"sim.scan_package must be true or false, got {self.scan_package!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

@@ -27,9 +27,10 @@ CHECKPOINT_FORMAT = "rnnctl-checkpoint-2"
 RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkpoint_every"), ("sim", "threads"),
                ("experiment", "plots"), ("plant", "threads")}
 # ... and those a resumption may change on purpose: a longer run (extending one), the compiled
-# or eager step, and the scan's chunks and steps per iteration (equal to 1e-12 rad where the
-# loop is not chaotic; see the README).
-RESUME_CHANGES = {("sim", "steps"), ("sim", "compile"), ("sim", "scan_chunk"), ("sim", "scan_unroll")}
+# or eager step, and the scan's chunks, steps per iteration and program (equal to 1e-12 rad where
+# the loop is not chaotic; see the README).
+RESUME_CHANGES = {("sim", "steps"), ("sim", "compile"), ("sim", "scan_chunk"), ("sim", "scan_unroll"),
+                  ("sim", "scan_package")}
 GROUPS = ("robot", "plant", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
 
 

@@ -99,6 +99,10 @@ class BipedModel(RobotModel):
     parameter batch; they are vectorized over the batch and work in any dtype and on any device.
     """
 
+    # Attributes a trace never reads (_memoized is bypassed while tracing): a package of the
+    # compiled scan is not keyed by them (rnnctl.sim.package.describe).
+    __untraced__ = ("_memo",)
+
     length: Tensor
     mass: Tensor
     com: Tensor

@@ -162,6 +162,7 @@ def simulate(
     threads: str | int | None = "auto",
     scan_chunk: int | None = None,
     scan_unroll: int | None = None,
+    scan_package: bool = False,
     concurrent_jobs: int = 1,
     **loop_options,
 ) -> RolloutResult:
@@ -214,6 +215,10 @@ def simulate(
         scan_unroll: steps per iteration of the compiled scan, a divisor of its block of 100
             (None: rnnctl.sim.scan.SCAN_UNROLL, 1). Two run the biped faster and compile
             longer (docs/speed.md). Only with the scan.
+        scan_package: take the scan's compiled program from an AOTInductor package on disk, made
+            the first time a configuration runs (rnnctl.sim.package: a warm start without
+            torch.compile's trace; each package is checked against the eager scan on its first
+            block). Only with the scan; False (default): torch.compile's program.
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
@@ -223,6 +228,8 @@ def simulate(
                                        and scan_chunk >= 0):
         raise ValueError(f"scan_chunk must be an integer >= 0 (0: the whole batch at once) or None, got {scan_chunk!r}")
     scan_unroll = check_unroll(scan_unroll)
+    if not isinstance(scan_package, bool):
+        raise ValueError(f"scan_package must be True or False, got {scan_package!r}")
     if threads is not None and not (threads == "auto" or str(threads).isdigit()):
         raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
@@ -270,13 +277,14 @@ def simulate(
         torch.set_num_threads(plan.eager_threads)
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll)
+                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll, scan_package)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-           on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll) -> RolloutResult:
+           on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll,
+           scan_package=False) -> RolloutResult:
     """simulate's loop over the steps, with the eager thread count set; plan: plan_run's."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
@@ -309,7 +317,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),
-                         chunk=scan_chunk, workers=workers, unroll=scan_unroll)
+                         chunk=scan_chunk, workers=workers, unroll=scan_unroll, package=scan_package)
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
     k = k0

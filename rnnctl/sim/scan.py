@@ -212,7 +212,7 @@ def check_unroll(unroll, block: int = SCAN_BLOCK) -> int:
 
 
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
-              workers: int = 1, unroll: int | None = None) -> "ScanBlock | None":
+              workers: int = 1, unroll: int | None = None, package: bool = False) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -225,7 +225,7 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan",
         if loop.plant is None or setting == "scan":
             warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
-    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll)
+    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll, package=package)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
     return scan
 
@@ -247,11 +247,14 @@ class ScanBlock:
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
     (inductor's kernels release the GIL), each kernel on one intra-op thread. unroll: steps per
-    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL).
+    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL). package: take the
+    compiled program from an AOTInductor package kept on disk (rnnctl.sim.package), built there
+    the first time; ``package`` is then its ScanPackage (``loaded``: it came from the disk;
+    ``built``: this call made it), and None where torch.compile's program runs.
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
-                 workers: int = 1, unroll: int | None = None):
+                 workers: int = 1, unroll: int | None = None, package: bool = False):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
@@ -266,6 +269,7 @@ class ScanBlock:
             if SCAN_POOL:
                 prefetch_pool()  # the pool's library too (built once: a few seconds)
         self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
+        self._want_package, self.package, self._program = bool(package), None, None
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
@@ -292,7 +296,7 @@ class ScanBlock:
 
         U = self.unroll = unroll
 
-        def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
+        def body_of(loop, consts, fixed_t):
             def body(carry, xs):
                 state_t, comp_t = carry
                 k_t, rows = xs  # (U,), (U, 3, n)
@@ -310,11 +314,85 @@ class ScanBlock:
                 ys = outs[0] if U == 1 else tuple(torch.stack(col) for col in zip(*outs))
                 return (out_state, out_comp), ys
 
-            return scan(body, (state_t, comp_t), (ks, rows))
+            return body
 
-        self._fn = torch.compile(_fresh_function(run), fullgraph=True, dynamic=False,
-                                 options=inductor_options(SCAN_OPTIONS))
+        def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
+            return scan(body_of(loop, consts, fixed_t), (state_t, comp_t), (ks, rows))
+
+        def run_eager(loop, consts, state_t, comp_t, fixed_t, ks, rows):
+            """run without the scan (whose eager call compiles the body): the steps in Python."""
+            body, carry, ys = body_of(loop, consts, fixed_t), (state_t, comp_t), []
+            for i in range(ks.shape[0]):
+                carry, y = body(carry, (ks[i], rows[i]))
+                ys.append(y)
+            return carry, tuple(torch.stack(col) for col in zip(*ys))
+
+        self._run_eager = run_eager
+        self._run = _fresh_function(run)  # (the package exports it as it is)
+        self._compiled = None  # torch.compile's program of run (made at its first use: _fn)
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
+
+    def _block_args(self, s: LoopState, k0: int) -> tuple:
+        """The compiled program's arguments for the block from k0, the whole batch's."""
+        comp, K, U = self.loop.compensator, self.block, self.unroll
+        state_t = pack_state(s, self._names)
+        comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
+        fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
+        # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
+        # offset and compile again for every block (then, past its cache limit, run eagerly).
+        ks = self._ks[k0:k0 + K].reshape(K // U, U).clone()
+        rows = self._rows[k0:k0 + K].reshape(K // U, U, *self._rows.shape[1:]).clone()
+        return state_t, comp_t, fixed_t, ks, rows
+
+    def _chunk_args(self, i: int, block_args: tuple) -> tuple:
+        """Chunk i's share of the block's arguments."""
+        idx = self._parts[i][0]
+        if idx is None:
+            return block_args
+        state_t, comp_t, fixed_t, ks, rows = block_args
+        return tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), tuple(t[idx] for t in fixed_t), ks, rows
+
+    def make_package(self, s: LoopState, k0: int):
+        """The rnnctl.sim.package.ScanPackage of this block's configuration, its key computed
+        from the block at k0 (nothing loaded or built: its ``key``, ``path``, ``lines``)."""
+        from .package import ScanPackage
+
+        settings = [f"block={self.block}", f"unroll={self.unroll}", f"signals={self._sig}",
+                    f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}"]
+        block_args = self._block_args(s, k0)
+        outputs = (len(self._names), len(self._carried), len(self._sig))
+        return ScanPackage(self._run, self._run_eager,
+                           [(p[1], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)],
+                           settings, outputs, self.workers)
+
+    @property
+    def _fn(self):
+        """torch.compile's program of the block (made when first needed: with a package, never,
+        which spares importing dynamo's frontend)."""
+        if self._compiled is None:
+            self._compiled = torch.compile(self._run, fullgraph=True, dynamic=False,
+                                           options=inductor_options(SCAN_OPTIONS))
+        return self._compiled
+
+    def _open_package(self, s: LoopState, k0: int, args_of):
+        """The package's program (rnnctl.sim.package), loaded or built, with chunk 0's outputs of
+        this first block in ``_first_out``; None (after one line on stderr) where there is
+        none, and torch.compile's program runs instead."""
+        from .compiled import warn
+
+        try:
+            pkg = self.make_package(s, k0)
+            if pkg.key is None:
+                warn(f"sim.scan_package: {pkg.why}; compiling with torch.compile instead")
+                return None
+            _, sub, _, consts = self._parts[0]
+            self._program, self._first_out = pkg.program(sub, consts, args_of(0))
+        except Exception as exc:  # export's and AOTInductor's failures are many
+            msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            warn(f"sim.scan_package: no package ({type(exc).__name__}: {msg}); compiling with torch.compile instead")
+            return None
+        self.package = pkg
+        return self._program
 
     @staticmethod
     def _split(loop: ClosedLoop, chunk: int, workers: int) -> list:
@@ -339,21 +417,18 @@ class ScanBlock:
         loop, K, comp = self.loop, self.block, self.loop.compensator
         if not 0 <= k0 <= loop.steps - K:
             raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
-        state_t = pack_state(s, self._names)
-        comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
-        fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
-        # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
-        # offset and compile again for every block (then, past its cache limit, run eagerly).
-        U = self.unroll
-        ks = self._ks[k0:k0 + K].reshape(K // U, U).clone()
-        rows = self._rows[k0:k0 + K].reshape(K // U, U, *self._rows.shape[1:]).clone()
+        block_args, U = self._block_args(s, k0), self.unroll
+        comp_t = block_args[1]
+
+        def args_of(i: int) -> tuple:
+            return self._chunk_args(i, block_args)
 
         def part(i: int):
-            idx, sub, _, consts = self._parts[i]
-            if idx is None:
-                return self._fn(sub, consts, state_t, comp_t, fixed_t, ks, rows)
-            return self._fn(sub, consts, tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t),
-                            tuple(t[idx] for t in fixed_t), ks, rows)
+            _, sub, _, consts = self._parts[i]
+            args = args_of(i)
+            if self._program is not None:
+                return self._program(*args, self.package.current(i))
+            return self._fn(sub, consts, *args)
 
         t0 = time.perf_counter()
         with warnings.catch_warnings(), pooled_buffers(SCAN_POOL and loop.model.device.type == "cpu"):
@@ -361,6 +436,9 @@ class ScanBlock:
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
             if self.warm:
                 first = []
+            elif self._want_package and self._open_package(s, k0, args_of) is not None:
+                first = [self._first_out]
+                del self._first_out
             else:  # alone: the first call compiles, which must not race
                 with parallel_cpp_build():
                     first = [part(0)]

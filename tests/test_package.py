@@ -1,0 +1,257 @@
+"""The scan's compiled program as an AOTInductor package kept on disk (rnnctl.sim.package;
+``simulate(compile="scan", scan_package=True)``, ``sim.scan_package=true``): its key, which
+must change with every setting a trace bakes in and with nothing else; the check of a package
+against the eager body; and a package's runs against the eager step (float64)."""
+import shutil
+import threading
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, make_fault, simulate
+from rnnctl.sim.rollout import DEFAULT_RECORD
+from rnnctl.sim import compiled, package
+from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
+from tests.common import DT, assert_scan_matches_eager, biped_and_pd, seeded_net
+
+pytest.importorskip("torch._higher_order_ops.scan")
+HAVE_COMPILER = compiled.compiler_problem() is None
+STEPS, B = 250, 5  # as tests/test_scan.py: two blocks of 100 and 50 eager steps; a checkpoint at 100
+
+
+def faults(batch=B, coulomb=0.5, dtype=torch.float64):  # case 2, early, and noisy angles
+    return FaultSet([make_fault("friction", coulomb=coulomb), make_fault("mass", onset=0.3),
+                     make_fault("nonlinear", onset=0.6), make_fault("sensor", noise_std=1e-3)], batch, dtype=dtype)
+
+
+def net(batch=B, **kw):
+    beta = torch.tensor([0.5, 0.5, 0.4, 0.3, 0.45, 0.5, 0.5][:batch], dtype=torch.float64)
+    return seeded_net(batch, 6, 6, 50, init="zero_output", beta=kw.pop("beta", beta), **kw)
+
+
+def first_block(batch=B, chunk=3, workers=2, signals=("theta", "e_next"), unroll=1, dtype=torch.float64,
+                coulomb=0.5, dt=DT, kp_scale=1.0, use_rnn=True, need_d=False, **net_kw) -> tuple[ScanBlock, object]:
+    """A ScanBlock of the biped with case 2 and a compensator, and the loop's first state (nothing
+    compiled)."""
+    model, ctl = biped_and_pd()
+    if dtype != torch.float64 or dt != DT or kp_scale != 1.0:
+        from rnnctl import BipedModel, ComputedTorquePD
+
+        model = BipedModel.paper(dtype=dtype)
+        ctl = ComputedTorquePD(model, dt, ctl.kp.to(dtype) * kp_scale, ctl.kd.to(dtype))
+    comp = net(batch, **net_kw)
+    if dtype != torch.float64:
+        comp = comp.to(dtype)
+    ref = GaitTrajectory().table(2 * SCAN_BLOCK, dt, dtype=dtype, device=torch.device("cpu"))
+    loop = ClosedLoop(model, ctl, ref, batch, faults(batch, coulomb, dtype), comp, use_rnn=use_rnn, need_d=need_d)
+    state = loop.init_state(None)
+    comp.reset(u_prev=loop.rnn_input_of(state))
+    return ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll), state
+
+
+def key_of(**kw) -> str:
+    blk, state = first_block(**kw)
+    pkg = blk.make_package(state, 0)
+    assert pkg.key is not None, pkg.why
+    return pkg.key
+
+
+def test_the_key_is_the_same_for_the_same_configuration_whatever_its_tensors_hold():
+    """Built twice, and with other values in the loop's tensors (the gains, the networks' beta):
+    one key (one package serves them all: the tensors are its inputs); no memory address in it."""
+    blk, state = first_block()
+    pkg = blk.make_package(state, 0)
+    assert pkg.key == key_of() == key_of(kp_scale=1.5) == key_of(beta=torch.full((B,), 0.2, dtype=torch.float64))
+    assert key_of(batch=7) == pkg.key  # 7 rollouts in chunks of 3 as 5 are: the same program
+    text = "\n".join(pkg.lines)
+    assert "0x" not in text and "object at" not in text
+    assert "loop.controller.dt=float:0.005" in pkg.lines  # Python values exactly (repr)
+    # two chunks, the same structure, each its own tensors where they differ (beta, the seeds)
+    first, second = pkg.current(0), pkg.current(1)
+    assert len(first) == len(second) > 20 and [t.shape for t in first] == [t.shape for t in second]
+    assert any(a is not b for a, b in zip(first, second))
+
+
+@pytest.mark.parametrize("change", [dict(lr=0.2), dict(lam=0.5), dict(coulomb=0.6), dict(dt=0.004),
+                                    dict(dtype=torch.float32), dict(batch=7, chunk=7), dict(chunk=5),
+                                    dict(signals=("theta",)), dict(unroll=2), dict(law="fixed"),
+                                    dict(train_w=True, lr_w=1.0)], ids=repr)
+def test_the_key_changes_with_every_setting_a_trace_bakes_in(change):
+    assert key_of(**change) != key_of()
+
+
+def test_the_key_changes_with_rnnctls_module_values_torchs_settings_and_a_users_own_code(monkeypatch):
+    from rnnctl import ops
+    from rnnctl.sim.faults import Friction
+
+    base = key_of()
+    monkeypatch.setattr(ops, "UNROLL_MAX", 16)  # a module value a trace reads
+    assert key_of() != base
+    monkeypatch.undo()
+    assert key_of() == base
+    with torch._inductor.config.patch(max_autotune=True):
+        assert key_of() != base
+    torch.set_num_threads(2 if torch.get_num_threads() != 2 else 1)  # inductor writes kernels for the threads
+    try:
+        assert key_of() != base
+    finally:
+        torch.set_num_threads(1)
+    blk, state = first_block()
+
+    class MyFriction(Friction):  # a user's own fault: its code is in the key
+        def torque(self, *a, **k):
+            return super().torque(*a, **k)
+
+    lines = blk.make_package(state, 0).lines
+    for part in blk._parts:  # (each chunk's loop is its own selection of the batch's)
+        part[1].faults.faults[0].__class__ = MyFriction
+    mine = blk.make_package(state, 0).lines
+    assert mine != lines and any("MyFriction" in x and "torque:" in x for x in mine)
+
+
+def test_describe_writes_down_sharing_and_refuses_what_it_cannot_key():
+    class Holder:
+        pass
+
+    t = torch.zeros(3, 2)
+    h = Holder()
+    h.a, h.b, h.view, h.d = t, t, t[1:], {"x": 1.5, "f": [t]}
+    lines, places = package.describe({"h": h})
+    assert len(places) == 2  # t (three places) and its view
+    assert [len(p) for _, p in places] == [3, 1]
+    assert "h.b=tensor#0" in lines and "h.d['f'][0]=tensor#0" in lines
+    assert lines[1].endswith(":s0") and any(x.startswith("h.view=T(2, 2)(2, 1)+2:") and x.endswith(":s0") for x in lines)
+    h.lock = threading.Lock()
+    with pytest.raises(package.Unkeyable, match=r"h\.lock: a _thread\.lock"):
+        package.describe({"h": h})
+    del h.lock
+    h.pair = (t, 1)
+    with pytest.raises(package.Unkeyable, match="tensor inside a tuple"):
+        package.describe({"h": h})
+
+
+def test_agree_tells_a_package_of_another_configuration_from_rounding():
+    x = torch.linspace(-3, 3, 7, dtype=torch.float64)
+    nan = torch.tensor([float("nan"), 1.0], dtype=torch.float64)
+    assert package.agree((x + 1e-13, nan), (x, nan)) is None  # rounding, NaN where eager has NaN
+    assert package.agree((x + 1e-6,), (x,)) == pytest.approx(1e-6 - 1e-10 - 1e-8 * 0.0, rel=0.1)
+    assert package.agree((nan.nan_to_num(),), (nan,)) == float("inf")
+    assert package.agree((torch.tensor([1, 2]),), (torch.tensor([1, 3]),)) == float("inf")
+    assert package.agree((x.float(),), (x,)) == float("inf")  # another dtype
+
+
+def test_a_configuration_that_cannot_be_keyed_gets_torch_compiles_program_after_one_line(capsys):
+    blk, state = first_block()
+    blk._parts[0][1].lock = threading.Lock()  # in the first chunk's loop
+    args = blk._block_args(state, 0)
+    assert blk._open_package(state, 0, lambda i: blk._chunk_args(i, args)) is None
+    err = capsys.readouterr().err
+    assert "sim.scan_package: cannot key the configuration (loop.lock: a _thread.lock)" in err
+    assert "compiling with torch.compile instead" in err and blk.package is None
+
+
+def test_scan_package_must_be_a_bool():
+    model, ctl = biped_and_pd()
+    with pytest.raises(ValueError, match="scan_package must be True or False"):
+        simulate(model, ctl, GaitTrajectory(), 10, 1, compile="scan", scan_package="yes")
+
+
+def package_runs(path: str) -> None:
+    """Eagerly, then through a package built in an empty cache (chunks of 3 on two threads: one
+    package, both chunks), then again (loaded), then resumed from the checkpoint at 100 (loaded);
+    then a package of another configuration put under this one's key. torch.saves what the test
+    below checks."""
+    import os
+    import tempfile
+
+    os.environ["RNNCTL_CACHE_DIR"] = tempfile.mkdtemp(prefix="rnnctl-test-packages-")
+    from rnnctl.sim import pool
+    from rnnctl.sim import scan as scan_module
+
+    blocks, init = [], ScanBlock.__init__
+
+    def noting_init(self, *a, **k):
+        init(self, *a, **k)
+        blocks.append(self)
+
+    ScanBlock.__init__ = noting_init
+    model, ctl = biped_and_pd()
+    use = torch.tensor([False, True, True, True, True])
+
+    def run(compile, **kw):
+        return simulate(model, ctl, GaitTrajectory(), STEPS, B, faults(), net(), compile=compile, use_rnn=use,
+                        record_dtype=torch.float64, **kw)
+
+    out, saved = {}, {}
+
+    def plain(r) -> dict:  # (what torch.load(weights_only=True) takes back)
+        return {"signals": r.signals, "metrics": r.metrics, "diverged_step": r.diverged_step, "compiled": r.compiled,
+                "scan_chunk": r.scan_chunk, "threads": r.threads}
+
+    out["eager"] = plain(run(False))
+    pooled = pool.stats()["hits"]
+    kw = dict(scan_package=True, scan_chunk=3, threads=2, checkpoint_every=100)
+    out["built"] = plain(run("scan", on_checkpoint=lambda k, st: saved.setdefault(k, st), **kw))
+    out["pool_hits"] = pool.stats()["hits"] - pooled
+    out["loaded"] = plain(run("scan", **kw))
+    out["resumed"] = plain(run("scan", start_state=saved[100], **kw))
+    out["how"] = [(b.package is not None and b.package.built, b.package is not None and b.package.loaded,
+                   b._compiled is None) for b in blocks]
+    out["files"] = sorted(p.name for p in package.package_dir().iterdir())
+    # stale packages: the built one under the key of a configuration with another sigmoid slope
+    # or law (the same inputs and outputs, other values: the check against eager), and of other
+    # signals (other outputs: the load)
+    built = blocks[0].package
+
+    def no_build(*a, **k):
+        raise RuntimeError("not built in this test")
+
+    import contextlib
+    import io
+
+    said = io.StringIO()
+    same = dict(signals=(*DEFAULT_RECORD, "e_next"), use_rnn=use, need_d=True)  # as simulate's scan above
+    for name, change in (("slope", dict(lam=0.5, **same)), ("law", dict(lr=0.3, law="fixed", **same)),
+                         ("signals", dict(signals=("theta", "e_next")))):
+        blk, state = first_block(**change)
+        other = blk.make_package(state, 0)
+        shutil.copy(built.path, other.path)
+        other._build = no_build
+        _, sub, _, consts = blk._parts[0]
+        args = blk._block_args(state, 0)
+        try:
+            with contextlib.redirect_stderr(said):
+                other.program(sub, consts, blk._chunk_args(0, args))
+            out[name] = "accepted"
+        except RuntimeError as exc:
+            out[name] = str(exc)
+        out[name + "_removed"] = not other.path.exists()
+        out[name + "_key_differs"] = other.key != built.key
+    out["stderr"] = said.getvalue()
+    out["scan_pool"] = scan_module.SCAN_POOL
+    torch.save(out, path)
+
+
+@pytest.mark.slow  # builds a package: about a minute with an empty cache, in the background
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
+@pytest.mark.background("tests.test_package:package_runs")
+def test_a_package_runs_as_eager_and_a_second_run_loads_it(background_result):
+    r = {k: SimpleNamespace(**v) if k in ("eager", "built", "loaded", "resumed") else v
+         for k, v in background_result.items()}
+    assert r["how"][:3] == [(True, False, True), (False, True, True), (False, True, True)]  # never torch.compile
+    for name in ("built", "loaded", "resumed"):
+        assert r[name].compiled and r[name].scan_chunk == 3 and r[name].threads == 2
+    assert_scan_matches_eager(r["eager"], r["built"])
+    for name, v in r["built"].signals.items():  # loaded: the same program, the same bits
+        assert torch.equal(v, r["loaded"].signals[name]), name
+        assert torch.equal(v, r["resumed"].signals[name]), name
+    assert r["built"].metrics == r["loaded"].metrics == r["resumed"].metrics
+    assert r["pool_hits"] > 1000 or not r["scan_pool"]  # its buffers came from rnnctl.sim.pool
+    assert len([f for f in r["files"] if f.endswith(".so")]) == 1 and any(f.endswith(".txt") for f in r["files"])
+    for name in ("slope", "law", "signals"):  # a stale package is refused, removed, and built again (here: not)
+        assert r[name + "_key_differs"] and r[name] == "not built in this test" and r[name + "_removed"], name
+    said = r["stderr"].splitlines()
+    assert len(said) == 3 and all("removing it and building it again" in x for x in said)
+    assert "missed the eager scan by" in said[0] and "missed the eager scan by" in said[1]
+    assert "failed (the program returns 32 tensors, the block 23)" in said[2]
