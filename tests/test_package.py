@@ -110,6 +110,25 @@ def test_the_key_changes_with_rnnctls_module_values_torchs_settings_and_a_users_
     assert mine != lines and any("MyFriction" in x and "torque:" in x for x in mine)
 
 
+def test_the_key_does_not_depend_on_the_run_length_which_the_body_never_reads():
+    """ClosedLoop.__untraced__: the reference table and the step count; the eager body runs a
+    block with them gone from the chunks' loops."""
+    blk, state = first_block()
+    long_blk, long_state = first_block()
+    long_blk.loop.ref = long_blk.loop.ref.repeat(3, 1)
+    for part in long_blk._parts:
+        part[1].ref, part[1].steps = long_blk.loop.ref, 3 * part[1].steps
+    assert blk.make_package(state, 0).key == long_blk.make_package(long_state, 0).key
+    args = blk._chunk_args(0, blk._block_args(state, 0))
+    sub = blk._parts[0][1]
+    del sub.ref, sub.steps
+    from rnnctl import ops
+
+    with torch.no_grad(), ops.traced_forms():
+        (new_state, _), ys = blk._run_eager(sub, blk._parts[0][3], *args)
+    assert ys[0].shape == (SCAN_BLOCK, 3, 6) and bool(torch.isfinite(new_state[0]).all())
+
+
 def test_describe_writes_down_sharing_and_refuses_what_it_cannot_key():
     class Holder:
         pass

@@ -147,6 +147,11 @@ class ClosedLoop:
         need_d: compute StepSignals.d (four more elementwise operations a step).
     """
 
+    # What a compiled scan's body never reads (it is handed each step's reference rows): the
+    # table and its length, so that a package of the scan (rnnctl.sim.package) serves runs of
+    # any length (tests/test_package.py runs the body without them).
+    __untraced__ = ("ref", "steps")
+
     def __init__(
         self,
         model: RobotModel,
