@@ -3,8 +3,9 @@
     python benchmarks/aoti_probe.py build --robot biped --batch 1    # export + compile (tens of s)
     python benchmarks/aoti_probe.py load --robot biped --batch 1     # a fresh process: load, run, compare
 
-Not a path of rnnctl: a measurement for issue 18's warm-compile target (at most 5 s with a warm
-cache). A warm ``torch.compile`` pays for importing torch's compile stack and for dynamo's trace
+The measurement that led to rnnctl.sim.package (``sim.scan_package=true``), which is the path rnnctl
+takes; kept as the record of it (docs/speed.md) and for issue 18's warm-compile target (at most 5 s
+with a warm cache). A warm ``torch.compile`` pays for importing torch's compile stack and for dynamo's trace
 of the step in every process; a package built once by ``torch._inductor.aoti_compile_and_package``
 is loaded without either. ``build`` takes the first ScanBlock that ``simulate(compile="scan")``
 makes (paper case 2 with PD+RNN, as ``bench_rollout.py``'s closed_loop_scan, one chunk, one
@@ -115,7 +116,7 @@ def build(robot: str, B: int) -> dict:
     idx, sub, _, consts = blk._parts[0]
     if idx is not None:
         raise SystemExit("the probe takes one chunk: --batch at most the chunk")
-    traced = blk._fn._torchdynamo_orig_callable  # the function ScanBlock hands torch.compile
+    traced = blk._run  # the function ScanBlock hands torch.compile
     arg_ids = {id(t) for a in args for t in (a if isinstance(a, tuple) else (a,))}
     groups = {}  # id -> (tensor, its places)
     for o, k, attr in _places_of(sub, consts):
