@@ -249,7 +249,10 @@ def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
 
     monkeypatch.setattr(torch, "compile", spy)
     model, ctl = biped_and_pd()
-    ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8)
+    blk = ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8)
+    assert seen == []  # made at its first use (with a package, never)
+    blk._fn
+    blk._fn
     assert len(seen) == 1
     assert seen[0]["cpp_wrapper"] is True and seen[0]["cpp_wrapper_build_separate"] is True
     assert seen[0]["aot_inductor.compile_wrapper_opt_level"] == "O2"

@@ -380,6 +380,10 @@ class ScanBlock:
         none, and torch.compile's program runs instead."""
         from .compiled import warn
 
+        if self.loop.model.device.type != "cpu":
+            warn(f"sim.scan_package: packages are built for the CPU here, the run is on {self.loop.model.device}; "
+                 f"compiling with torch.compile instead")
+            return None
         try:
             pkg = self.make_package(s, k0)
             if pkg.key is None:
