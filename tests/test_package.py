@@ -2,6 +2,7 @@
 ``simulate(compile="scan", scan_package=True)``, ``sim.scan_package=true``): its key, which
 must change with every setting a trace bakes in and with nothing else; the check of a package
 against the eager body; and a package's runs against the eager step (float64)."""
+import os
 import shutil
 import threading
 from types import SimpleNamespace
@@ -168,6 +169,30 @@ def test_a_configuration_that_cannot_be_keyed_gets_torch_compiles_program_after_
     err = capsys.readouterr().err
     assert "sim.scan_package: cannot key the configuration (loop.lock: a _thread.lock)" in err
     assert "compiling with torch.compile instead" in err and blk.package is None
+
+
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
+def test_a_library_built_again_at_the_same_path_is_the_new_one(tmp_path):
+    """A stale package removed and built again in the same process: dlopen would give back the
+    library it holds by that name, so package._open_library opens the new file under its own."""
+    import subprocess
+
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    lib = tmp_path / "scan-x.so"
+
+    def build(value: int) -> None:
+        src = tmp_path / f"v{value}.c"
+        src.write_text(f"int value(void) {{ return {value}; }}\n")
+        out = tmp_path / f"v{value}.so"
+        subprocess.run([get_cpp_compiler(), "-x", "c", "-shared", "-fPIC", str(src), "-o", str(out)], check=True)
+        os.replace(out, lib)
+
+    build(1)
+    assert package._open_library(lib).value() == 1
+    build(2)
+    assert package._open_library(lib).value() == 2
+    assert package._open_library(lib).value() == 2
 
 
 def test_scan_package_must_be_a_bool():

@@ -403,6 +403,23 @@ _capsule_pointer.restype, _capsule_pointer.argtypes = ctypes.c_void_p, [ctypes.p
 _new_capsule = ctypes.pythonapi.PyCapsule_New
 _new_capsule.restype, _new_capsule.argtypes = ctypes.py_object, [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
 _open_lock = threading.Lock()
+_opened: dict[str, int] = {}  # path -> the inode of the file this process opened there (under _open_lock)
+
+
+def _open_library(path: Path) -> ctypes.CDLL:
+    """dlopen the file at path, also where another file was at that path when this process
+    opened it (a package removed and built again): dlopen would hand back the library it has
+    by that name, so the new file is opened through a link of a name of its own."""
+    with _open_lock:
+        inode = os.stat(path).st_ino
+        if _opened.setdefault(str(path), inode) != inode:
+            fresh = Path(tempfile.mkdtemp(prefix="rnnctl-package-")) / f"{inode}-{path.name}"
+            try:
+                os.link(path, fresh)
+            except OSError:  # another file system: a copy
+                fresh.write_bytes(path.read_bytes())
+            path = fresh
+        return ctypes.CDLL(str(path))
 
 
 class Program:
@@ -417,7 +434,7 @@ class Program:
     """
 
     def __init__(self, path: Path, outputs: tuple[int, int, int], runners: int = 1):
-        self.outputs, self._lib = outputs, ctypes.CDLL(str(path))
+        self.outputs, self._lib = outputs, _open_library(path)
         self._handle = ctypes.c_void_p()
         with _open_lock:
             self._call("AOTInductorModelContainerCreateWithDevice", ctypes.byref(self._handle),
@@ -454,4 +471,7 @@ class Program:
     def __del__(self):
         handle = getattr(self, "_handle", None)
         if handle:
-            self._lib.AOTInductorModelContainerDelete(handle)
+            try:
+                self._lib.AOTInductorModelContainerDelete(handle)
+            except Exception:  # (at interpreter exit, ctypes may be gone already)
+                pass
