@@ -164,8 +164,7 @@ def test_agree_tells_a_package_of_another_configuration_from_rounding():
 def test_a_configuration_that_cannot_be_keyed_gets_torch_compiles_program_after_one_line(capsys):
     blk, state = first_block()
     blk._parts[0][1].lock = threading.Lock()  # in the first chunk's loop
-    args = blk._block_args(state, 0)
-    assert blk._open_package(state, 0, lambda i: blk._chunk_args(i, args)) is None
+    assert blk._open_package(blk._block_args(state, 0)) is None
     err = capsys.readouterr().err
     assert "sim.scan_package: cannot key the configuration (loop.lock: a _thread.lock)" in err
     assert "compiling with torch.compile instead" in err and blk.package is None

@@ -355,11 +355,14 @@ class ScanBlock:
     def make_package(self, s: LoopState, k0: int):
         """The rnnctl.sim.package.ScanPackage of this block's configuration, its key computed
         from the block at k0 (nothing loaded or built: its ``key``, ``path``, ``lines``)."""
+        return self._package_of(self._block_args(s, k0))
+
+    def _package_of(self, block_args: tuple):
+        """make_package, from a block's arguments (_block_args)."""
         from .package import ScanPackage
 
         settings = [f"block={self.block}", f"unroll={self.unroll}", f"signals={self._sig}",
                     f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}"]
-        block_args = self._block_args(s, k0)
         outputs = (len(self._names), len(self._carried), len(self._sig))
         return ScanPackage(self._run, self._run_eager,
                            [(p[1], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)],
@@ -374,10 +377,10 @@ class ScanBlock:
                                            options=inductor_options(SCAN_OPTIONS))
         return self._compiled
 
-    def _open_package(self, s: LoopState, k0: int, args_of):
-        """The package's program (rnnctl.sim.package), loaded or built, with chunk 0's outputs of
-        this first block in ``_first_out``; None (after one line on stderr) where there is
-        none, and torch.compile's program runs instead."""
+    def _open_package(self, block_args: tuple):
+        """Load or build the package's program (rnnctl.sim.package: ``self._program``) and return
+        chunk 0's outputs of this first block (``block_args``), which its check ran; None (after
+        one line on stderr) where there is none, and torch.compile's program runs instead."""
         from .compiled import warn
 
         if self.loop.model.device.type != "cpu":
@@ -385,18 +388,18 @@ class ScanBlock:
                  f"compiling with torch.compile instead")
             return None
         try:
-            pkg = self.make_package(s, k0)
+            pkg = self._package_of(block_args)
             if pkg.key is None:
                 warn(f"sim.scan_package: {pkg.why}; compiling with torch.compile instead")
                 return None
             _, sub, _, consts = self._parts[0]
-            self._program, self._first_out = pkg.program(sub, consts, args_of(0))
+            program, out = pkg.program(sub, consts, self._chunk_args(0, block_args))
         except Exception as exc:  # export's and AOTInductor's failures are many
             msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
             warn(f"sim.scan_package: no package ({type(exc).__name__}: {msg}); compiling with torch.compile instead")
             return None
-        self.package = pkg
-        return self._program
+        self._program, self.package = program, pkg
+        return out
 
     @staticmethod
     def _split(loop: ClosedLoop, chunk: int, workers: int) -> list:
@@ -424,12 +427,9 @@ class ScanBlock:
         block_args, U = self._block_args(s, k0), self.unroll
         comp_t = block_args[1]
 
-        def args_of(i: int) -> tuple:
-            return self._chunk_args(i, block_args)
-
         def part(i: int):
             _, sub, _, consts = self._parts[i]
-            args = args_of(i)
+            args = self._chunk_args(i, block_args)
             if self._program is not None:
                 return self._program(*args, self.package.current(i))
             return self._fn(sub, consts, *args)
@@ -440,9 +440,8 @@ class ScanBlock:
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
             if self.warm:
                 first = []
-            elif self._want_package and self._open_package(s, k0, args_of) is not None:
-                first = [self._first_out]
-                del self._first_out
+            elif self._want_package and (out0 := self._open_package(block_args)) is not None:
+                first = [out0]
             else:  # alone: the first call compiles, which must not race
                 with parallel_cpp_build():
                     first = [part(0)]
