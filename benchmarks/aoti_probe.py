@@ -20,7 +20,7 @@ constants, and AOTInductor's lowering (torch 2.13) then fails in the scan's retr
 access data pointer of Tensor"). So the exported module takes them as one more argument and
 puts them into the loop's objects before calling the traced function: one input per distinct
 tensor (dynamo makes one graph input of a tensor met twice), and none that is already an
-argument of the block. ``build`` then checks that the package follows the values it is given:
+argument of the block, as rnnctl.sim.package.describe finds them. ``build`` then checks that the package follows the values it is given:
 it runs the package and the eager scan with every floating-point loop tensor scaled by 1.001
 and prints the largest difference.
 """
@@ -39,38 +39,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 OUT = Path(os.environ.get("RNNCTL_AOTI_PROBE_DIR", Path(tempfile.gettempdir()) / "rnnctl-aoti-probe"))
 
 
-def _places_of(*objects) -> list:
-    """(owner, key, is_attribute) of every tensor reachable from rnnctl objects through
-    attributes, lists, tuples and dicts."""
-    import torch
-
-    seen, found = set(), []
-
-    def walk(o, depth: int) -> None:
-        if depth > 8 or id(o) in seen:
-            return
-        seen.add(id(o))
-        if isinstance(o, (list, dict)):
-            for k, x in list(enumerate(o) if isinstance(o, list) else o.items()):
-                if isinstance(x, torch.Tensor):
-                    found.append((o, k, False))
-                else:
-                    walk(x, depth + 1)
-        elif isinstance(o, tuple):
-            for x in o:
-                walk(x, depth + 1)
-        elif hasattr(o, "__dict__") and not isinstance(o, type) and type(o).__module__.startswith("rnnctl"):
-            for k, x in list(vars(o).items()):
-                if isinstance(x, torch.Tensor):
-                    found.append((o, k, True))
-                else:
-                    walk(x, depth + 1)
-
-    for o in objects:
-        walk(o, 0)
-    return found
-
-
 def _largest_difference(a, b) -> float:
     import torch
 
@@ -85,7 +53,7 @@ def build(robot: str, B: int) -> dict:
     import bench_rollout
     from rnnctl import simulate
     from rnnctl.sim import scan as scan_module
-    from rnnctl.sim.compiled import pack_state
+    from rnnctl.sim.package import describe, put
 
     bench_rollout.ROBOT = robot
     _, model, ctl, faults, comp, traj = bench_rollout._setup(B, "float64", 1)
@@ -108,36 +76,20 @@ def build(robot: str, B: int) -> dict:
     finally:
         scan_module.ScanBlock.__call__ = call
     blk, s, k0 = got["block"], got["s"], got["k0"]
-    K, U = blk.block, blk.unroll
-    net = blk.loop.compensator
-    args = (pack_state(s, blk._names), tuple(getattr(net, n) for n in blk._carried),
-            tuple(getattr(net, n) for n in blk._fixed), blk._ks[k0:k0 + K].reshape(K // U, U).clone(),
-            blk._rows[k0:k0 + K].reshape(K // U, U, *blk._rows.shape[1:]).clone())
+    args = blk._block_args(s, k0)
     idx, sub, _, consts = blk._parts[0]
     if idx is not None:
         raise SystemExit("the probe takes one chunk: --batch at most the chunk")
     traced = blk._run  # the function ScanBlock hands torch.compile
-    arg_ids = {id(t) for a in args for t in (a if isinstance(a, tuple) else (a,))}
-    groups = {}  # id -> (tensor, its places)
-    for o, k, attr in _places_of(sub, consts):
-        t = getattr(o, k) if attr else o[k]
-        if id(t) not in arg_ids:
-            groups.setdefault(id(t), (t, []))[1].append((o, k, attr))
-    tensors = tuple(t for t, _ in groups.values())
-
-    def put(values) -> None:
-        for (_, places), v in zip(groups.values(), values):
-            for o, k, attr in places:
-                if attr:
-                    object.__setattr__(o, k, v)  # (frozen dataclasses too)
-                else:
-                    o[k] = v
+    # the loop's tensors and where they sit, as rnnctl's own packages find them
+    _, places = describe({"loop": sub, "consts": consts}, tuple(torch.utils._pytree.tree_leaves(args)))
+    tensors = tuple(t for t, _ in places)
 
     class Block(torch.nn.Module):
         def forward(self, state_t, comp_t, fixed_t, ks, rows, loop_t):
-            put(loop_t)
+            put(places, loop_t)
             out = traced(sub, consts, state_t, comp_t, fixed_t, ks, rows)
-            put(tensors)
+            put(places, tensors)
             return out
 
     def fresh():
