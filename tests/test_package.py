@@ -93,6 +93,9 @@ def test_the_key_changes_with_rnnctls_module_values_torchs_settings_and_a_users_
     assert key_of() == base
     with torch._inductor.config.patch(max_autotune=True):
         assert key_of() != base
+    monkeypatch.setitem(package.AOTI_OPTIONS, "aot_inductor.allow_stack_allocation", True)  # the build's own
+    assert key_of() != base
+    monkeypatch.undo()
     torch.set_num_threads(2 if torch.get_num_threads() != 2 else 1)  # inductor writes kernels for the threads
     try:
         assert key_of() != base

@@ -249,6 +249,7 @@ def environment() -> list[str]:
             f"deterministic={torch.are_deterministic_algorithms_enabled()}",
             f"matmul={torch.get_float32_matmul_precision()}",
             f"inductor={sorted(((k, v) for k, v in inductor_config.save_config_portable().items() if k not in _WRITTEN), key=repr)!r}",
+            f"aoti_options={sorted(AOTI_OPTIONS.items(), key=repr)!r}",  # this module's values are not in module_values()
             *(f"env {k}={v}" for k, v in sorted(os.environ.items()) if k.startswith(("TORCHINDUCTOR_", "ATEN_CPU"))),
             *module_values()]
 
