@@ -114,6 +114,16 @@ def test_the_key_changes_with_rnnctls_module_values_torchs_settings_and_a_users_
     assert mine != lines and any("MyFriction" in x and "torque:" in x for x in mine)
 
 
+def test_the_key_is_the_same_for_a_compensator_made_later_in_the_process():
+    """torch numbers the hook handles of every module by one counter for the whole process (the
+    compensator registers one), so a second run's network in one process (a sweep, seeds in
+    turn) must not get a key of its own: one chunk (the loop's own network beside the carry)
+    and the network itself."""
+    assert key_of(chunk=B) == key_of(chunk=B)
+    first, second = (package.describe({"net": net()})[0] for _ in range(2))
+    assert first == second and any("_load_state_dict_post_hooks[h0]=function:" in x for x in first)
+
+
 def test_the_key_does_not_depend_on_the_run_length_which_the_body_never_reads():
     """ClosedLoop.__untraced__: the reference table and the step count; the eager body runs a
     block with them gone from the chunks' loops."""

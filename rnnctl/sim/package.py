@@ -118,6 +118,15 @@ def _slots(cls: type) -> tuple[str, ...]:
                  if k not in ("__dict__", "__weakref__"))
 
 
+def _hook_labels(module: torch.nn.Module) -> dict:
+    """A module's hook handles (the keys of its hook dicts, numbered by one counter of torch's
+    for the whole process) by their order in the module: h0, h1, ... So a module made later in
+    the process, with the same hooks, has the same key."""
+    ids = sorted({k for name, d in vars(module).items() if "hook" in name and isinstance(d, dict)
+                  for k in d if isinstance(k, int)})
+    return {k: f"h{i}" for i, k in enumerate(ids)}
+
+
 def describe(roots: dict, args: tuple = ()) -> tuple[list[str], list[tuple[Tensor, list]]]:
     """(lines, tensors): a description of everything reachable from ``roots`` (name -> object)
     that a trace of them would bake in, and the distinct tensors met, each with its places
@@ -149,7 +158,7 @@ def describe(roots: dict, args: tuple = ()) -> tuple[list[str], list[tuple[Tenso
         groups[id(t)] = (t, [place])
         lines.append(f"{path}=T{tuple(t.shape)}{t.stride()}+{t.storage_offset()}:{t.dtype}:{t.device}:s{storage(t)}")
 
-    def value(o, path: str, owner=None, key=None, attr: bool = False) -> None:
+    def value(o, path: str, owner=None, key=None, attr: bool = False, labels: dict | None = None) -> None:
         if isinstance(o, Tensor):
             if owner is None:
                 raise Unkeyable(f"{path}: a tensor inside a tuple or set (the package could not be handed it)")
@@ -169,7 +178,7 @@ def describe(roots: dict, args: tuple = ()) -> tuple[list[str], list[tuple[Tenso
             for k, x in items:
                 if not isinstance(k, _SIMPLE):
                     raise Unkeyable(f"{path}: a dict key of type {type(k).__name__}")
-                value(x, f"{path}[{k!r}]", o, k, False)
+                value(x, f"{path}[{labels[k] if labels and k in labels else repr(k)}]", o, k, False)
         elif isinstance(o, tuple):
             lines.append(f"{path}={type(o).__name__}({len(o)})")
             for i, x in enumerate(o):
@@ -198,8 +207,10 @@ def describe(roots: dict, args: tuple = ()) -> tuple[list[str], list[tuple[Tenso
             lines.append(f"{path}=object:{_class_line(type(o))}")
             skip = getattr(type(o), "__untraced__", ())  # a class's caches, which a trace does not read
             names = [*getattr(o, "__dict__", {}), *(k for k in _slots(type(o)) if hasattr(o, k))]
+            labels = _hook_labels(o) if isinstance(o, torch.nn.Module) else None
             for k in (k for k in names if k not in skip):
-                value(getattr(o, k) if k in _slots(type(o)) else vars(o)[k], f"{path}.{k}", o, k, True)
+                value(getattr(o, k) if k in _slots(type(o)) else vars(o)[k], f"{path}.{k}", o, k, True,
+                      labels if k.endswith(("_hooks", "_with_kwargs", "_always_called")) else None)
         else:
             raise Unkeyable(f"{path}: a {type(o).__module__}.{type(o).__qualname__}")
 

@@ -45,6 +45,7 @@ carried tensors, which the body reads back at its end.
 """
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -406,7 +407,9 @@ class ScanBlock:
         """(index or None, loop, rollouts it holds, constants) per chunk."""
         B, comp = loop.batch, loop.compensator
         if scan_chunks(B, chunk, workers) == 1:
-            return [(None, _traceable(loop), B, _Constants(comp) if comp is not None else None)]
+            part = copy.copy(_traceable(loop))
+            part.compensator = None  # as a chunk's below (the body reads the networks' state from the carry)
+            return [(None, part, B, _Constants(comp) if comp is not None else None)]
         size, parts = scan_chunk_size(B, chunk, workers), []
         for lo in range(0, B, size):
             real = min(size, B - lo)
