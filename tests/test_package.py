@@ -183,6 +183,29 @@ def test_a_configuration_that_cannot_be_keyed_gets_torch_compiles_program_after_
     assert "compiling with torch.compile instead" in err and blk.package is None
 
 
+def test_a_package_that_failed_to_build_is_not_built_again_in_the_process(monkeypatch, capsys):
+    """A build that fails (a C++ compiler's error, say) costs a cold compile: the next run of the
+    same configuration in the process (a sweep, a benchmark's repeats) goes to torch.compile at once."""
+    tries = []
+
+    def failing(self, *a):
+        tries.append(self.key)
+        raise RuntimeError("CppCompileError: C++ compile error\nthe compiler's output")
+
+    monkeypatch.setattr(package.ScanPackage, "program", failing)
+    monkeypatch.setattr(package, "FAILED_BUILDS", {})
+    for _ in range(2):
+        blk, state = first_block()
+        assert blk._open_package(blk._block_args(state, 0)) is None and blk.package is None
+    assert len(tries) == 1 and list(package.FAILED_BUILDS) == tries
+    err = capsys.readouterr().err.splitlines()
+    assert "no package (RuntimeError: CppCompileError: C++ compile error); compiling with torch.compile" in err[0]
+    assert "its build failed earlier in this process" in err[1]
+    blk, state = first_block(coulomb=0.7)  # another configuration is tried
+    blk._open_package(blk._block_args(state, 0))
+    assert len(tries) == 2
+
+
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
 def test_a_library_built_again_at_the_same_path_is_the_new_one(tmp_path):
     """A stale package removed and built again in the same process: dlopen would give back the

@@ -64,6 +64,9 @@ _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 # rnnctl modules whose module-level values are run-time state, not read by a trace
 _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package")
 _source_digest: str | None = None
+# key -> why: the configurations whose package failed to build or to pass its check in this
+# process (rnnctl.sim.scan.ScanBlock goes to torch.compile for them at once, not after another try)
+FAILED_BUILDS: dict[str, str] = {}
 # inductor options that AOTInductor itself fills in as it builds (torch 2.13: the build's platform
 # metadata, into the default dict), so that they differ before and after the first build
 _WRITTEN = ("aot_inductor.metadata",)

@@ -388,15 +388,24 @@ class ScanBlock:
             warn(f"sim.scan_package: packages are built for the CPU here, the run is on {self.loop.model.device}; "
                  f"compiling with torch.compile instead")
             return None
+        from .package import FAILED_BUILDS
+
+        pkg = None
         try:
             pkg = self._package_of(block_args)
             if pkg.key is None:
                 warn(f"sim.scan_package: {pkg.why}; compiling with torch.compile instead")
                 return None
+            if pkg.key in FAILED_BUILDS:  # not tried again in this process: a failed build costs a cold compile
+                warn(f"sim.scan_package: no package ({FAILED_BUILDS[pkg.key]}; its build failed earlier in this "
+                     f"process); compiling with torch.compile instead")
+                return None
             _, sub, _, consts = self._parts[0]
             program, out = pkg.program(sub, consts, self._chunk_args(0, block_args))
         except Exception as exc:  # export's and AOTInductor's failures are many
             msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            if pkg is not None and pkg.key is not None:
+                FAILED_BUILDS[pkg.key] = f"{type(exc).__name__}: {msg}"
             warn(f"sim.scan_package: no package ({type(exc).__name__}: {msg}); compiling with torch.compile instead")
             return None
         self._program, self.package = program, pkg
