@@ -206,6 +206,24 @@ def test_a_package_that_failed_to_build_is_not_built_again_in_the_process(monkey
     assert len(tries) == 2
 
 
+def test_a_build_leaves_the_options_in_its_key_as_they_were(monkeypatch, tmp_path):
+    """AOTInductor writes options of its own into the dict of options it is handed (torch 2.13);
+    handed AOTI_OPTIONS itself, the next run in the process got another key and built again."""
+    def build(exported, package_path, inductor_configs):
+        inductor_configs["aot_inductor.package"] = True
+        raise RuntimeError("stopped before compiling")
+
+    monkeypatch.setattr(torch.export, "export", lambda *a, **k: None)
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", build)
+    monkeypatch.setattr(package, "package_dir", lambda: tmp_path)
+    blk, state = first_block()
+    pkg = blk.make_package(state, 0)
+    _, sub, _, consts = blk._parts[0]
+    with pytest.raises(RuntimeError, match="stopped before compiling"):
+        pkg._build(sub, consts, blk._chunk_args(0, blk._block_args(state, 0)))
+    assert package.AOTI_OPTIONS == {} and key_of() == pkg.key
+
+
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
 def test_a_library_built_again_at_the_same_path_is_the_new_one(tmp_path):
     """A stale package removed and built again in the same process: dlopen would give back the
