@@ -321,6 +321,51 @@ def test_the_two_cpp_files_compile_at_once_then_link(tmp_path, monkeypatch):
     assert [n for n, _ in log] == ["header.gch"]
 
 
+def test_aotinductors_objects_compile_at_once_and_the_link_waits_for_them(monkeypatch):
+    """parallel_object_builds (the package's build): inductor's CppBuilder.build, patched while it
+    lasts (and restored); two compile-only builds asked for one after the other run at the same
+    time (a barrier of two breaks otherwise), the next other build (the link) after both, a build
+    of another thread as before; a failed compile is raised."""
+    import threading
+
+    from torch._inductor.cpp_builder import CppBuilder
+
+    log, barrier = [], threading.Barrier(2)
+
+    def build(self):
+        if self._compile_only and self.name != "weights.o":
+            barrier.wait(timeout=10)
+        if self.name == "broken.o":
+            raise RuntimeError("C++ compile error")
+        log.append((self.name, threading.get_ident()))
+
+    class Fake:
+        def __init__(self, name):
+            self.name, self._compile_only = name, name.endswith(".o")  # (as CppBuilder sets them)
+            self._orig_source_paths = [name.replace(".o", ".cpp") if name != "weights.o" else "weights.S"]
+
+    monkeypatch.setattr(compiled, "usable_cores", lambda: 2)
+    monkeypatch.setattr(CppBuilder, "build", build)
+    with compiled.parallel_object_builds():
+        CppBuilder.build(Fake("wrapper.o"))
+        CppBuilder.build(Fake("kernels.o"))
+        CppBuilder.build(Fake("weights.o"))  # (an assembler file: after both, on this thread)
+        CppBuilder.build(Fake("lib.so"))
+        other = threading.Thread(target=CppBuilder.build, args=(Fake("probe.so"),))
+        other.start()
+        other.join()
+    assert CppBuilder.build is build
+    assert sorted(n for n, _ in log[:2]) == ["kernels.o", "wrapper.o"] and log[0][1] != log[1][1]
+    assert [n for n, _ in log[2:]] == ["weights.o", "lib.so", "probe.so"]
+    assert log[2][1] == log[3][1] == threading.get_ident() and log[4][1] not in (log[0][1], log[1][1], log[2][1])
+    barrier.reset()
+    with pytest.raises(RuntimeError, match=r"C\+\+ compile error"):
+        with compiled.parallel_object_builds():
+            CppBuilder.build(Fake("broken.o"))
+            CppBuilder.build(Fake("kernels.o"))
+    assert CppBuilder.build is build
+
+
 def test_compiled_checkpoint_and_resume_reproduce_the_uninterrupted_run():
     """A compiled run stopped at a checkpoint and resumed (compiled again) ends where the
     uninterrupted compiled run ends: the compensator's state crosses the compiled boundary."""

@@ -143,6 +143,54 @@ def _compile_two_then_link(lock_path: str, builders) -> None:
                 build(builder)
 
 
+@contextlib.contextmanager
+def parallel_object_builds():
+    """While AOTInductor builds a package (rnnctl.sim.package): each C++ object (the wrapper,
+    the kernels) is compiled in a thread of its own as it is asked for, and the next build
+    of anything else (the constants' object, the link) waits for them all; inductor asks for them one
+    after the other (AotCodeCompiler.compile, torch 2.13), and the wrapper and the kernels each
+    take GCC several seconds. Only the builds of the thread that entered; every object is done,
+    or its failure raised, when this exits. Does nothing where inductor's CppBuilder is not
+    there (another torch) or only one core is usable."""
+    try:
+        from torch._inductor.cpp_builder import CppBuilder
+
+        original = CppBuilder.build
+    except (ImportError, AttributeError):
+        original = None
+    if original is None or usable_cores() < 2:
+        yield
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    me, pending = threading.get_ident(), []
+    pool = ThreadPoolExecutor(2, thread_name_prefix="rnnctl-cxx")  # GCC runs as a child: the threads wait
+
+    def wait_all() -> None:
+        done, pending[:] = list(pending), []
+        for f in done:
+            f.result()  # (re-raises a failed compile)
+
+    def build(self, *a, **k):
+        if threading.get_ident() != me:
+            return original(self, *a, **k)
+        sources = [str(x) for x in getattr(self, "_orig_source_paths", ())]
+        if getattr(self, "_compile_only", None) is True and sources and all(x.endswith(".cpp") for x in sources):
+            # an object of C++ that stays where it is (the constants' .S is removed once it is built)
+            pending.append(pool.submit(original, self, *a, **k))
+            return None
+        wait_all()
+        return original(self, *a, **k)
+
+    CppBuilder.build = build
+    try:
+        yield
+        wait_all()
+    finally:
+        CppBuilder.build = original
+        pool.shutdown(wait=True)
+
+
 def inductor_options(wanted: dict) -> dict:
     """wanted, less the keys this torch's inductor does not have (an unknown key would fail the
     compile, and torch>=2.4 is allowed: the two-file build came later than cpp_wrapper)."""

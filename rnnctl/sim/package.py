@@ -385,6 +385,8 @@ class ScanPackage:
         return got, agree(got, want)
 
     def _build(self, sub, consts, args) -> None:
+        from .compiled import parallel_object_builds
+
         run, places = self.run, self.places[0]
         tensors = self.current(0)
 
@@ -403,7 +405,9 @@ class ScanPackage:
         with tempfile.TemporaryDirectory(dir=self.path.parent) as tmp:  # built aside, then moved: no half files
             pt2, so, about = Path(tmp) / "scan.pt2", Path(tmp) / self.path.name, Path(tmp) / "about.txt"
             # (a copy: torch 2.13 writes its own options into the dict it is given, and the key holds them)
-            torch._inductor.aoti_compile_and_package(exported, package_path=str(pt2), inductor_configs=dict(AOTI_OPTIONS))
+            with parallel_object_builds():
+                torch._inductor.aoti_compile_and_package(exported, package_path=str(pt2),
+                                                         inductor_configs=dict(AOTI_OPTIONS))
             with zipfile.ZipFile(pt2) as z:  # the program is the package's one shared library
                 libs = [n for n in z.namelist() if n.endswith(".so")]
                 if len(libs) != 1:
