@@ -342,8 +342,12 @@ def test_aotinductors_objects_compile_at_once_and_the_link_waits_for_them(monkey
     class Fake:
         def __init__(self, name):
             self.name, self._compile_only = name, name.endswith(".o")  # (as CppBuilder sets them)
-            self._orig_source_paths = [name.replace(".o", ".cpp") if name != "weights.o" else "weights.S"]
+            self._sources_args = name.replace(".o", ".cpp") if name != "weights.o" else "weights.S"
 
+    from torch._inductor.cpp_builder import CppTorchOptions
+
+    real = CppBuilder(name="k", sources="/tmp/k.cpp", output_dir="/tmp", BuildOption=CppTorchOptions(compile_only=True))
+    assert real._compile_only is True and real._sources_args.split() == ["/tmp/k.cpp"]  # what the patch reads
     monkeypatch.setattr(compiled, "usable_cores", lambda: 2)
     monkeypatch.setattr(CppBuilder, "build", build)
     with compiled.parallel_object_builds():

@@ -174,7 +174,7 @@ def parallel_object_builds():
     def build(self, *a, **k):
         if threading.get_ident() != me:
             return original(self, *a, **k)
-        sources = [str(x) for x in getattr(self, "_orig_source_paths", ())]
+        sources = str(getattr(self, "_sources_args", "")).split()  # (CppBuilder's own: the sources, joined)
         if getattr(self, "_compile_only", None) is True and sources and all(x.endswith(".cpp") for x in sources):
             # an object of C++ that stays where it is (the constants' .S is removed once it is built)
             pending.append(pool.submit(original, self, *a, **k))
