@@ -312,7 +312,11 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
     if p.returncode != 0:
         return {"what": what, "robot": ROBOT, "batch": B, "steps": steps, "dtype": dtype,
                 "error": p.stderr.strip().splitlines()[-1:]}
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    said = [x for x in p.stderr.splitlines() if x.startswith("rnnctl: warning")]  # what explains a number
+    if said:
+        out["warnings"] = said
+    return out
 
 
 def main(argv=None):

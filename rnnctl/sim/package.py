@@ -56,9 +56,10 @@ PACKAGE_FORMAT = 1  # bump when what a package takes or returns changes
 # NaN where eager has NaN). The compiled programs follow eager to about 1e-15 over a block in
 # float64 (tests/test_scan.py); a package of another configuration misses by orders more.
 AGREE = {torch.float64: (1e-8, 1e-10), torch.float32: (1e-3, 1e-4)}
-# Inductor's options for the package: its defaults. (Its wrapper at -O2, as the torch.compile scan
-# builds its own (rnnctl.sim.compiled.BUILD_OPTIONS), crashed GCC here: an internal compiler error
-# on the wrapper's C++, torch 2.13.)
+# Inductor's options for the package: its defaults, the wrapper at -O1. (At -O2, as the torch.compile
+# scan builds its own (rnnctl.sim.compiled.BUILD_OPTIONS), GCC 12 crashes on the wrapper's C++ with
+# line tables (-g1, inductor's default); without them it builds, 2-4 s longer, and ran no faster
+# at B = 1: docs/speed.md. Stack allocation does not build inside the scan's loop, torch 2.13.)
 AOTI_OPTIONS: dict = {}
 _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 # rnnctl modules whose module-level values are run-time state, not read by a trace
