@@ -53,7 +53,7 @@ def build(robot: str, B: int) -> dict:
     import bench_rollout
     from rnnctl import simulate
     from rnnctl.sim import scan as scan_module
-    from rnnctl.sim.package import describe, put
+    from rnnctl.sim.package import describe, loop_block
 
     bench_rollout.ROBOT = robot
     _, model, ctl, faults, comp, traj = bench_rollout._setup(B, "float64", 1)
@@ -85,20 +85,15 @@ def build(robot: str, B: int) -> dict:
     _, places = describe({"loop": sub, "consts": consts}, tuple(torch.utils._pytree.tree_leaves(args)))
     tensors = tuple(t for t, _ in places)
 
-    class Block(torch.nn.Module):
-        def forward(self, state_t, comp_t, fixed_t, ks, rows, loop_t):
-            put(places, loop_t)
-            out = traced(sub, consts, state_t, comp_t, fixed_t, ks, rows)
-            put(places, tensors)
-            return out
+    block = loop_block(traced, sub, consts, places, tensors)  # the module rnnctl's packages are exported from
 
     def fresh():
         return [tuple(t.clone() for t in a) if isinstance(a, tuple) else a.clone() for a in args]
 
     with torch.no_grad():
-        eager = Block()(*fresh(), tensors)
+        eager = block(*fresh(), tensors)
     t = time.perf_counter()
-    exported = torch.export.export(Block(), (*args, tensors), strict=True)
+    exported = torch.export.export(block, (*args, tensors), strict=True)
     export_s = time.perf_counter() - t
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"scan_{robot}_{B}.pt2"
@@ -109,7 +104,7 @@ def build(robot: str, B: int) -> dict:
     program = torch._inductor.aoti_load_package(str(path))
     other = tuple(t * 1.001 if t.is_floating_point() else t for t in tensors)
     with torch.no_grad():
-        eager_other = Block()(*fresh(), other)
+        eager_other = block(*fresh(), other)
     kinds = sorted({str(spec.kind).split(".")[-1] for spec in exported.graph_signature.input_specs})
     return {"robot": robot, "batch": B, "export_s": export_s, "package_s": package_s,
             "nodes": len(exported.graph.nodes), "loop_tensors": len(tensors), "input_kinds": kinds,

@@ -304,12 +304,32 @@ def put(places: list, values) -> None:
                 owner[key] = v
 
 
+def loop_block(run, loop, consts, places: list, tensors: tuple) -> torch.nn.Module:
+    """The module a package is exported from: ``run(loop, consts, *block_args)`` (a ScanBlock's
+    traced function) with the loop's tensors as one more argument, put into the loop's objects
+    (their ``places``, from :func:`describe`) for the call, and ``tensors`` put back after it.
+    Read through the loop's objects, dynamo would lift them as constants, which AOTInductor's
+    lowering of the scan fails on (torch 2.13); as inputs, one package serves any of their
+    values. (What it reads stays in its closure, not on the module: a torch module among them
+    would otherwise become a submodule of the export.)"""
+
+    class Block(torch.nn.Module):
+        def forward(self, state_t, comp_t, fixed_t, ks, rows, loop_t):
+            put(places, loop_t)
+            out = run(loop, consts, state_t, comp_t, fixed_t, ks, rows)
+            put(places, tensors)
+            return out
+
+    return Block()
+
+
 class ScanPackage:
-    """The package of one ScanBlock configuration: ``ScanPackage(run, parts, args, settings)``.
+    """The package of one ScanBlock configuration: ``ScanPackage(run, run_eager, parts, settings, outputs)``.
 
     run: the block's traced function ``run(loop, consts, state_t, comp_t, fixed_t, ks, rows)``;
     run_eager: the same without the scan (the check's reference: an eager scan compiles its body);
-    parts: ``(loop, consts, args)`` per chunk, args the chunk's first block's arguments;
+    parts: ``(loop, consts, args)`` per chunk, args the chunk's first block's arguments (not
+    kept: :meth:`program` is handed chunk 0's);
     settings: lines of the block's own settings (block, unroll, signals); outputs: the block's
     state tensors, carried compensator tensors and signals (its outputs' structure, with
     which :class:`Program` regroups them); workers: threads that may call the program at once.
@@ -388,18 +408,10 @@ class ScanPackage:
     def _build(self, sub, consts, args) -> None:
         from .compiled import parallel_object_builds
 
-        run, places = self.run, self.places[0]
-        tensors = self.current(0)
-
-        class Block(torch.nn.Module):
-            def forward(self, state_t, comp_t, fixed_t, ks, rows, loop_t):
-                put(places, loop_t)
-                out = run(sub, consts, state_t, comp_t, fixed_t, ks, rows)
-                put(places, tensors)
-                return out
-
+        places, tensors = self.places[0], self.current(0)
         try:
-            exported = torch.export.export(Block(), (*args, tensors), strict=True)
+            exported = torch.export.export(loop_block(self.run, sub, consts, places, tensors), (*args, tensors),
+                                           strict=True)
         finally:
             put(places, tensors)
         self.path.parent.mkdir(parents=True, exist_ok=True)
