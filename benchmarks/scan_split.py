@@ -46,7 +46,7 @@ def main(argv=None) -> None:
 
     def timed_init(self, *args, **kw):
         init(self, *args, **kw)
-        fn = self._fn
+        fn = self._fn  # (made here: the property compiles lazily, and this wraps what it made)
 
         def timed_fn(*f_args, **f_kw):
             t = time.perf_counter()
@@ -55,7 +55,7 @@ def main(argv=None) -> None:
                 acc["fn"] += time.perf_counter() - t
             return out
 
-        self._fn = timed_fn
+        self._compiled = timed_fn
 
     def timed_call(self, *args, **kw):
         warm = self.warm
