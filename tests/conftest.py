@@ -19,6 +19,19 @@ def _float64_default():
     torch.set_default_dtype(old)
 
 
+@pytest.fixture(autouse=True)
+def _no_shared_scan_programs():
+    """Each test starts without the scan programs an earlier test of its worker compiled
+    (rnnctl.sim.scan.SHARED_PROGRAMS), so that what a test sees compile does not depend on the
+    tests before it in its process."""
+    import sys
+
+    scan = sys.modules.get("rnnctl.sim.scan")
+    if scan is not None:
+        scan.SHARED_PROGRAMS.clear()
+    yield
+
+
 @pytest.fixture
 def compose_cfg():
     """compose(overrides) -> the validated AppConfig, through Hydra's compose API."""

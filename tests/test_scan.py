@@ -8,10 +8,10 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import torch
 
-from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, make_fault, simulate
+from rnnctl import BipedModel, ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, make_fault, simulate
 from rnnctl.sim import compiled
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
-from tests.common import DT, assert_scan_matches_eager, biped_and_pd, dynamo_traces, seeded_net
+from tests.common import DT, KD, KP, assert_scan_matches_eager, biped_and_pd, dynamo_traces, seeded_net
 
 pytest.importorskip("torch._higher_order_ops.scan")
 HAVE_COMPILER = compiled.compiler_problem() is None
@@ -83,6 +83,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     # resumed inside the run at a block boundary: the same blocks, the same bits; and the same
     # graph, which this second compile finds in inductor's on-disk cache (scan.CACHE_SCAN)
     hits = counters["inductor"]["fxgraph_cache_hit"]
+    scan_module.SHARED_PROGRAMS.clear()  # (else it takes the program compiled above: scan.SHARED_PROGRAMS)
     resumed = run("scan", checkpoint_every=100, start_state=saved[100], scan_chunk=3, threads=2, scan_unroll=2)
     if torch._inductor.config.fx_graph_cache:  # (unless this machine turned the cache off)
         assert counters["inductor"]["fxgraph_cache_hit"] == hits + 1
@@ -112,6 +113,53 @@ def test_a_pd_only_scan_records_what_eager_records():
     assert torch.equal(eager.signals["alpha"], scanned.signals["alpha"])  # zeros: never written
     assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
     assert (eager.signals["d"] - scanned.signals["d"]).abs().max() < 1e-9
+    # A second run of the configuration in this process takes the program the first compiled
+    # (scan.SHARED_PROGRAMS): dynamo traces nothing, and the run is the first one bit for bit.
+    from torch._dynamo.utils import counters
+
+    graphs, traces = counters["stats"]["unique_graphs"], dynamo_traces()
+    again = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile="scan", **kw)
+    assert again.compiled and counters["stats"]["unique_graphs"] == graphs and dynamo_traces() == traces
+    assert again.compile_s < scanned.compile_s / 10
+    for name, v in scanned.signals.items():
+        assert torch.equal(v, again.signals[name]), name
+
+
+def test_blocks_share_a_program_only_where_what_the_body_closes_over_is_the_same(monkeypatch):
+    """scan.SHARED_PROGRAMS: one key for two loops of one configuration; another for other
+    signals, steps an iteration, batch or dtype; and a shared program that had to compile again
+    for a new block (its guards failed) is shared no more. (No compile here: a stand-in program.)"""
+    from torch._dynamo.utils import counters
+
+    from rnnctl.sim import scan as scan_module
+
+    model, ctl = biped_and_pd()
+
+    def block(batch=2, signals=("theta",), unroll=1, m=model):
+        c = ComputedTorquePD(m, DT, KP, KD) if m is not model else ctl
+        return ScanBlock(ClosedLoop(m, c, GaitTrajectory().table(300, DT), batch), SCAN_BLOCK, signals=signals,
+                         unroll=unroll)
+
+    a, b = block(), block()
+    assert a._share_key == b._share_key
+    others = [block(signals=("theta", "e")), block(unroll=2), block(batch=3),
+              block(m=BipedModel.paper(dtype=torch.float32))]
+    assert len({a._share_key, *(o._share_key for o in others)}) == 1 + len(others)
+
+    calls = []
+
+    def recompiling(*args):  # a program whose guards refuse the new block: dynamo makes a graph
+        calls.append(1)
+        counters["stats"]["unique_graphs"] += 1
+        return b._run_eager(*args)
+
+    scan_module.SHARED_PROGRAMS.clear()
+    key = b._share_key + (torch.get_num_threads(),)
+    scan_module.SHARED_PROGRAMS[key] = recompiling
+    state, ys = b(b.loop.init_state(), 0)
+    assert b.shared and calls == [1] and ys["theta"].shape == (SCAN_BLOCK, 2, 6)
+    assert key not in scan_module.SHARED_PROGRAMS
+    scan_module.SHARED_PROGRAMS.clear()
 
 
 def test_scan_without_a_compiler_runs_eagerly_after_one_line(monkeypatch, capsys):

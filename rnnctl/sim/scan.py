@@ -24,7 +24,9 @@ configuration compiled once is loaded from inductor's on-disk cache the next tim
 (:data:`CACHE_SCAN`); the first time, it is built as two C++ files (:data:`SCAN_OPTIONS`,
 rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
 (rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
-benchmarks/compile_times.py, outputs/reference/compile_times.md.
+benchmarks/compile_times.py, outputs/reference/compile_times.md. Within a process, the blocks of
+one configuration share one program (:data:`SHARED_PROGRAMS`), so a later run does not trace
+the scan again.
 
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
 so the 6-wide joint loops vectorize poorly). Making only the compensator's carried state
@@ -48,6 +50,7 @@ from __future__ import annotations
 import copy
 import time
 import warnings
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
@@ -91,6 +94,16 @@ SCAN_OPTIONS = {**BUILD_OPTIONS, "unsafe_marked_cacheable_functions": CACHE_SCAN
 # with train_w: carried_names).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
            "guard_count")
+# torch.compile's programs of the scan, shared by the ScanBlocks of one configuration in this
+# process, so that a later run of a sweep or a benchmark in the same process does not trace the
+# scan with dynamo again (about 2 s a run at B = 1, against 0.01 s; docs/speed.md). The key is
+# what the body closes over (ScanBlock._share_key: the block, steps an iteration, signals,
+# carried and state tensors) and the thread count; what it reads from its arguments (the loop,
+# the network's constants and tensors) dynamo guards as it does for the chunks of one block,
+# and a program that had to compile again for a new block is shared no more. At most
+# SHARED_MAX programs, the least recently taken dropped first; SHARED_PROGRAMS.clear() drops all.
+SHARED_PROGRAMS: OrderedDict = OrderedDict()
+SHARED_MAX = 8
 # Its settings the methods read (plain Python values).
 SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
             "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
@@ -289,7 +302,11 @@ class ScanBlock:
         self._parts = self._split(loop, chunk, workers)
         self.chunk, self.workers = self._parts[0][2], max(1, min(workers, len(self._parts)))
 
-        names, sig, unpack = self._names, self._sig, self._unpack
+        names, sig, aliases = self._names, self._sig, dict(self._aliases)
+
+        def unpack(tensors) -> LoopState:  # (not self._unpack: a shared program must not hold this block)
+            return unpack_state(tensors, names, aliases)
+
         from torch._higher_order_ops.scan import scan
 
         carried = self._carried = carried_names(comp) if comp is not None else ()
@@ -330,7 +347,13 @@ class ScanBlock:
 
         self._run_eager = run_eager
         self._run = _fresh_function(run)  # (the package exports it as it is)
-        self._compiled = None  # torch.compile's program of run (made at its first use: _fn)
+        self._compiled = None  # torch.compile's program of run (made or shared at its first use: _fn)
+        # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
+        self._share_key = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())),
+                           repr(sorted(inductor_options(SCAN_OPTIONS).items())), str(loop.model.device),
+                           str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk,
+                           len(self._parts))
+        self.shared = False  # its program is one that an earlier block of this configuration compiled
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
     def _block_args(self, s: LoopState, k0: int) -> tuple:
@@ -374,8 +397,18 @@ class ScanBlock:
         """torch.compile's program of the block (made when first needed: with a package, never,
         which spares importing dynamo's frontend)."""
         if self._compiled is None:
-            self._compiled = torch.compile(self._run, fullgraph=True, dynamic=False,
-                                           options=inductor_options(SCAN_OPTIONS))
+            key = self._share_key + (torch.get_num_threads(),)  # (inductor's kernels are built for it)
+            program = SHARED_PROGRAMS.get(key)
+            if program is not None:
+                SHARED_PROGRAMS.move_to_end(key)
+                self.shared = True
+            else:
+                program = torch.compile(self._run, fullgraph=True, dynamic=False,
+                                        options=inductor_options(SCAN_OPTIONS))
+                SHARED_PROGRAMS[key] = program
+                while len(SHARED_PROGRAMS) > SHARED_MAX:
+                    SHARED_PROGRAMS.popitem(last=False)
+            self._compiled, self._key = program, key
         return self._compiled
 
     def _open_package(self, block_args: tuple):
@@ -455,8 +488,13 @@ class ScanBlock:
             elif self._want_package and (out0 := self._open_package(block_args)) is not None:
                 first = [out0]
             else:  # alone: the first call compiles, which must not race
+                from torch._dynamo.utils import counters
+
+                graphs = counters["stats"]["unique_graphs"]
                 with parallel_cpp_build():
                     first = [part(0)]
+                if self.shared and counters["stats"]["unique_graphs"] != graphs:
+                    SHARED_PROGRAMS.pop(self._key, None)  # its guards failed for this block: no gain in sharing it
             rest = range(len(first), len(self._parts))
             if self.workers > 1 and len(rest) > 1:
                 with ThreadPoolExecutor(self.workers) as pool:
