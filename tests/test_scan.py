@@ -113,16 +113,28 @@ def test_a_pd_only_scan_records_what_eager_records():
     assert torch.equal(eager.signals["alpha"], scanned.signals["alpha"])  # zeros: never written
     assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
     assert (eager.signals["d"] - scanned.signals["d"]).abs().max() < 1e-9
-    # A second run of the configuration in this process takes the program the first compiled
-    # (scan.SHARED_PROGRAMS): dynamo traces nothing, and the run is the first one bit for bit.
+    # A later run of the configuration in this process takes the program the first compiled
+    # (scan.SHARED_PROGRAMS): dynamo traces nothing; the run of the same loop is the first one
+    # bit for bit, and a loop of other tensor values (a heavier robot, other initial angles) is
+    # its own eager run's, not the first's.
     from torch._dynamo.utils import counters
 
     graphs, traces = counters["stats"]["unique_graphs"], dynamo_traces()
     again = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile="scan", **kw)
-    assert again.compiled and counters["stats"]["unique_graphs"] == graphs and dynamo_traces() == traces
-    assert again.compile_s < scanned.compile_s / 10
+    heavy = model.with_mass_scale(1.3)
+    hkw = dict(kw, theta0=GaitTrajectory().table(1, DT)[0] + 0.01)
+    other = simulate(heavy, ComputedTorquePD(heavy, DT, KP, KD), GaitTrajectory(), 120, 2,
+                     FaultSet.paper_case(2, 2), compile="scan", **hkw)
+    assert again.compiled and other.compiled
+    assert counters["stats"]["unique_graphs"] == graphs and dynamo_traces() == traces
+    assert max(again.compile_s, other.compile_s) < scanned.compile_s / 10
     for name, v in scanned.signals.items():
         assert torch.equal(v, again.signals[name]), name
+    other_eager = simulate(heavy, ComputedTorquePD(heavy, DT, KP, KD), GaitTrajectory(), 120, 2,
+                           FaultSet.paper_case(2, 2), compile=False, **hkw)
+    assert (other.signals["theta"] - scanned.signals["theta"]).abs().max() > 1e-4
+    assert (other.signals["theta"] - other_eager.signals["theta"]).abs().max() < 1e-12
+    assert (other.signals["d"] - other_eager.signals["d"]).abs().max() < 1e-9
 
 
 def test_blocks_share_a_program_only_where_what_the_body_closes_over_is_the_same(monkeypatch):
