@@ -48,6 +48,7 @@ carried tensors, which the body reads back at its end.
 from __future__ import annotations
 
 import copy
+import threading
 import time
 import warnings
 from collections import OrderedDict
@@ -104,6 +105,7 @@ CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_la
 # SHARED_MAX programs, the least recently taken dropped first; SHARED_PROGRAMS.clear() drops all.
 SHARED_PROGRAMS: OrderedDict = OrderedDict()
 SHARED_MAX = 8
+_SHARED_LOCK = threading.Lock()  # (blocks may be set up on several threads of a process)
 # Its settings the methods read (plain Python values).
 SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
             "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
@@ -398,16 +400,17 @@ class ScanBlock:
         which spares importing dynamo's frontend)."""
         if self._compiled is None:
             key = self._share_key + (torch.get_num_threads(),)  # (inductor's kernels are built for it)
-            program = SHARED_PROGRAMS.get(key)
-            if program is not None:
-                SHARED_PROGRAMS.move_to_end(key)
-                self.shared = True
-            else:
-                program = torch.compile(self._run, fullgraph=True, dynamic=False,
-                                        options=inductor_options(SCAN_OPTIONS))
-                SHARED_PROGRAMS[key] = program
-                while len(SHARED_PROGRAMS) > SHARED_MAX:
-                    SHARED_PROGRAMS.popitem(last=False)
+            with _SHARED_LOCK:
+                program = SHARED_PROGRAMS.get(key)
+                if program is not None:
+                    SHARED_PROGRAMS.move_to_end(key)
+                    self.shared = True
+                else:
+                    program = torch.compile(self._run, fullgraph=True, dynamic=False,
+                                            options=inductor_options(SCAN_OPTIONS))
+                    SHARED_PROGRAMS[key] = program
+                    while len(SHARED_PROGRAMS) > SHARED_MAX:
+                        SHARED_PROGRAMS.popitem(last=False)
             self._compiled, self._key = program, key
         return self._compiled
 
@@ -494,7 +497,8 @@ class ScanBlock:
                 with parallel_cpp_build():
                     first = [part(0)]
                 if self.shared and counters["stats"]["unique_graphs"] != graphs:
-                    SHARED_PROGRAMS.pop(self._key, None)  # its guards failed for this block: no gain in sharing it
+                    with _SHARED_LOCK:  # its guards failed for this block: no gain in sharing it
+                        SHARED_PROGRAMS.pop(self._key, None)
             rest = range(len(first), len(self._parts))
             if self.workers > 1 and len(rest) > 1:
                 with ThreadPoolExecutor(self.workers) as pool:
