@@ -137,7 +137,7 @@ def test_a_pd_only_scan_records_what_eager_records():
     assert (other.signals["d"] - other_eager.signals["d"]).abs().max() < 1e-9
 
 
-def test_blocks_share_a_program_only_where_what_the_body_closes_over_is_the_same(monkeypatch):
+def test_blocks_share_a_program_only_where_what_the_body_closes_over_is_the_same():
     """scan.SHARED_PROGRAMS: one key for two loops of one configuration; another for other
     signals, steps an iteration, batch or dtype; and a shared program that had to compile again
     for a new block (its guards failed) is shared no more. (No compile here: a stand-in program.)"""
