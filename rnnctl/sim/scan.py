@@ -306,9 +306,10 @@ class ScanBlock:
 
         names, sig, aliases = self._names, self._sig, dict(self._aliases)
 
-        def unpack(tensors) -> LoopState:  # (not self._unpack: a shared program must not hold this block)
+        def unpack(tensors) -> LoopState:  # (a closure, not a method: a shared program must not hold this block)
             return unpack_state(tensors, names, aliases)
 
+        self._unpack = unpack
         from torch._higher_order_ops.scan import scan
 
         carried = self._carried = carried_names(comp) if comp is not None else ()
@@ -351,8 +352,9 @@ class ScanBlock:
         self._run = _fresh_function(run)  # (the package exports it as it is)
         self._compiled = None  # torch.compile's program of run (made or shared at its first use: _fn)
         # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
+        self._options = inductor_options(SCAN_OPTIONS)  # (the key's, and the compile's)
         self._share_key = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())),
-                           repr(sorted(inductor_options(SCAN_OPTIONS).items())), str(loop.model.device),
+                           repr(sorted(self._options.items())), str(loop.model.device),
                            str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk,
                            len(self._parts))
         self.shared = False  # its program is one that an earlier block of this configuration compiled
@@ -406,8 +408,7 @@ class ScanBlock:
                     SHARED_PROGRAMS.move_to_end(key)
                     self.shared = True
                 else:
-                    program = torch.compile(self._run, fullgraph=True, dynamic=False,
-                                            options=inductor_options(SCAN_OPTIONS))
+                    program = torch.compile(self._run, fullgraph=True, dynamic=False, options=self._options)
                     SHARED_PROGRAMS[key] = program
                     while len(SHARED_PROGRAMS) > SHARED_MAX:
                         SHARED_PROGRAMS.popitem(last=False)
@@ -464,9 +465,6 @@ class ScanBlock:
             idx = idx.to(loop.model.device)
             parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
         return parts
-
-    def _unpack(self, tensors) -> LoopState:
-        return unpack_state(tensors, self._names, self._aliases)
 
     def __call__(self, s: LoopState, k0: int) -> tuple[LoopState, dict[str, Tensor]]:
         loop, K, comp = self.loop, self.block, self.loop.compensator
