@@ -184,6 +184,17 @@ def test_mass_scale_changes_exactly_its_terms(model):
     C_k, h_k = model.link_terms()
     assert (torch.einsum("k,kij->ij", scale, C_k) - f.c).abs().max() < 1e-13
     assert (torch.einsum("k,ki->i", scale, h_k) - f.h).abs().max() < 1e-12
+    # Per rollout, as the loop asks while a mass fault acts: the traced form (broadcasts and sums,
+    # what torch.compile sees) against the einsum eager runs.
+    from rnnctl import ops
+
+    scales = 1 + 0.3 * torch.rand(4, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    c_e, h_e = model.constants(scales)
+    with ops.traced_forms():
+        c_t, h_t = model.constants(scales)
+    assert c_t.shape == c_e.shape == (4, 6, 6) and h_t.shape == h_e.shape == (4, 6)
+    assert (c_t - c_e).abs().max() < 1e-13 and (h_t - h_e).abs().max() < 1e-12
+    assert (c_e[2] - model.with_mass_scale(scales[2]).c).abs().max() < 1e-13
 
 
 def test_float32_and_unbatched_shapes():

@@ -221,6 +221,8 @@ class BipedModel(RobotModel):
             return self.c, self.h
         if link_scale.ndim == 1:  # one robot
             return torch.einsum("k,...kij->...ij", link_scale, self._C_k), torch.einsum("k,...ki->...i", link_scale, self._h_k)
+        if ops.tracing():  # as broadcasts and sums, which inductor fuses (it keeps a traced einsum a library call)
+            return (link_scale[:, :, None, None] * self._C_k).sum(-3), (link_scale[:, :, None] * self._h_k).sum(-2)
         return self._memoized("scale", link_scale, lambda s: (torch.einsum("bk,...kij->bij", s, self._C_k),
                                                                 torch.einsum("bk,...ki->bi", s, self._h_k)))
 
