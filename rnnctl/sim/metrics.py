@@ -20,6 +20,7 @@ of the run before it blew up, and must not pass for a good result.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import re
@@ -104,9 +105,13 @@ class TrackingMetrics:
         while a < K:
             self.update(times[a], E[a])  # the first of a stretch does the segment bookkeeping
             a += 1
-            b = a  # the stretch runs to the next change time, or to the end of the block
-            while b < K and not self._at_change(times[b]):
-                b += 1
+            # the stretch runs to the next change time, or to the end of the block (times increase:
+            # the first sample at or past the change, found by bisection)
+            if self._next < len(self._changes):
+                change = self._changes[self._next]
+                b = bisect.bisect_left(times, True, a, K, key=lambda t: t + 1e-12 >= change)
+            else:
+                b = K
             if b > a:
                 sq = E[a:b] * E[a:b]
                 self._acc += sq.sum(0)
