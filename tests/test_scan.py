@@ -250,7 +250,7 @@ def test_the_default_chunk_is_the_same_bytes_in_each_dtype_and_simulate_takes_it
     assert scan_module.default_chunk(torch.float32) == 64
     seen = []
 
-    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False):
+    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False, replay=False):
         seen.append((loop.model.dtype, chunk))
         return None  # (simulate then steps eagerly, as where the scan cannot work)
 

@@ -186,7 +186,8 @@ class Batch:
                     angle_bound=c.sim.angle_bound,
                     velocity_bound=c.sim.velocity_bound, recovery_tol=c.sim.recovery_tol, progress=c.sim.progress,
                     checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile, threads=c.sim.threads,
-                    scan_chunk=c.sim.scan_chunk, scan_unroll=c.sim.scan_unroll, scan_package=c.sim.scan_package)
+                    scan_chunk=c.sim.scan_chunk, scan_unroll=c.sim.scan_unroll, scan_package=c.sim.scan_package,
+                    scan_replay=c.sim.scan_replay)
         args.update(kw)
         return simulate(self.model, self.controller, self.reference, c.sim.steps, self.size, self.faults,
                         self.compensator, use_rnn=self.use_rnn, **args)

@@ -318,6 +318,9 @@ class SimConfig:
     # first time a configuration runs (rnnctl/sim/package.py: a warm start of a few seconds, without
     # torch.compile's trace); false: torch.compile's program
     scan_package: bool = False
+    # with the scan, run its blocks as the recorded C++ kernels of one compiled iteration, from a
+    # C++ loop with fixed buffers (rnnctl/sim/replay.py; experimental: faster at small batches)
+    scan_replay: bool = False
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
@@ -363,6 +366,7 @@ class SimConfig:
                               f"divides the scan's block of {SCAN_BLOCK} steps (1, 2, 4, 5, ...), "
                               f"got {self.scan_unroll!r}") from None
         _need(isinstance(self.scan_package, bool), f"sim.scan_package must be true or false, got {self.scan_package!r}")
+        _need(isinstance(self.scan_replay, bool), f"sim.scan_replay must be true or false, got {self.scan_replay!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")

@@ -30,7 +30,7 @@ RESUME_FREE = {("resume",), ("overwrite",), ("sim", "progress"), ("sim", "checkp
 # or eager step, and the scan's chunks, steps per iteration and program (equal to 1e-12 rad where
 # the loop is not chaotic; see the README).
 RESUME_CHANGES = {("sim", "steps"), ("sim", "compile"), ("sim", "scan_chunk"), ("sim", "scan_unroll"),
-                  ("sim", "scan_package")}
+                  ("sim", "scan_package"), ("sim", "scan_replay")}
 GROUPS = ("robot", "plant", "controller", "rnn", "trajectory", "faults", "sweep", "sim", "experiment")
 
 

@@ -43,14 +43,19 @@ def cache_dir() -> Path:
     return Path(inductor_cache_dir()) / "rnnctl"
 
 
-def _build(target: Path) -> None:
+def build_library(source: Path, target: Path, with_torch: bool = True) -> None:
+    """Build the C++ ``source`` into the shared library ``target`` with inductor's compiler;
+    with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop)."""
     from torch._inductor.cpp_builder import get_cpp_compiler
-    from torch.utils.cpp_extension import include_paths, library_paths
 
-    lib_dir = library_paths()[0]
-    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC",
-           f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
-           *(f"-I{p}" for p in include_paths()), str(SOURCE), f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
+    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", str(source)]
+    if with_torch:
+        from torch.utils.cpp_extension import include_paths, library_paths
+
+        lib_dir = library_paths()[0]
+        cmd[5:5] = [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
+                    *(f"-I{p}" for p in include_paths())]
+        cmd += [f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:  # built aside, then moved: no half files
         out = Path(tmp) / target.name
@@ -70,7 +75,7 @@ def library() -> ctypes.CDLL | None:
             key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
             target = cache_dir() / f"rnnctl_pool_{key}.so"
             if not target.exists():
-                _build(target)
+                build_library(SOURCE, target)
             lib = ctypes.CDLL(str(target))
             lib.rnnctl_pool_install.restype = ctypes.c_int
             lib.rnnctl_pool_uninstall.restype = ctypes.c_int

@@ -163,6 +163,7 @@ def simulate(
     scan_chunk: int | None = None,
     scan_unroll: int | None = None,
     scan_package: bool = False,
+    scan_replay: bool = False,
     concurrent_jobs: int = 1,
     **loop_options,
 ) -> RolloutResult:
@@ -219,6 +220,10 @@ def simulate(
             the first time a configuration runs (rnnctl.sim.package: a warm start without
             torch.compile's trace; each package is checked against the eager scan on its first
             block). Only with the scan; False (default): torch.compile's program.
+        scan_replay: run the scan's blocks as the recorded kernels of one compiled iteration,
+            called from a C++ loop with fixed buffers (rnnctl.sim.replay, experimental: much
+            faster at small batches; checked against the compiled iteration on the first
+            block, the compiled scan where it cannot be replayed). Only with the scan.
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
@@ -230,6 +235,8 @@ def simulate(
     scan_unroll = check_unroll(scan_unroll)
     if not isinstance(scan_package, bool):
         raise ValueError(f"scan_package must be True or False, got {scan_package!r}")
+    if not isinstance(scan_replay, bool):
+        raise ValueError(f"scan_replay must be True or False, got {scan_replay!r}")
     if threads is not None and not (threads == "auto" or str(threads).isdigit()):
         raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
@@ -277,14 +284,15 @@ def simulate(
         torch.set_num_threads(plan.eager_threads)
     try:
         return _drive(loop, steps, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
-                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll, scan_package)
+                      on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll, scan_package,
+                      scan_replay)
     finally:
         torch.set_num_threads(caller_threads)
 
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
            on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll,
-           scan_package=False) -> RolloutResult:
+           scan_package=False, scan_replay=False) -> RolloutResult:
     """simulate's loop over the steps, with the eager thread count set; plan: plan_run's."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
@@ -317,7 +325,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),
-                         chunk=scan_chunk, workers=workers, unroll=scan_unroll, package=scan_package)
+                         chunk=scan_chunk, workers=workers, unroll=scan_unroll, package=scan_package,
+                         replay=scan_replay)
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
     k = k0
@@ -326,10 +335,11 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         # scans the same blocks) and the end; single eager steps elsewhere.
         bound = min(steps, (k // checkpoint_every + 1) * checkpoint_every) if checkpointing else steps
         done = 0
-        if scan is not None and k + scan.block <= bound:
+        run = scan.steps_from(k, bound) if scan is not None else 0
+        if run:
             try:
-                state, ys = scan(state, k)
-                done = scan.block
+                state, ys = scan(state, k, run)
+                done = run
             except Exception as exc:  # the first call compiles; torch.compile's failures are many
                 if scan.warm:
                     raise

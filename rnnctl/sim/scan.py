@@ -38,7 +38,11 @@ step (about 50 at B = 1, half of them one number per rollout: the reductions; in
 with ``cpp_wrapper`` the scan does not compile with it); so the compiled calls take them from
 a pool of their own (rnnctl.sim.pool, :data:`SCAN_POOL`).
 Packing the carry into one tensor per dtype takes only the carry's share away and adds a copy:
-it was slower, and is not done.
+it was slower, and is not done. What does remove it is ``replay`` (``sim.scan_replay``,
+rnnctl.sim.replay): one iteration of the body compiled with inductor's Python wrapper, its
+kernel calls recorded once, and the blocks run as those calls from a C++ loop with fixed
+buffers, bit for bit the compiled iteration's (checked on the first block); a call then runs
+as many steps as fit before the next checkpoint (:meth:`ScanBlock.steps_from`).
 
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
@@ -63,6 +67,7 @@ from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _trace
                        parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
 from .pool import pooled_buffers, prefetch as prefetch_pool
+from .replay import prefetch as prefetch_replay
 
 SCAN_BLOCK = 100  # steps per scan call in simulate(compile="scan"): any run length reuses one graph
 # Steps per iteration of the scan's loop by default (sim.scan_unroll: null). With two, the values
@@ -77,6 +82,10 @@ SCAN_UNROLL = 1
 # batches was allocating them; it pays with two steps an iteration: docs/speed.md); False:
 # torch's allocator.
 SCAN_POOL = True
+# The replay's longest call (ScanBlock.steps_from), in rollout-steps: its length is free (no
+# compile depends on it), and longer calls spread the per-call Python over more steps; the
+# stacked signals of a call (about 40 numbers a rollout-step) stay a few MB.
+REPLAY_ROLLOUT_STEPS = 32768
 SCAN_CHUNK = 32  # float64 rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
@@ -187,6 +196,21 @@ def _unshared(tensors: list, n_state: int) -> tuple[list, list]:
     return tensors[:n_state], tensors[n_state:]
 
 
+def _flat(out) -> list:
+    (state_t, comp_t), ys = out
+    return [*state_t, *comp_t, *ys]
+
+
+def _same(a: Tensor, b: Tensor) -> bool:
+    """a and b bit for bit, NaN where the other has NaN."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.is_floating_point():
+        nan = a.isnan()
+        return torch.equal(nan, b.isnan()) and torch.equal(a.masked_fill(nan, 0), b.masked_fill(nan, 0))
+    return torch.equal(a, b)
+
+
 def default_chunk(dtype: torch.dtype) -> int:
     """The scan's rollouts per chunk by default (``sim.scan_chunk: null``) for a run in ``dtype``:
     SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (64
@@ -228,7 +252,8 @@ def check_unroll(unroll, block: int = SCAN_BLOCK) -> int:
 
 
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
-              workers: int = 1, unroll: int | None = None, package: bool = False) -> "ScanBlock | None":
+              workers: int = 1, unroll: int | None = None, package: bool = False,
+              replay: bool = False) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -241,7 +266,8 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan",
         if loop.plant is None or setting == "scan":
             warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
-    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll, package=package)
+    scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll, package=package,
+                     replay=replay)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
     return scan
 
@@ -263,14 +289,17 @@ class ScanBlock:
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
     (inductor's kernels release the GIL), each kernel on one intra-op thread. unroll: steps per
-    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL). package: take the
+    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL). replay: run the
+    blocks after the first as the recorded kernels of one compiled iteration (rnnctl.sim.replay;
+    ``replay`` is then chunk 0's Tape; the compiled scan where the iteration cannot be
+    replayed, after one line on stderr). package: take the
     compiled program from an AOTInductor package kept on disk (rnnctl.sim.package), built there
     the first time; ``package`` is then its ScanPackage (``loaded``: it came from the disk;
     ``built``: this call made it), and None where torch.compile's program runs.
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
-                 workers: int = 1, unroll: int | None = None, package: bool = False):
+                 workers: int = 1, unroll: int | None = None, package: bool = False, replay: bool = False):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
@@ -284,8 +313,13 @@ class ScanBlock:
             prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
             if SCAN_POOL:
                 prefetch_pool()  # the pool's library too (built once: a few seconds)
+            if replay:
+                prefetch_replay()
         self.loop, self.block, self.compile_s, self.warm = loop, block, 0.0, False
         self._want_package, self.package, self._program = bool(package), None, None
+        # replay: the block as the recorded kernels of one compiled iteration (rnnctl.sim.replay);
+        # ``replay`` is then its Tape, ``_replays`` each chunk's Replay
+        self._want_replay, self.replay, self._replays = bool(replay), None, []
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
@@ -360,9 +394,11 @@ class ScanBlock:
         self.shared = False  # its program is one that an earlier block of this configuration compiled
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
-    def _block_args(self, s: LoopState, k0: int) -> tuple:
-        """The compiled program's arguments for the block from k0, the whole batch's."""
-        comp, K, U = self.loop.compensator, self.block, self.unroll
+    def _block_args(self, s: LoopState, k0: int, K: int | None = None) -> tuple:
+        """The compiled program's arguments for the block of K steps (default: ``block``) from
+        k0, the whole batch's."""
+        comp, U = self.loop.compensator, self.unroll
+        K = self.block if K is None else K
         state_t = pack_state(s, self._names)
         comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
         fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
@@ -448,6 +484,77 @@ class ScanBlock:
         self._program, self.package = program, pkg
         return out
 
+    def _open_replay(self, block_args: tuple):
+        """Compile one iteration of the body (torch.compile, inductor's Python wrapper), record
+        its kernels (rnnctl.sim.replay.Tape), make each chunk's Replay and check chunk 0's
+        Replay of this first block against the compiled iteration run over the block, bit for
+        bit; return that run's outputs (chunk 0's of this block). None (after one line on
+        stderr) where the iteration cannot be replayed: the compiled scan runs instead."""
+        from .compiled import warn
+        from .replay import Replay, ReplayError, Tape, library, wrapper_of
+
+        if self.loop.model.device.type != "cpu":
+            warn(f"sim.scan_replay: the replay runs on the CPU, the run is on {self.loop.model.device}; "
+                 f"running the compiled scan instead")
+            return None
+        _, sub, _, consts = self._parts[0]
+        args = self._chunk_args(0, block_args)
+        state_t, comp_t, fixed_t, ks, rows = args
+        try:
+            library()
+            key = ("replay",) + self._share_key + (torch.get_num_threads(),)
+            with _SHARED_LOCK:
+                program = SHARED_PROGRAMS.get(key)
+                if program is None:
+                    program = torch.compile(_fresh_function(self._run_eager), fullgraph=True, dynamic=False)
+                    SHARED_PROGRAMS[key] = program
+                    while len(SHARED_PROGRAMS) > SHARED_MAX:
+                        SHARED_PROGRAMS.popitem(last=False)
+                else:
+                    SHARED_PROGRAMS.move_to_end(key)
+                    self.shared = True
+            one = (sub, consts, state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone())
+            with parallel_cpp_build():
+                program(*one)  # (compiles, or takes the shared program)
+            wrapper = wrapper_of(program, one)
+            # A tape per chunk: its kernels read that chunk's own loop tensors (a chunk is its own
+            # ClosedLoop.select). Each chunk's first iteration replayed against the program's
+            # (the recording call's), and chunk 0's whole block against the program's run of it.
+            replays = []
+            for i, (_, sub_i, _, consts_i) in enumerate(self._parts):
+                args_i = self._chunk_args(i, block_args)
+                one_i = (sub_i, consts_i, *args_i[:3], args_i[3][0:1].clone(), args_i[4][0:1].clone())
+                tape = Tape(wrapper, program, one_i, len(state_t))
+                replays.append(Replay(tape))
+                if not all(_same(a, b) for a, b in zip(_flat(replays[i]((*args_i[:3], *one_i[5:]))),
+                                                       _flat(tape.recorded))):
+                    raise ReplayError(f"chunk {i}'s replayed first step differs from the compiled iteration's")
+            want = self._iterate(program, sub, consts, args)
+            got = replays[0](args)
+            if not all(_same(a, b) for a, b in zip(_flat(got), _flat(want))):
+                raise ReplayError("the replayed block differs from the compiled iteration's run of it")
+            tape = replays[0].tape
+        except Exception as exc:  # ReplayError, or torch.compile's and the loop library's many failures
+            msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            warn(f"sim.scan_replay: no replay ({type(exc).__name__}: {msg}); running the compiled scan instead")
+            return None
+        self.replay, self._replays = tape, replays
+        return want
+
+    @staticmethod
+    def _iterate(program, sub, consts, args) -> tuple:
+        """The one-iteration program run over a block's iterations, its outputs stacked as the
+        scan's are."""
+        state_t, comp_t, fixed_t, ks, rows = args
+        ys = []
+        for i in range(ks.shape[0]):
+            (state_t, comp_t), y = program(sub, consts, state_t, comp_t, fixed_t, ks[i:i + 1].clone(),
+                                           rows[i:i + 1].clone())
+            state_t, comp_t = _unshared(list(state_t) + list(comp_t), len(state_t))
+            state_t, comp_t = tuple(state_t), tuple(comp_t)
+            ys.append(y)
+        return (state_t, comp_t), tuple(torch.cat(col) for col in zip(*ys))
+
     @staticmethod
     def _split(loop: ClosedLoop, chunk: int, workers: int) -> list:
         """(index or None, loop, rollouts it holds, constants) per chunk."""
@@ -466,16 +573,34 @@ class ScanBlock:
             parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
         return parts
 
-    def __call__(self, s: LoopState, k0: int) -> tuple[LoopState, dict[str, Tensor]]:
-        loop, K, comp = self.loop, self.block, self.loop.compensator
+    def steps_from(self, k: int, bound: int) -> int:
+        """How many steps the next call from step k runs without passing ``bound`` (a
+        checkpoint or the end): a block, or 0 where none fits; once replaying, as many whole
+        iterations as fit, up to REPLAY_ROLLOUT_STEPS rollout-steps (at least a block's)."""
+        if not self._replays:
+            return self.block if k + self.block <= bound else 0
+        U = self.unroll
+        most = max(self.block, REPLAY_ROLLOUT_STEPS // self.loop.batch // U * U)
+        return min(most, (bound - k) // U * U)
+
+    def __call__(self, s: LoopState, k0: int, steps: int | None = None) -> tuple[LoopState, dict[str, Tensor]]:
+        """Steps k0 .. k0 + steps - 1 (steps: default ``block``; other lengths, multiples of
+        ``unroll``, only once the replay runs: steps_from)."""
+        loop, comp, U = self.loop, self.loop.compensator, self.unroll
+        K = self.block if steps is None else steps
+        if K != self.block and (not self._replays or K < 1 or K % U):
+            raise ValueError(f"ScanBlock: {K} steps a call; only the replay runs other lengths than {self.block} "
+                             f"(multiples of {U})")
         if not 0 <= k0 <= loop.steps - K:
             raise ValueError(f"ScanBlock: a block of {K} steps from k = {k0} passes the run's {loop.steps} steps")
-        block_args, U = self._block_args(s, k0), self.unroll
+        block_args = self._block_args(s, k0, K)
         comp_t = block_args[1]
 
         def part(i: int):
             _, sub, _, consts = self._parts[i]
             args = self._chunk_args(i, block_args)
+            if self._replays:
+                return self._replays[i](args)
             if self._program is not None:
                 return self._program(*args, self.package.current(i))
             return self._fn(sub, consts, *args)
@@ -487,6 +612,8 @@ class ScanBlock:
             if self.warm:
                 first = []
             elif self._want_package and (out0 := self._open_package(block_args)) is not None:
+                first = [out0]
+            elif self._want_replay and (out0 := self._open_replay(block_args)) is not None:
                 first = [out0]
             else:  # alone: the first call compiles, which must not race
                 from torch._dynamo.utils import counters

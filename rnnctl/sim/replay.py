@@ -1,0 +1,316 @@
+"""The scan's block replayed from fixed buffers: inductor's kernels of one iteration, called
+from a C++ loop (``sim.scan_replay``, experimental; issue 18).
+
+Why: at small batches most of a compiled scan's step is not arithmetic but inductor's while
+loop around it (its C++ wrapper makes some 50 buffers and hands on some 80 tensor handles in
+every iteration; docs/speed.md). Here one iteration of the scan's body (``ScanBlock``'s
+``run_eager`` over one iteration) is compiled by torch.compile with inductor's Python wrapper,
+and that wrapper's work is recorded once (:func:`record`): the buffers it allocates and, in
+order, the C++ kernels it calls with their buffers. If that is all it does (no library call
+such as a matrix product, nothing written into an input), the block runs as the recorded
+kernel calls, iteration after iteration, from ``replay.cpp``: every buffer is allocated once,
+the carried outputs of an iteration are the inputs of the next (two buffer sets, used in
+turn), and each iteration's signals are copied into the block's stacked outputs.
+
+The kernels are the compiled program's own, given the same inputs, so a replayed block
+equals the compiled one-iteration program run over the block bit for bit; :class:`Replay`
+checks that on the first block of each run (the program's run of that block is its result)
+and refuses otherwise, and tests/test_scan.py checks the replay against the eager loop.
+"""
+from __future__ import annotations
+
+import ast
+import ctypes
+import hashlib
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("replay.cpp")
+# What the recorded wrapper may do besides calling its kernels: allocate buffers, view them,
+# check its inputs' layout (torch 2.13's inductor Python wrapper).
+WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride", "assert_alignment"}
+_build_lock = threading.Lock()
+_record_lock = threading.Lock()  # (recording patches the wrapper module's globals)
+_lib: ctypes.CDLL | None = None
+
+
+class ReplayError(RuntimeError):
+    """The compiled iteration cannot be replayed (the message says why)."""
+
+
+def library() -> ctypes.CDLL:
+    """replay.cpp built (once per source and torch version, beside the scan's pool library)."""
+    global _lib
+    with _build_lock:
+        if _lib is None:
+            from .pool import build_library, cache_dir
+
+            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+            target = cache_dir() / f"rnnctl_replay_{key}.so"
+            if not target.exists():
+                build_library(SOURCE, target, with_torch=False)
+            lib = ctypes.CDLL(str(target))
+            lib.rnnctl_replay_max_args.restype = ctypes.c_int64
+            lib.rnnctl_replay_run.restype = None
+            lib.rnnctl_replay_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
+                                              ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p,
+                                              ctypes.c_void_p]
+            _lib = lib
+        return _lib
+
+
+def prefetch() -> None:
+    """Build or load the loop's library on a background thread (while dynamo traces)."""
+    if _lib is None:
+        threading.Thread(target=_quiet_library, name="rnnctl-replay-build", daemon=True).start()
+
+
+def _quiet_library() -> None:
+    try:
+        library()
+    except Exception:  # the first block meets the same failure and reports it
+        pass
+
+
+def wrapper_of(program, args: tuple) -> dict:
+    """The globals of the inductor Python wrapper that runs when ``program(*args)`` is called
+    (the program is called once, under a spy on inductor's compiled graph): its kernels and
+    allocator are names there, which Tape replaces while it records. Raises ReplayError where
+    not exactly one inductor graph ran."""
+    from torch._inductor.output_code import CompiledFxGraph
+
+    seen, original = [], CompiledFxGraph.__call__
+
+    def spy(self, inputs):
+        seen.append(self)
+        return original(self, inputs)
+
+    with _record_lock:
+        CompiledFxGraph.__call__ = spy
+        try:
+            program(*args)
+        finally:
+            CompiledFxGraph.__call__ = original
+    if len(seen) != 1:
+        raise ReplayError(f"{len(seen)} inductor graphs ran in one iteration, not one")
+    fn = seen[0].current_callable
+    g = getattr(getattr(fn, "__func__", fn), "__globals__", None)
+    if not isinstance(g, dict) or "__file__" not in g or "empty_strided_cpu" not in g:
+        raise ReplayError("the compiled iteration's wrapper is not inductor's Python wrapper")
+    return g
+
+
+def _check_wrapper(path: str) -> tuple[dict[str, list[str]], set[str]]:
+    """The kernels' argument types (by kernel name) and the names the wrapper (the Python
+    file at ``path``) calls; raises ReplayError where it does anything else than allocate,
+    view and call kernels."""
+    tree = ast.parse(Path(path).read_text())
+    kernels: dict[str, list[str]] = {}
+    for node in tree.body:  # name = async_compile.cpp_pybinding([types...], source)
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Call) and \
+                isinstance(node.value.func, ast.Attribute) and node.value.func.attr == "cpp_pybinding":
+            types = ast.literal_eval(node.value.args[0])
+            kernels[node.targets[0].id] = list(types)
+    call = next((f for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "Runner" for f in c.body
+                 if isinstance(f, ast.FunctionDef) and f.name == "call"), None)
+    if call is None:
+        raise ReplayError("the wrapper has no Runner.call")
+    called = set()
+    for node in ast.walk(call):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if isinstance(f, ast.Name):
+                called.add(f.id)
+            elif isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and f.value.id == "args" \
+                    and f.attr == "clear":
+                continue
+            else:
+                raise ReplayError(f"the step's program calls {ast.unparse(f)} (a library call the replay cannot make)")
+    other = called - WRAPPER_CALLS - set(kernels)
+    if other:
+        raise ReplayError(f"the step's program calls {sorted(other)}")
+    return kernels, called
+
+
+@dataclass
+class Slot:
+    """Where one pointer of an iteration comes from: kind "buffer" (index into the recorded
+    allocations), "input" (the carried state and compensator tensors, in order), "fixed" (the
+    read-only compensator tensors), "ks" / "rows" (the block's steps and reference rows, which
+    advance by one row an iteration) or "const" (a tensor of the loop, kept), and the byte
+    offset from that tensor's first element."""
+
+    kind: str
+    index: int
+    offset: int
+
+
+class Tape:
+    """One iteration of the compiled body as recorded: the allocations (their shapes, strides,
+    dtypes), the kernels (address and arity) and every pointer's Slot, and where the carried
+    outputs and the signals lie (buffer Slots with their shapes and strides)."""
+
+    def __init__(self, wrapper: dict, run, args: tuple, n_state: int):
+        """wrapper: the globals of the inductor wrapper that ``run(*args)`` runs (wrapper_of)."""
+        kernels, _ = _check_wrapper(wrapper["__file__"])
+        lib = library()
+        max_args = lib.rnnctl_replay_max_args()
+        allocs, calls = [], []
+        missing = [n for n in kernels if n not in wrapper]
+        if missing:
+            raise ReplayError(f"the wrapper's kernels {missing[:2]} are not compiled")
+        originals = {"empty_strided_cpu": wrapper["empty_strided_cpu"], **{n: wrapper[n] for n in kernels}}
+
+        def allocate(size, stride, dtype):
+            t = originals["empty_strided_cpu"](size, stride, dtype)
+            allocs.append(t)
+            return t
+
+        def recorder(name):
+            fn = originals[name]
+
+            def call(*a):
+                calls.append((name, a))
+                return fn(*a)
+
+            return call
+
+        with _record_lock:
+            wrapper["empty_strided_cpu"] = allocate
+            for n in kernels:
+                wrapper[n] = recorder(n)
+            try:
+                out = run(*args)
+            finally:
+                wrapper.update(originals)
+        state_t, comp_t, fixed_t, ks, rows = args[2:]
+        inputs = list(state_t) + list(comp_t)
+        (out_state, out_comp), ys = out
+        named = [("buffer", allocs), ("input", inputs), ("fixed", list(fixed_t)), ("ks", [ks]), ("rows", [rows])]
+
+        def slot(t: Tensor, consts: list) -> Slot:
+            p = t.data_ptr()
+            for kind, group in named:
+                for i, g in enumerate(group):
+                    base, n = g.untyped_storage().data_ptr(), g.untyped_storage().nbytes()
+                    if base <= p < base + max(n, 1):
+                        return Slot(kind, i, p - g.data_ptr())
+            for i, c in enumerate(consts):
+                if c.untyped_storage().data_ptr() == t.untyped_storage().data_ptr():
+                    return Slot("const", i, p - c.data_ptr())
+            consts.append(t)
+            return Slot("const", len(consts) - 1, 0)
+
+        self.consts: list[Tensor] = []
+        self.slots: list[Slot] = []
+        self.fns, self.arity = [], []
+        for name, a in calls:
+            types = kernels[name]
+            if len(a) != len(types) or len(a) > max_args:
+                raise ReplayError(f"kernel {name[:40]}... takes {len(a)} arguments ({len(types)} declared, "
+                                  f"at most {max_args} replayed)")
+            for t, ty in zip(a, types):
+                if not isinstance(t, Tensor):
+                    raise ReplayError(f"a kernel takes a {type(t).__name__} argument, not a buffer")
+                s = slot(t, self.consts)
+                if "const" not in ty and s.kind != "buffer":
+                    raise ReplayError("a kernel writes into one of the program's inputs")
+                self.slots.append(s)
+            so = getattr(getattr(originals[name], "__self__", None), "__file__", None)
+            if so is None:
+                raise ReplayError("a kernel's library is not known")
+            self.fns.append(ctypes.cast(ctypes.CDLL(so).kernel, ctypes.c_void_p).value)
+            self.arity.append(len(a))
+        carried = list(out_state) + list(out_comp)
+        self.out_slots = [slot(t, []) for t in carried]
+        self.sig_slots = [slot(t, []) for t in ys]
+        for s, t, like in zip(self.out_slots, carried, inputs):
+            if s.kind != "buffer":
+                raise ReplayError("a carried output is not a buffer of the step")
+            if (t.shape, t.stride(), t.dtype) != (like.shape, like.stride(), like.dtype):
+                raise ReplayError("a carried output's layout differs from its input's")
+        if any(s.kind != "buffer" or not t.is_contiguous() for s, t in zip(self.sig_slots, ys)):
+            raise ReplayError("a signal is not a contiguous buffer of the step")
+        self.out_like = [(t.shape, t.stride(), t.dtype) for t in carried]
+        self.sig_like = [(t.shape, t.dtype, t.numel() * t.element_size()) for t in ys]
+        self.allocs = [(t.shape, t.stride(), t.dtype) for t in allocs]
+        self.const_versions = [c._version for c in self.consts]
+        self.n_state = n_state
+        self.recorded = out
+
+
+class Replay:
+    """One chunk's replay of a Tape: its two buffer sets and their pointers. ``replay(args)``
+    runs the block of the chunk's block arguments (ScanBlock._chunk_args; as many iterations
+    as its steps ``ks`` have rows) and returns what the compiled scan returns."""
+
+    def __init__(self, tape: Tape):
+        self.tape = tape
+        self.sets = [[torch.empty_strided(sz, st, dtype=dt) for sz, st, dt in tape.allocs] for _ in range(2)]
+        slots = tape.slots + tape.sig_slots
+        n = len(slots)
+        p = np.zeros((2, n), dtype=np.int64)  # iteration parity -> pointer (buffers; carried inputs from the other set)
+        for j, s in enumerate(slots):
+            for parity in range(2):
+                if s.kind == "buffer":
+                    p[parity, j] = self.sets[parity][s.index].data_ptr() + s.offset
+                elif s.kind == "input":  # from the other set's carried output (iteration 0: the block's input)
+                    o = tape.out_slots[s.index]
+                    p[parity, j] = self.sets[1 - parity][o.index].data_ptr() + o.offset + s.offset
+                elif s.kind == "const":
+                    p[parity, j] = tape.consts[s.index].data_ptr() + s.offset
+        self._parity = p  # (2, n): an iteration's pointers by its parity, before the block's own
+
+        def cols(kind: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+            js = [j for j, s in enumerate(slots) if s.kind == kind]
+            return (np.array(js, dtype=np.intp), np.array([slots[j].offset for j in js], dtype=np.int64),
+                    [slots[j].index for j in js])
+
+        self._ks, self._rows, self._fixed, self._inputs = cols("ks"), cols("rows"), cols("fixed"), cols("input")
+        # the carried outputs where an iteration of each parity leaves them (cloned out of a block)
+        self._outs = [[_at(self.sets[parity][s.index], s.offset, sz, st, dt)
+                       for s, (sz, st, dt) in zip(tape.out_slots, tape.out_like)] for parity in range(2)]
+        self._fns = np.array(tape.fns, dtype=np.uint64)
+        self._arity = np.array(tape.arity, dtype=np.int64)
+        self._nbytes = np.array([nb for _, _, nb in tape.sig_like], dtype=np.int64)
+        self.runs = 0  # blocks this replay ran (what a test reads to see that it ran)
+
+    def __call__(self, args: tuple):
+        tape = self.tape
+        if any(c._version != v for c, v in zip(tape.consts, tape.const_versions)):
+            raise ReplayError("a tensor of the loop changed in place since the replay was recorded")
+        state_t, comp_t, fixed_t, ks, rows = args
+        inputs = (*state_t, *comp_t)
+        its = ks.shape[0]
+        it = np.arange(its, dtype=np.int64)
+        table = self._parity[it % 2]  # (its, n), a new array
+        for (js, offs, _), t in ((self._ks, ks), (self._rows, rows)):  # one row of the block's an iteration
+            if len(js):
+                table[:, js] = t.data_ptr() + offs + it[:, None] * (t.stride(0) * t.element_size())
+        js, offs, idx = self._fixed
+        if len(js):
+            table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
+        js, offs, idx = self._inputs
+        if len(js):  # the first iteration reads the block's carried inputs
+            table[0, js] = np.array([inputs[i].data_ptr() for i in idx], dtype=np.int64) + offs
+        ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
+        dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
+        library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
+                                    table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
+                                    dst.ctypes.data)
+        carried = [t.clone() for t in self._outs[(its - 1) % 2]]
+        self.runs += 1
+        n = tape.n_state
+        return (tuple(carried[:n]), tuple(carried[n:])), tuple(ys)
+
+
+def _at(buf: Tensor, offset: int, size, stride, dtype) -> Tensor:
+    """The tensor of ``size``, ``stride`` and ``dtype`` at ``offset`` bytes into buffer ``buf``."""
+    start = buf.storage_offset() * buf.element_size() + offset
+    out = torch.empty(0, dtype=dtype)
+    return out.set_(buf.untyped_storage(), start // out.element_size(), size, stride)

@@ -1,0 +1,148 @@
+"""The scan's blocks replayed from fixed buffers (rnnctl.sim.replay, ``sim.scan_replay``)
+against the eager step, the reference (float64), and what the replay refuses."""
+import pytest
+import torch
+
+import rnnctl.sim.replay as replay_module
+from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, simulate
+from rnnctl.experiments.config import ConfigError, SimConfig
+from rnnctl.sim import compiled
+from rnnctl.sim import scan as scan_module
+from rnnctl.sim.replay import Replay, ReplayError, Tape
+from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
+from tests.common import DT, assert_scan_matches_eager, biped_and_pd
+from tests.test_scan import B, STEPS, run
+
+HAVE_COMPILER = compiled.compiler_problem() is None
+needs_compiler = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
+
+
+@pytest.fixture
+def replays_run(monkeypatch):
+    """Counts the chunks' replayed calls and the steps they ran (Replay.__call__)."""
+    seen = {"calls": 0, "steps": 0}
+    call = Replay.__call__
+
+    def counted(self, args):
+        seen["calls"] += 1
+        seen["steps"] += int(args[3].shape[0] * args[3].shape[1])
+        return call(self, args)
+
+    monkeypatch.setattr(Replay, "__call__", counted)
+    return seen
+
+
+@pytest.mark.slow  # compiles one iteration of the body (about 30 s with an empty inductor cache)
+@needs_compiler
+def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_one(replays_run):
+    """Case 2 with a noisy sensor, in chunks of 3 on two threads (each chunk its own tape: its
+    kernels read its own loop's tensors), checkpoints every 100 steps; the replay runs the
+    blocks after the first (which the compiled iteration runs, and checks the replay against)
+    and the tail of 50 steps, which the compiled scan would step eagerly."""
+    eager = run(False)
+    saved = {}
+    replayed = run("scan", scan_replay=True, checkpoint_every=100, scan_chunk=3, threads=2,
+                   on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    assert replayed.compiled and replayed.compile_steps == SCAN_BLOCK
+    # two chunks (5 = 3 + 2, padded): the check's replays (each chunk's first step, chunk 0's
+    # first block), chunk 1's first block, then both chunks from step 100 to 200 and 200 to 250
+    assert replays_run["calls"] == 2 + 1 + 1 + 2 * 2
+    assert replays_run["steps"] == 2 * 1 + SCAN_BLOCK + SCAN_BLOCK + 2 * (100 + 50)
+    assert_scan_matches_eager(eager, replayed)
+    # resumed at step 100: the same steps, the same bits (a replayed step does not depend on
+    # where its call began)
+    resumed = run("scan", scan_replay=True, checkpoint_every=100, scan_chunk=3, threads=2, start_state=saved[100])
+    for name, v in replayed.signals.items():
+        assert torch.equal(v, resumed.signals[name]), name
+    assert replayed.metrics == resumed.metrics
+    # without checkpoints the rest of the run (150 steps) is one call of each chunk
+    before = replays_run["calls"]
+    whole = run("scan", scan_replay=True, scan_chunk=3, threads=2)
+    assert replays_run["calls"] - before == 2 + 1 + 1 + 2
+    assert_scan_matches_eager(eager, whole)
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, replays_run):
+    """No compensator: only the loop's state is carried. A replay refused (here: a tape that
+    cannot be recorded) says so in one line and runs the compiled scan, with the same results."""
+    model, ctl = biped_and_pd()
+    kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)  # (test_scan's: its program)
+    eager = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
+    replayed = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
+                        scan_replay=True, **kw)
+    assert replays_run["steps"] == 1 + SCAN_BLOCK + 220  # one chunk: its first step, its first block, the rest
+    assert (eager.signals["theta"] - replayed.signals["theta"]).abs().max() < 1e-12
+    assert (eager.signals["d"] - replayed.signals["d"]).abs().max() < 1e-9
+    assert torch.equal(eager.diverged_step, replayed.diverged_step)
+
+    def refuse(*a, **k):
+        raise ReplayError("a stand-in refusal")
+
+    monkeypatch.setattr(replay_module, "Tape", refuse)
+    capsys.readouterr()
+    before = replays_run["calls"]
+    fallback = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
+                        scan_replay=True, **kw)
+    assert "sim.scan_replay: no replay (ReplayError: a stand-in refusal); running the compiled scan instead" in \
+        capsys.readouterr().err
+    assert replays_run["calls"] == before and fallback.compiled
+    assert (eager.signals["theta"] - fallback.signals["theta"]).abs().max() < 1e-12
+
+
+WRAPPER = '''
+cpp_fused_0 = async_compile.cpp_pybinding(['const double*', 'double*'], r"""extern "C" void kernel() {}""")
+
+
+class Runner:
+    def call(self, args):
+        arg0_1, = args
+        args.clear()
+        assert_size_stride(arg0_1, (1, 6), (6, 1), 'input')
+        buf0 = empty_strided_cpu((1, 6), (6, 1), torch.float64)
+        buf1 = reinterpret_tensor(buf0, (1, 3), (6, 1), 3)  # alias
+        cpp_fused_0(arg0_1, buf0)
+        {extra}
+        return (buf0, buf1, )
+'''
+
+
+def test_the_replay_takes_only_a_wrapper_that_allocates_views_and_calls_kernels(tmp_path):
+    good = tmp_path / "good.py"
+    good.write_text(WRAPPER.replace("{extra}", "del arg0_1"))
+    kernels, called = replay_module._check_wrapper(str(good))
+    assert kernels == {"cpp_fused_0": ["const double*", "double*"]}
+    assert called == {"assert_size_stride", "empty_strided_cpu", "reinterpret_tensor", "cpp_fused_0"}
+    for extra, named in (("extern_kernels.bmm(buf0, buf0, out=buf1)", "extern_kernels.bmm"),
+                         ("buf1.copy_(buf0)", "buf1.copy_"), ("torch.ops.aten.sort(buf0)", "torch.ops.aten.sort"),
+                         ("print(buf0)", "['print']")):
+        bad = tmp_path / "bad.py"
+        bad.write_text(WRAPPER.replace("{extra}", extra))
+        with pytest.raises(ReplayError, match=named.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
+            replay_module._check_wrapper(str(bad))
+
+
+def test_once_replaying_a_call_runs_as_many_whole_iterations_as_fit():
+    model, ctl = biped_and_pd()
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(100_000, DT), 4)
+    blk = ScanBlock(loop, SCAN_BLOCK)
+    assert blk.steps_from(0, 250) == SCAN_BLOCK and blk.steps_from(200, 250) == 0  # the scan: whole blocks only
+    blk._replays = [object()]  # (as once the first block has checked the replay)
+    most = scan_module.REPLAY_ROLLOUT_STEPS // 4
+    assert blk.steps_from(0, 250) == 250 and blk.steps_from(200, 250) == 50
+    assert blk.steps_from(0, 10 ** 6) == most
+    two = ScanBlock(loop, SCAN_BLOCK, unroll=2)
+    two._replays = [object()]
+    assert two.steps_from(0, 251) == 250 and two.steps_from(250, 251) == 0  # whole iterations of two steps
+    with pytest.raises(ValueError, match="only the replay runs other lengths"):
+        ScanBlock(loop, SCAN_BLOCK)(loop.init_state(), 0, 50)
+
+
+def test_scan_replay_must_be_a_bool():
+    model, ctl = biped_and_pd()
+    with pytest.raises(ValueError, match="scan_replay must be True or False"):
+        simulate(model, ctl, GaitTrajectory(), 10, 1, compile="scan", scan_replay="yes")
+    with pytest.raises(ConfigError, match="sim.scan_replay must be true or false"):
+        SimConfig(scan_replay="yes")
+    assert SimConfig().scan_replay is False
