@@ -3,6 +3,7 @@
     source ../shared/anchor/jax/env.sh                  # once: a jax venv, $ANCHOR_PY
     python benchmarks/vs_anchor.py                      # B = 1, 16, 1024 float64 and 1024 float32
     python benchmarks/vs_anchor.py --batch 16 --dtype float64 --rounds 3 --json
+    python benchmarks/vs_anchor.py --replay             # also the scan replayed from fixed buffers (sim.scan_replay)
     python benchmarks/vs_anchor.py --json > m.jsonl; python benchmarks/vs_anchor.py --from-json m.jsonl --paste
 
 The anchor (``../shared/anchor/jax/``, an independent JAX program of exactly the loop that
@@ -49,6 +50,8 @@ BEGIN, END = "<!-- anchor:begin -->", "<!-- anchor:end -->"
 # where the batch has two chunks or more.
 ROWS = (("closed_loop", 1), ("closed_loop", 2), ("closed_loop_compiled", 1), ("closed_loop_scan", 1),
         ("closed_loop_scan", 2))
+# ... and the scan replayed from fixed buffers (bench_rollout.py --scan-replay: rnnctl.sim.replay)
+REPLAY_ROWS = (("closed_loop_scan", 1), ("closed_loop_scan", 2))
 
 
 def anchor_python() -> str:
@@ -80,12 +83,18 @@ def measure(cases, a, py) -> list[dict]:
             r["round"] = rnd
             _show(r, a.json)
             records.append(r)
-            for what, threads in ROWS:
+            rows = [(what, threads, False) for what, threads in ROWS] + \
+                [(what, threads, True) for what, threads in (REPLAY_ROWS if a.replay else ())]
+            for what, threads, replay in rows:
                 chunk = default_chunk(getattr(torch, dtype))
                 if what == "closed_loop_scan" and threads > 1 and scan_chunks(B, chunk, 2) < 2:
                     continue
-                r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
-                r.update(rnnctl_threads=threads, round=rnd)
+                bench_rollout.SCAN_REPLAY = replay  # (passed on to the worker)
+                try:
+                    r = _run_isolated(what, B, a.steps, dtype, threads, a.timeout)
+                finally:
+                    bench_rollout.SCAN_REPLAY = False
+                r.update(rnnctl_threads=threads, round=rnd, scan_replay=replay)
                 _show(r, a.json)
                 records.append(r)
     return records
@@ -98,23 +107,26 @@ def summarize(records: list[dict]) -> list[dict]:
     for dtype, B in dict.fromkeys((r["dtype"], r["batch"]) for r in records):
         mine = [r for r in records if r["dtype"] == dtype and r["batch"] == B and "error" not in r]
 
-        def med(what, threads=None):
+        def med(what, threads=None, replay=False):
             xs = [r["rollout_steps_per_s"] for r in mine if r["what"] == what
-                  and (threads is None or r.get("rnnctl_threads") == threads)]
+                  and (threads is None or r.get("rnnctl_threads") == threads) and bool(r.get("scan_replay")) == replay]
             return statistics.median(xs) if xs else None
 
-        def comp(what):
-            xs = [r["compile_s"] for r in mine if r["what"] == what and r.get("compile_s") is not None]
+        def comp(what, replay=False):
+            xs = [r["compile_s"] for r in mine if r["what"] == what and r.get("compile_s") is not None
+                  and bool(r.get("scan_replay")) == replay]
             return statistics.median(xs) if xs else None
 
         row = {"dtype": dtype, "batch": B, "anchor": med("anchor"), "eager_1": med("closed_loop", 1),
                "eager_2": med("closed_loop", 2), "compiled": med("closed_loop_compiled"),
                "scan": med("closed_loop_scan", 1), "scan_2": med("closed_loop_scan", 2),
+               "replay": med("closed_loop_scan", 1, True), "replay_2": med("closed_loop_scan", 2, True),
                "compiled_s": comp("closed_loop_compiled"), "scan_s": comp("closed_loop_scan"),
+               "replay_s": comp("closed_loop_scan", True),
                "rounds": len({r.get("round") for r in mine})}
         # "before": the best row without the scan (eager or the compiled step); "now": the best.
         before = max(x for x in (row["eager_1"], row["eager_2"], row["compiled"]) if x is not None)
-        now = max(x for x in (before, row["scan"], row["scan_2"]) if x is not None)
+        now = max(x for x in (before, row["scan"], row["scan_2"], row["replay"], row["replay_2"]) if x is not None)
         row.update(before=before, now=now, ratio_before=before / row["anchor"] if row["anchor"] else None,
                    ratio_now=now / row["anchor"] if row["anchor"] else None)
         out.append(row)
@@ -142,14 +154,16 @@ def markdown(rows: list[dict], steps: int, repeats: int = 1) -> str:
              "step, the scan's first block of 100 steps (inductor's cache warm where the configuration ran before).",
              "",
              "| dtype | B | XLA anchor | eager, 1 thread | eager, 2 threads | compiled step, 1 thread (compile s) | "
-             "compiled scan, 1 thread (compile s) | compiled scan, 2 threads | best without the scan / anchor | "
-             "best / anchor |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "compiled scan, 1 thread (compile s) | compiled scan, 2 threads | replayed scan, 1 thread (compile s) | "
+             "replayed scan, 2 threads | best without the scan / anchor | best / anchor |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         cs = f" ({r['compiled_s']:.0f})" if r["compiled_s"] is not None else ""
         ss = f" ({r['scan_s']:.0f})" if r["scan_s"] is not None else ""
+        rs = f" ({r['replay_s']:.0f})" if r.get("replay_s") is not None else ""
         lines.append(f"| {r['dtype']} | {r['batch']} | {f(r['anchor'])} | {f(r['eager_1'])} | {f(r['eager_2'])} | "
-                     f"{f(r['compiled'])}{cs} | {f(r['scan'])}{ss} | {f(r.get('scan_2'))} | {r['ratio_before']:.2f}x | "
+                     f"{f(r['compiled'])}{cs} | {f(r['scan'])}{ss} | {f(r.get('scan_2'))} | {f(r.get('replay'))}{rs} | "
+                     f"{f(r.get('replay_2'))} | {r['ratio_before']:.2f}x | "
                      f"{r['ratio_now']:.2f}x |")
     return "\n".join(lines) + "\n"
 
@@ -164,6 +178,8 @@ def main(argv=None) -> int:
                     help="timed runs per measurement after a warm-up, the best taken, for the anchor and rnnctl alike "
                          "(default 3, the anchor's bench.py default)")
     ap.add_argument("--anchor-dir", type=Path, default=DEFAULT_ANCHOR)
+    ap.add_argument("--replay", action="store_true",
+                    help="also the scan replayed from fixed buffers (bench_rollout.py --scan-replay) on 1 and 2 threads")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
     ap.add_argument("--json", action="store_true", help="one JSON object per measurement and per summary line")
     ap.add_argument("--from-json", type=Path, help="summarize the measurements of an earlier --json run instead")
