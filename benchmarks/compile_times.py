@@ -41,7 +41,7 @@ def measure(a) -> list[dict]:
                 continue
             # passed on to the worker processes
             bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL, bench_rollout.SCAN_POOL = robot, a.scan_unroll, not a.no_scan_pool
-            bench_rollout.SCAN_PACKAGE = a.scan_package
+            bench_rollout.SCAN_PACKAGE, bench_rollout.SCAN_REPLAY = a.scan_package, a.scan_replay
             with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
@@ -60,8 +60,9 @@ def _line(r: dict) -> str:
 
 
 def _program(r: dict) -> str:
-    """Which compiled program a run had: torch.compile's, or an AOTInductor package's."""
-    return "package" if r.get("scan_package") else "torch.compile"
+    """Which compiled program a run had: torch.compile's scan, an AOTInductor package's, or the
+    replayed iteration's (torch.compile of one iteration, rnnctl.sim.replay)."""
+    return "package" if r.get("scan_package") else "replay" if r.get("scan_replay") else "torch.compile"
 
 
 def markdown(records: list[dict]) -> str:
@@ -72,7 +73,9 @@ def markdown(records: list[dict]) -> str:
             "inductor, tracing, compiling or loading from inductor's cache, and 100 steps). Cold: an empty "
             "inductor cache; warm: a run of another length on the cache the cold run left. Program: the scan "
             "compiled by torch.compile, or taken from an AOTInductor package (`--scan-package`, "
-            "rnnctl.sim.package: cold, built and stored; warm, loaded). Median [min, max] over the repeats.\n\n")
+            "rnnctl.sim.package: cold, built and stored; warm, loaded), or one iteration compiled by torch.compile and "
+            "replayed (`--scan-replay`, rnnctl.sim.replay: its first block includes the recording and the check). "
+            "Median [min, max] over the repeats.\n\n")
     lines = ["| robot | B | dtype | program | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|---|"]
     for robot, B, dtype, prog in dict.fromkeys((r["robot"], r["batch"], r["dtype"], _program(r)) for r in ok):
         times = {cache_state: [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], _program(r),
@@ -99,6 +102,8 @@ def main(argv=None) -> int:
                     help="the scan without rnnctl.sim.pool (whose first build is part of a cold compile)")
     ap.add_argument("--scan-package", action="store_true",
                     help="the scan's program from an AOTInductor package (rnnctl.sim.package): cold builds it, warm loads it")
+    ap.add_argument("--scan-replay", action="store_true",
+                    help="the scan replayed from fixed buffers (rnnctl.sim.replay): one iteration compiled")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",

@@ -19,9 +19,16 @@ needs_compiler = pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler f
 
 @pytest.fixture
 def replays_run(monkeypatch):
-    """Counts the chunks' replayed calls and the steps they ran (Replay.__call__)."""
-    seen = {"calls": 0, "steps": 0}
-    call = Replay.__call__
+    """Counts the chunks' replayed calls and the steps they ran (Replay.__call__), and keeps
+    the Buffers made (``buffers``)."""
+    seen = {"calls": 0, "steps": 0, "buffers": []}
+    call, init = Replay.__call__, replay_module.Buffers.__init__
+
+    def noted(self, allocs):
+        init(self, allocs)
+        seen["buffers"].append(self)
+
+    monkeypatch.setattr(replay_module.Buffers, "__init__", noted)
 
     def counted(self, args):
         seen["calls"] += 1
@@ -49,6 +56,8 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     assert replays_run["calls"] == 2 + 1 + 1 + 2 * 2
     assert replays_run["steps"] == 2 * 1 + SCAN_BLOCK + SCAN_BLOCK + 2 * (100 + 50)
     assert_scan_matches_eager(eager, replayed)
+    # the two chunks took their buffers from one Buffers: at most a pair a thread
+    assert len(replays_run["buffers"]) == 1 and 1 <= len(replays_run["buffers"][0]._free) <= 2
     # resumed at step 100: the same steps, the same bits (a replayed step does not depend on
     # where its call began)
     resumed = run("scan", scan_replay=True, checkpoint_every=100, scan_chunk=3, threads=2, start_state=saved[100])

@@ -244,41 +244,72 @@ class Tape:
         self.recorded = out
 
 
-class Replay:
-    """One chunk's replay of a Tape: its two buffer sets and their pointers. ``replay(args)``
-    runs the block of the chunk's block arguments (ScanBlock._chunk_args; as many iterations
-    as its steps ``ks`` have rows) and returns what the compiled scan returns."""
+class Buffers:
+    """Pairs of buffer sets for a tape's allocations, one pair per replay running at once: the
+    chunks a thread runs in turn take the pair it left (still in its cache), and a batch of
+    many chunks holds as many pairs as threads run them, not one a chunk."""
 
-    def __init__(self, tape: Tape):
-        self.tape = tape
-        self.sets = [[torch.empty_strided(sz, st, dtype=dt) for sz, st, dt in tape.allocs] for _ in range(2)]
+    def __init__(self, allocs: list):
+        self.allocs, self._free, self._lock = allocs, [], threading.Lock()
+
+    def acquire(self) -> list:
+        with self._lock:
+            if self._free:
+                return self._free.pop()
+        return [[torch.empty_strided(sz, st, dtype=dt) for sz, st, dt in self.allocs] for _ in range(2)]
+
+    def release(self, sets: list) -> None:
+        with self._lock:
+            self._free.append(sets)
+
+
+class Replay:
+    """One chunk's replay of a Tape, its buffers from ``buffers`` (a Buffers of the same
+    allocations; default: its own). ``replay(args)`` runs the block of the chunk's block
+    arguments (ScanBlock._chunk_args; as many iterations as its steps ``ks`` have rows) and
+    returns what the compiled scan returns."""
+
+    def __init__(self, tape: Tape, buffers: Buffers | None = None):
+        if buffers is not None and buffers.allocs != tape.allocs:
+            raise ReplayError("the chunks' programs allocate differently")
+        self.tape, self.buffers = tape, buffers if buffers is not None else Buffers(tape.allocs)
         slots = tape.slots + tape.sig_slots
-        n = len(slots)
-        p = np.zeros((2, n), dtype=np.int64)  # iteration parity -> pointer (buffers; carried inputs from the other set)
-        for j, s in enumerate(slots):
-            for parity in range(2):
-                if s.kind == "buffer":
-                    p[parity, j] = self.sets[parity][s.index].data_ptr() + s.offset
-                elif s.kind == "input":  # from the other set's carried output (iteration 0: the block's input)
-                    o = tape.out_slots[s.index]
-                    p[parity, j] = self.sets[1 - parity][o.index].data_ptr() + o.offset + s.offset
-                elif s.kind == "const":
-                    p[parity, j] = tape.consts[s.index].data_ptr() + s.offset
-        self._parity = p  # (2, n): an iteration's pointers by its parity, before the block's own
 
         def cols(kind: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
             js = [j for j, s in enumerate(slots) if s.kind == kind]
             return (np.array(js, dtype=np.intp), np.array([slots[j].offset for j in js], dtype=np.int64),
                     [slots[j].index for j in js])
 
+        self._slots = slots
         self._ks, self._rows, self._fixed, self._inputs = cols("ks"), cols("rows"), cols("fixed"), cols("input")
-        # the carried outputs where an iteration of each parity leaves them (cloned out of a block)
-        self._outs = [[_at(self.sets[parity][s.index], s.offset, sz, st, dt)
-                       for s, (sz, st, dt) in zip(tape.out_slots, tape.out_like)] for parity in range(2)]
+        self._by_sets: dict[int, tuple] = {}  # id(buffer sets) -> (pointers by parity, carried outputs by parity)
         self._fns = np.array(tape.fns, dtype=np.uint64)
         self._arity = np.array(tape.arity, dtype=np.int64)
         self._nbytes = np.array([nb for _, _, nb in tape.sig_like], dtype=np.int64)
         self.runs = 0  # blocks this replay ran (what a test reads to see that it ran)
+
+    def _pointers(self, sets: list) -> tuple:
+        """(p, outs) for these buffer sets: p (2, n), an iteration's pointers by its parity
+        before the block's own; outs, the carried outputs where an iteration of each parity
+        leaves them (cloned out of a block)."""
+        got = self._by_sets.get(id(sets))
+        if got is not None:
+            return got
+        tape, slots = self.tape, self._slots
+        p = np.zeros((2, len(slots)), dtype=np.int64)
+        for j, s in enumerate(slots):
+            for parity in range(2):
+                if s.kind == "buffer":
+                    p[parity, j] = sets[parity][s.index].data_ptr() + s.offset
+                elif s.kind == "input":  # from the other set's carried output (iteration 0: the block's input)
+                    o = tape.out_slots[s.index]
+                    p[parity, j] = sets[1 - parity][o.index].data_ptr() + o.offset + s.offset
+                elif s.kind == "const":
+                    p[parity, j] = tape.consts[s.index].data_ptr() + s.offset
+        outs = [[_at(sets[parity][s.index], s.offset, sz, st, dt) for s, (sz, st, dt) in zip(tape.out_slots, tape.out_like)]
+                for parity in range(2)]
+        self._by_sets[id(sets)] = got = (p, outs)
+        return got
 
     def __call__(self, args: tuple):
         tape = self.tape
@@ -288,22 +319,27 @@ class Replay:
         inputs = (*state_t, *comp_t)
         its = ks.shape[0]
         it = np.arange(its, dtype=np.int64)
-        table = self._parity[it % 2]  # (its, n), a new array
-        for (js, offs, _), t in ((self._ks, ks), (self._rows, rows)):  # one row of the block's an iteration
+        sets = self.buffers.acquire()
+        try:
+            p, outs = self._pointers(sets)
+            table = p[it % 2]  # (its, n), a new array
+            for (js, offs, _), t in ((self._ks, ks), (self._rows, rows)):  # one row of the block's an iteration
+                if len(js):
+                    table[:, js] = t.data_ptr() + offs + it[:, None] * (t.stride(0) * t.element_size())
+            js, offs, idx = self._fixed
             if len(js):
-                table[:, js] = t.data_ptr() + offs + it[:, None] * (t.stride(0) * t.element_size())
-        js, offs, idx = self._fixed
-        if len(js):
-            table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
-        js, offs, idx = self._inputs
-        if len(js):  # the first iteration reads the block's carried inputs
-            table[0, js] = np.array([inputs[i].data_ptr() for i in idx], dtype=np.int64) + offs
-        ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
-        dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
-        library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
-                                    table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
-                                    dst.ctypes.data)
-        carried = [t.clone() for t in self._outs[(its - 1) % 2]]
+                table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
+            js, offs, idx = self._inputs
+            if len(js):  # the first iteration reads the block's carried inputs
+                table[0, js] = np.array([inputs[i].data_ptr() for i in idx], dtype=np.int64) + offs
+            ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
+            dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
+            library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
+                                        table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
+                                        dst.ctypes.data)
+            carried = [t.clone() for t in outs[(its - 1) % 2]]
+        finally:
+            self.buffers.release(sets)
         self.runs += 1
         n = tape.n_state
         return (tuple(carried[:n]), tuple(carried[n:])), tuple(ys)

@@ -223,7 +223,8 @@ def simulate(
         scan_replay: run the scan's blocks as the recorded kernels of one compiled iteration,
             called from a C++ loop with fixed buffers (rnnctl.sim.replay, experimental: much
             faster at small batches; checked against the compiled iteration on the first
-            block, the compiled scan where it cannot be replayed). Only with the scan.
+            block, the compiled scan where it cannot be replayed). Only with the scan (and
+            after scan_package's program, where that loads).
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """

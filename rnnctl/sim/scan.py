@@ -520,12 +520,13 @@ class ScanBlock:
             # A tape per chunk: its kernels read that chunk's own loop tensors (a chunk is its own
             # ClosedLoop.select). Each chunk's first iteration replayed against the program's
             # (the recording call's), and chunk 0's whole block against the program's run of it.
-            replays = []
+            replays, buffers = [], None
             for i, (_, sub_i, _, consts_i) in enumerate(self._parts):
                 args_i = self._chunk_args(i, block_args)
                 one_i = (sub_i, consts_i, *args_i[:3], args_i[3][0:1].clone(), args_i[4][0:1].clone())
                 tape = Tape(wrapper, program, one_i, len(state_t))
-                replays.append(Replay(tape))
+                replays.append(Replay(tape, buffers))
+                buffers = replays[0].buffers  # (the chunks share the buffer sets: Buffers)
                 if not all(_same(a, b) for a, b in zip(_flat(replays[i]((*args_i[:3], *one_i[5:]))),
                                                        _flat(tape.recorded))):
                     raise ReplayError(f"chunk {i}'s replayed first step differs from the compiled iteration's")
