@@ -5,17 +5,19 @@ Why: at small batches most of a compiled scan's step is not arithmetic but induc
 loop around it (its C++ wrapper makes some 50 buffers and hands on some 80 tensor handles in
 every iteration; docs/speed.md). Here one iteration of the scan's body (``ScanBlock``'s
 ``run_eager`` over one iteration) is compiled by torch.compile with inductor's Python wrapper,
-and that wrapper's work is recorded once (:func:`record`): the buffers it allocates and, in
-order, the C++ kernels it calls with their buffers. If that is all it does (no library call
+and that wrapper's work is recorded once (:class:`Tape`, one per chunk): the buffers it
+allocates and, in order, the C++ kernels it calls with their buffers. If that is all it does (no library call
 such as a matrix product, nothing written into an input), the block runs as the recorded
 kernel calls, iteration after iteration, from ``replay.cpp``: every buffer is allocated once,
 the carried outputs of an iteration are the inputs of the next (two buffer sets, used in
-turn), and each iteration's signals are copied into the block's stacked outputs.
+turn, shared by the chunks a thread runs: :class:`Buffers`), and each iteration's signals are
+copied into the block's stacked outputs.
 
 The kernels are the compiled program's own, given the same inputs, so a replayed block
-equals the compiled one-iteration program run over the block bit for bit; :class:`Replay`
-checks that on the first block of each run (the program's run of that block is its result)
-and refuses otherwise, and tests/test_scan.py checks the replay against the eager loop.
+equals the compiled one-iteration program run over the block bit for bit; ScanBlock checks
+that on the first block of each run (each chunk's first step, and chunk 0's block against the
+program's run of it, which is that block's result) and refuses otherwise; tests/test_replay.py
+checks the replay against the eager loop.
 """
 from __future__ import annotations
 
