@@ -27,6 +27,7 @@ import hashlib
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -79,11 +80,19 @@ def _quiet_library() -> None:
         pass
 
 
-def wrapper_of(program, args: tuple) -> dict:
-    """The globals of the inductor Python wrapper that runs when ``program(*args)`` is called
-    (the program is called once, under a spy on inductor's compiled graph): its kernels and
-    allocator are names there, which Tape replaces while it records. Raises ReplayError where
-    not exactly one inductor graph ran."""
+class Wrapper(NamedTuple):
+    """An inductor Python wrapper: its module's globals (its kernels and allocator are names
+    there, which Tape replaces while it records) and its kernels' argument types by name."""
+
+    names: dict
+    kernels: dict[str, list[str]]
+
+
+def wrapper_of(program, args: tuple) -> Wrapper:
+    """The inductor Python wrapper that runs when ``program(*args)`` is called (the program is
+    called once, under a spy on inductor's compiled graph), checked once for what a replay
+    needs (:func:`_check_wrapper`). Raises ReplayError where not exactly one inductor graph ran
+    or the wrapper cannot be replayed."""
     from torch._inductor.output_code import CompiledFxGraph
 
     seen, original = [], CompiledFxGraph.__call__
@@ -104,7 +113,7 @@ def wrapper_of(program, args: tuple) -> dict:
     g = getattr(getattr(fn, "__func__", fn), "__globals__", None)
     if not isinstance(g, dict) or "__file__" not in g or "empty_strided_cpu" not in g:
         raise ReplayError("the compiled iteration's wrapper is not inductor's Python wrapper")
-    return g
+    return Wrapper(g, _check_wrapper(g["__file__"])[0])
 
 
 def _check_wrapper(path: str) -> tuple[dict[str, list[str]], set[str]]:
@@ -157,9 +166,9 @@ class Tape:
     dtypes), the kernels (address and arity) and every pointer's Slot, and where the carried
     outputs and the signals lie (buffer Slots with their shapes and strides)."""
 
-    def __init__(self, wrapper: dict, run, args: tuple, n_state: int):
-        """wrapper: the globals of the inductor wrapper that ``run(*args)`` runs (wrapper_of)."""
-        kernels, _ = _check_wrapper(wrapper["__file__"])
+    def __init__(self, wrapper: Wrapper, run, args: tuple, n_state: int):
+        """wrapper: the inductor wrapper that ``run(*args)`` runs (wrapper_of)."""
+        kernels, wrapper = wrapper.kernels, wrapper.names
         lib = library()
         max_args = lib.rnnctl_replay_max_args()
         allocs, calls = [], []
