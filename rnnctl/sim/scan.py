@@ -196,6 +196,20 @@ def _unshared(tensors: list, n_state: int) -> tuple[list, list]:
     return tensors[:n_state], tensors[n_state:]
 
 
+def _shared_program(key: tuple, make):
+    """(program, shared): the program SHARED_PROGRAMS holds for ``key`` (shared: True), else
+    ``make()``'s, kept there; past SHARED_MAX, the least recently taken is dropped."""
+    with _SHARED_LOCK:
+        program = SHARED_PROGRAMS.get(key)
+        if program is not None:
+            SHARED_PROGRAMS.move_to_end(key)
+            return program, True
+        program = SHARED_PROGRAMS[key] = make()
+        while len(SHARED_PROGRAMS) > SHARED_MAX:
+            SHARED_PROGRAMS.popitem(last=False)
+        return program, False
+
+
 def _flat(out) -> list:
     (state_t, comp_t), ys = out
     return [*state_t, *comp_t, *ys]
@@ -438,16 +452,8 @@ class ScanBlock:
         which spares importing dynamo's frontend)."""
         if self._compiled is None:
             key = self._share_key + (torch.get_num_threads(),)  # (inductor's kernels are built for it)
-            with _SHARED_LOCK:
-                program = SHARED_PROGRAMS.get(key)
-                if program is not None:
-                    SHARED_PROGRAMS.move_to_end(key)
-                    self.shared = True
-                else:
-                    program = torch.compile(self._run, fullgraph=True, dynamic=False, options=self._options)
-                    SHARED_PROGRAMS[key] = program
-                    while len(SHARED_PROGRAMS) > SHARED_MAX:
-                        SHARED_PROGRAMS.popitem(last=False)
+            program, self.shared = _shared_program(key, lambda: torch.compile(
+                self._run, fullgraph=True, dynamic=False, options=self._options))
             self._compiled, self._key = program, key
         return self._compiled
 
@@ -503,16 +509,8 @@ class ScanBlock:
         try:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
-            with _SHARED_LOCK:
-                program = SHARED_PROGRAMS.get(key)
-                if program is None:
-                    program = torch.compile(_fresh_function(self._run_eager), fullgraph=True, dynamic=False)
-                    SHARED_PROGRAMS[key] = program
-                    while len(SHARED_PROGRAMS) > SHARED_MAX:
-                        SHARED_PROGRAMS.popitem(last=False)
-                else:
-                    SHARED_PROGRAMS.move_to_end(key)
-                    self.shared = True
+            program, self.shared = _shared_program(key, lambda: torch.compile(
+                _fresh_function(self._run_eager), fullgraph=True, dynamic=False))
             one = (sub, consts, state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone())
             with parallel_cpp_build():
                 program(*one)  # (compiles, or takes the shared program)
