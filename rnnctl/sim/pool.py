@@ -48,14 +48,15 @@ def build_library(source: Path, target: Path, with_torch: bool = True) -> None:
     with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop)."""
     from torch._inductor.cpp_builder import get_cpp_compiler
 
-    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", str(source)]
+    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC"]
     if with_torch:
         from torch.utils.cpp_extension import include_paths, library_paths
 
         lib_dir = library_paths()[0]
-        cmd[5:5] = [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
-                    *(f"-I{p}" for p in include_paths())]
-        cmd += [f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
+        cmd += [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
+                *(f"-I{p}" for p in include_paths()), str(source), f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
+    else:
+        cmd.append(str(source))
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:  # built aside, then moved: no half files
         out = Path(tmp) / target.name
