@@ -30,17 +30,26 @@ from speed_table import _torch_version, read_measurements, write_reference  # no
 
 ROOT = Path(__file__).resolve().parents[1]
 ONE_THREAD = {"closed_loop": (1, 4, 16, 64, 256, 1024), "closed_loop_compiled": (1, 4, 16, 64, 256, 1024),
-              "closed_loop_scan": (1, 4, 16, 64, 256, 1024)}
-TWO_THREADS = {"closed_loop": (256, 1024, 4096), "closed_loop_scan": (64, 256, 1024, 4096)}
-MODE = {"closed_loop": "eager", "closed_loop_compiled": "step", "closed_loop_scan": "scan"}
+              "closed_loop_scan": (1, 4, 16, 64, 256, 1024), "closed_loop_replay": (1, 4, 16, 64, 256, 1024)}
+TWO_THREADS = {"closed_loop": (256, 1024, 4096), "closed_loop_scan": (64, 256, 1024, 4096),
+               "closed_loop_replay": (64, 256, 1024, 4096)}
+# closed_loop_replay: bench_rollout.py's closed_loop_scan with --scan-replay (the scan replayed)
+MODE = {"closed_loop": "eager", "closed_loop_compiled": "step", "closed_loop_scan": "scan",
+        "closed_loop_replay": "replay"}
+CHUNKED = ("closed_loop_scan", "closed_loop_replay")  # costs per chunk of the batch
 
 
 def measure(a) -> list[dict]:
     records = []
     for threads, plan in ((1, ONE_THREAD), (2, TWO_THREADS)):
         for what, batches in plan.items():
+            if a.what and what not in a.what:
+                continue
             for B in batches:
-                r = bench_rollout._run_isolated(what, B, a.steps, "float64", threads, a.timeout)
+                bench_rollout.SCAN_REPLAY = what == "closed_loop_replay"
+                r = bench_rollout._run_isolated("closed_loop_scan" if what in CHUNKED else what, B, a.steps,
+                                                "float64", threads, a.timeout)
+                r["what"] = what
                 print(json.dumps(r) if a.json else _line(r), flush=True)
                 records.append(r)
     return records
@@ -86,17 +95,23 @@ def fit(records: list[dict]) -> dict:
     out = {}
     for what in ("closed_loop", "closed_loop_compiled"):
         pts = sorted((B, t) for (w, B), t in one.items() if w == what)
+        if not pts:
+            continue
         a, b = _linear_fit([B for B, _ in pts if B <= L2_BATCH], [t for B, t in pts if B <= L2_BATCH])
         past = [(t - a - b * L2_BATCH) / (B - L2_BATCH) for B, t in pts if B > L2_BATCH]
         out[MODE[what]] = (a, b, statistics.median(past) if past else None)
-    chunks = [(scan_chunk_size(B, SCAN_CHUNK), t / scan_chunks(B, SCAN_CHUNK))
-              for (w, B), t in one.items() if w == "closed_loop_scan"]
-    out["scan"] = _linear_fit([s for s, _ in chunks], [t for _, t in chunks]) + (None,)
+    for what in CHUNKED:
+        chunks = [(scan_chunk_size(B, SCAN_CHUNK), t / scan_chunks(B, SCAN_CHUNK))
+                  for (w, B), t in one.items() if w == what]
+        if chunks:
+            out[MODE[what]] = _linear_fit([s for s, _ in chunks], [t for _, t in chunks]) + (None,)
     # the pairs where sim.threads=auto takes two threads: the scan from two chunks, eager from
     # MIN_BATCH_FOR_THREADS rollouts
-    gains = [one[k] / t - 1.0 for k, t in two.items() if k in one and
-             (scan_chunks(k[1], SCAN_CHUNK, 2) >= 2 if k[0] == "closed_loop_scan" else k[1] >= MIN_BATCH_FOR_THREADS)]
-    out["thread_gain"] = statistics.median(gains) if gains else None
+    # (the replay's pairs apart: rnnctl.sim.compiled's THREAD_GAIN is the eager step's and the scan's)
+    for key, whats in (("thread_gain", ("closed_loop", "closed_loop_scan")), ("replay_thread_gain", ("closed_loop_replay",))):
+        gains = [one[k] / t - 1.0 for k, t in two.items() if k in one and k[0] in whats and
+                 (scan_chunks(k[1], SCAN_CHUNK, 2) >= 2 if k[0] in CHUNKED else k[1] >= MIN_BATCH_FOR_THREADS)]
+        out[key] = statistics.median(gains) if gains else None
     return out
 
 
@@ -106,7 +121,8 @@ def markdown(records: list[dict]) -> str:
     f = fit(records)
     code = {"eager": (*compiled.EAGER_STEP_S, compiled.EAGER_STEP_S_PAST_L2),
             "step": (*compiled.COMPILED_STEP_S, compiled.COMPILED_STEP_S_PAST_L2),
-            "scan": (*compiled.SCAN_STEP_S, compiled.SCAN_STEP_S_PAST_L2)}
+            "scan": (*compiled.SCAN_STEP_S, compiled.SCAN_STEP_S_PAST_L2),
+            "replay": (*compiled.REPLAY_STEP_S, compiled.SCAN_STEP_S_PAST_L2)}
     day = datetime.date.today().isoformat()
     lines = [f"Measured by `python benchmarks/auto_costs.py` on {day}: {platform.machine()}, "
              f"{bench_rollout.os.cpu_count()} cores, torch {_torch_version()}; biped, paper case 2, PD+RNN, float64, "
@@ -116,17 +132,21 @@ def markdown(records: list[dict]) -> str:
              f"saving is at least {compiled.AUTO_MARGIN:g} cold compiles (`choose_mode`).", "",
              "| mode | a (us a step) | b (us a rollout-step) | past L2 (us a rollout-step) | in the code |",
              "|---|---|---|---|---|"]
-    for mode in ("eager", "step", "scan"):
+    for mode in ("eager", "step", "scan", "replay"):
+        if mode not in f:
+            continue
         a, b, past = f[mode]
         ca, cb, cp = code[mode]
-        unit = " (per chunk)" if mode == "scan" else ""
+        unit = " (per chunk)" if mode in ("scan", "replay") else ""
         lines.append(f"| {mode}{unit} | {a * 1e6:.1f} | {b * 1e6:.2f} | {'-' if past is None else f'{past * 1e6:.1f}'} | "
                      f"{ca * 1e6:g}, {cb * 1e6:g}, {cp * 1e6:g} |")
-    tg = f["thread_gain"]
+    tg, rg = f["thread_gain"], f["replay_thread_gain"]
     lines += ["", "The scan's cost past L2 (a chunk of more than L2_BATCH rollouts: sim.scan_chunk=0 or large) is not "
                   "measured here: outputs/reference/scan_chunks.md (the batch in one piece) gives it.", "",
               f"Two threads: {'-' if tg is None else f'{1 + tg:.2f}'} times one, median over the pairs below "
-                  f"(THREAD_GAIN in the code: {compiled.THREAD_GAIN:g}, that is {1 + compiled.THREAD_GAIN:g} times).", "",
+                  f"(THREAD_GAIN in the code: {compiled.THREAD_GAIN:g}, that is {1 + compiled.THREAD_GAIN:g} times); "
+                  f"the replay's pairs: {'-' if rg is None else f'{1 + rg:.2f}'} times "
+                  f"(REPLAY_THREAD_GAIN: {compiled.REPLAY_THREAD_GAIN:g}).", "",
               "| what | B | threads | measured us a step: median (each run) | estimated | estimate / median |",
               "|---|---|---|---|---|---|"]
     for (what, B, threads), (t, each) in medians(records).items():
@@ -144,6 +164,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--timeout", type=float, default=900)
     p.add_argument("--json", action="store_true", help="print the measurements as JSON lines")
+    p.add_argument("--what", nargs="+", choices=list(MODE), help="measure only these rows (default: all)")
     p.add_argument("--from-json", type=Path, nargs="+", help="fit these measurements (one or more runs' files; "
                    "the median over the runs) instead of measuring")
     p.add_argument("--write", action="store_true",

@@ -144,29 +144,33 @@ def test_auto_takes_the_path_that_ends_soonest_among_those_that_pay(monkeypatch)
 
     from rnnctl.sim.compiled import AUTO_MARGIN, cold_compile_s, estimate_step_s
 
-    def grid() -> set:
+    def grid(replay: bool = False) -> set:
         seen = set()
         for B in (1, 4, 16, 33, 64, 256, 1024, 4096):
-            for steps in (1000, 10_000, 56_000, 100_000, 10**6):
+            for steps in (1000, 10_000, 42_500, 56_000, 100_000, 10**6):
                 for threads in (1, 2):
                     eager = steps * estimate_step_s("eager", B, threads)
-                    runs = {"scan": steps * estimate_step_s("scan", B, threads)}
+                    runs = {"scan": steps * estimate_step_s("replay" if replay else "scan", B, threads)}
                     if threads == 1:
                         runs["step"] = steps * estimate_step_s("step", B)
                     cold = {m: cold_compile_s(m) for m in runs}
                     paying = {m: r + cold[m] for m, r in runs.items() if eager - r >= AUTO_MARGIN * cold[m]}
                     want = min(paying, key=paying.get) if paying else "eager"
-                    got = choose_mode("auto", B, steps, threads=threads)[0]
-                    assert got == want, (B, steps, threads)
+                    got = choose_mode("auto", B, steps, threads=threads, replay=replay)[0]
+                    assert got == want, (B, steps, threads, replay)
                     seen.add(got)
         return seen
 
     # As measured, the scan runs faster than the compiled step at every B and compiles only a
     # few s longer: the step never ends first. With a scan that compiled for 10 minutes it would.
-    assert grid() == {"eager", "scan"}
+    assert grid() == {"eager", "scan"} and grid(replay=True) == {"eager", "scan"}
     monkeypatch.setattr(compiled, "SCAN_COLD_COMPILE_S", 600.0)
     assert grid() == {"eager", "step", "scan"}
     monkeypatch.undo()
+    # The replayed scan (the biped's, under sim.scan_replay=auto) pays a few thousand steps
+    # sooner than the compiled scan: 42,500 steps of one rollout compile only with it.
+    assert choose_mode("auto", 1, 42_500, replay=True)[0] == "scan" and choose_mode("auto", 1, 42_500)[0] == "eager"
+    assert all(estimate_step_s("replay", B, n) < estimate_step_s("scan", B, n) for B in (1, 16, 1024) for n in (1, 2))
     assert choose_mode("auto", 1, 10**6)[0] == "scan" and choose_mode("auto", 1, 10**6, threads=2)[0] == "scan"
     assert estimate_step_s("scan", 33) < estimate_step_s("scan", 64)  # 33: two chunks of 17, not 32 + 32
     panda, big = SimpleNamespace(n=7), SimpleNamespace(n=14)
@@ -192,6 +196,17 @@ def test_plan_run_gives_the_threads_of_the_mode_it_chose():
     assert plan_run("false", "1", 4096, 10**6)[::2] == ("eager", 1)
     assert plan_run("scan", 3, 4096, 10, chunk=0)[::2] == ("scan", 1)  # chunk 0: the batch in one piece
     assert plan_run("auto", None, 1, 1000)[2] == torch.get_num_threads()
+    # sim.scan_replay: the biped's scan is costed replayed under auto and true, a rigid-body
+    # robot's as the compiled scan (its step's matrix products refuse the replay)
+    from types import SimpleNamespace
+
+    from rnnctl.sim.compiled import replay_expected
+
+    biped = biped_and_pd()[0]
+    assert replay_expected("auto", biped) and replay_expected(True, biped) and not replay_expected(False, biped)
+    assert not replay_expected("auto", SimpleNamespace(n=7)) and replay_expected("auto", None)
+    assert plan_run("auto", 1, 1, 42_500, robot=biped, replay="auto").mode == "scan"
+    assert plan_run("auto", 1, 1, 42_500, robot=biped, replay=False).mode == "eager"
 
 
 def test_config_key():

@@ -276,9 +276,9 @@ def package_runs(path: str) -> None:
     model, ctl = biped_and_pd()
     use = torch.tensor([False, True, True, True, True])
 
-    def run(compile, **kw):
+    def run(compile, **kw):  # (the package's program, or the compiled scan: not the replay)
         return simulate(model, ctl, GaitTrajectory(), STEPS, B, faults(), net(), compile=compile, use_rnn=use,
-                        record_dtype=torch.float64, **kw)
+                        record_dtype=torch.float64, scan_replay=False, **kw)
 
     out, saved = {}, {}
 

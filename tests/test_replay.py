@@ -4,13 +4,13 @@ import pytest
 import torch
 
 import rnnctl.sim.replay as replay_module
-from rnnctl import ClosedLoop, FaultSet, GaitTrajectory, simulate
+from rnnctl import ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, simulate
 from rnnctl.experiments.config import ConfigError, SimConfig
 from rnnctl.sim import compiled
 from rnnctl.sim import scan as scan_module
 from rnnctl.sim.replay import Replay, ReplayError, Tape
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
-from tests.common import DT, assert_scan_matches_eager, biped_and_pd
+from tests.common import DT, KD, KP, assert_scan_matches_eager, biped_and_pd
 from tests.test_scan import B, STEPS, run
 
 HAVE_COMPILER = compiled.compiler_problem() is None
@@ -66,8 +66,9 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     assert replayed.metrics == resumed.metrics
     # without checkpoints the rest of the run (150 steps) is one call of each chunk
     before = replays_run["calls"]
-    whole = run("scan", scan_replay=True, scan_chunk=3, threads=2)
+    whole = run("scan", scan_replay="auto", scan_chunk=3, threads=2)  # (simulate's default: the biped replays)
     assert replays_run["calls"] - before == 2 + 1 + 1 + 2
+    assert whole.scan_replayed and whole.scan_replay_refused is None
     assert_scan_matches_eager(eager, whole)
 
 
@@ -97,6 +98,8 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     assert "sim.scan_replay: no replay (ReplayError: a stand-in refusal); running the compiled scan instead" in \
         capsys.readouterr().err
     assert replays_run["calls"] == before and fallback.compiled
+    assert replayed.scan_replayed and not fallback.scan_replayed
+    assert fallback.scan_replay_refused == "ReplayError: a stand-in refusal"
     assert (eager.signals["theta"] - fallback.signals["theta"]).abs().max() < 1e-12
 
 
@@ -148,10 +151,39 @@ def test_once_replaying_a_call_runs_as_many_whole_iterations_as_fit():
         ScanBlock(loop, SCAN_BLOCK)(loop.init_state(), 0, 50)
 
 
-def test_scan_replay_must_be_a_bool():
+def test_scan_replay_is_true_false_or_auto():
     model, ctl = biped_and_pd()
-    with pytest.raises(ValueError, match="scan_replay must be True or False"):
+    with pytest.raises(ValueError, match="scan_replay must be true, false or 'auto'"):
         simulate(model, ctl, GaitTrajectory(), 10, 1, compile="scan", scan_replay="yes")
-    with pytest.raises(ConfigError, match="sim.scan_replay must be true or false"):
+    with pytest.raises(ConfigError, match="sim.scan_replay must be auto, true or false"):
         SimConfig(scan_replay="yes")
-    assert SimConfig().scan_replay is False
+    assert SimConfig().scan_replay == "auto" and SimConfig(scan_replay=True).scan_replay is True
+    with pytest.raises(ValueError, match="scan_replay must be"):
+        ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8, replay="always")
+
+
+def test_the_check_before_compiling_finds_the_rigid_body_models_products_and_none_in_the_bipeds():
+    """library_products runs one iteration of the scan's body eagerly in the traced forms: the
+    Panda's rigid-body model multiplies batched matrices (aten.bmm, which inductor leaves to a
+    library: the replay is then refused before anything compiles), the biped's closed form and
+    the network are broadcasts and sums. The run's state is left as it was."""
+    from rnnctl.robots import make_robot
+
+    from tests.common import seeded_net
+
+    for name in ("biped", "panda"):
+        model = make_robot(name, dtype=torch.float64)
+        ctl = ComputedTorquePD(model, DT, KP, KD)
+        traj = GaitTrajectory() if name == "biped" else GaitTrajectory(tuple(model.home().tolist()), (0.3,) * model.n)
+        net = seeded_net(3, model.n, model.n, 50, init="zero_output", beta=0.3)
+        faults = FaultSet.paper_case(2, 3) if name == "biped" else FaultSet([], 3, robot=model)
+        loop = ClosedLoop(model, ctl, traj.table(300, DT), 3, faults=faults, compensator=net)
+        blk = ScanBlock(loop, SCAN_BLOCK)
+        state = loop.init_state()
+        before = {k: v.clone() for k, v in net.state_dict().items()}
+        found = blk.matrix_products(state)
+        if name == "biped":
+            assert found == []
+        else:
+            assert "aten.bmm.default" in found
+        assert all(torch.equal(v, net.state_dict()[k]) for k, v in before.items())

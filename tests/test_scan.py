@@ -24,6 +24,8 @@ def faults():  # case 2 early enough to act in 250 steps, and noisy angles from 
 
 
 def run(compile, **kw):
+    """The compiled scan (not its replay, tests/test_replay.py) unless kw says otherwise."""
+    kw.setdefault("scan_replay", False)
     model, ctl = biped_and_pd()
     # c beta <= 1 (beyond it the training law amplifies ulps: 3e-8 rad in 250 steps at beta = 1)
     net = seeded_net(B, 6, 6, 50, init="zero_output", beta=torch.tensor([0.5, 0.5, 0.4, 0.3, 0.45], dtype=torch.float64))
@@ -105,7 +107,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
 def test_a_pd_only_scan_records_what_eager_records():
     """No compensator: no alpha (None, as eagerly), guard counts of zero."""
     model, ctl = biped_and_pd()
-    kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)
+    kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64, scan_replay=False)
     eager = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
     scanned = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile="scan", **kw)
     assert scanned.compiled
@@ -351,6 +353,7 @@ def panda_runs(path: str) -> None:
         r = simulate(model, ctl, traj, 200, 2, fs, net, compile=compile, record=("theta", "tauc"),
                      record_dtype=torch.float64)
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
+                             "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
                              "recovery_time": [m["recovery_time"] for m in r.metrics]}
     torch.save(out, path)
@@ -362,6 +365,9 @@ def panda_runs(path: str) -> None:
 def test_the_panda_scans_as_it_steps_eagerly(background_result):
     eager, scanned = background_result["False"], background_result["scan"]
     assert scanned["compiled"] and not eager["compiled"]
+    # sim.scan_replay=auto (the default): the rigid-body model's batched products refuse the
+    # replay before anything compiles (silently), and the compiled scan runs
+    assert not scanned["replayed"] and "matrix products (aten.bmm.default" in scanned["refused"]
     assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
     ref = eager["tauc"]
     assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m

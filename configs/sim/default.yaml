@@ -8,7 +8,7 @@ compile: auto  # torch.compile the step where it pays (long runs of small batche
 scan_chunk: null  # with the scan, rollouts per call of its compiled program (null: the measured default); rnnctl/sim/scan.py
 scan_unroll: null  # with the scan, steps per iteration of its loop (null: 1; 2: faster from 32 rollouts, a longer compile)
 scan_package: false  # with the scan, its program from an AOTInductor package on disk (rnnctl/sim/package.py)
-scan_replay: false  # with the scan, its blocks as the recorded kernels of one iteration from a C++ loop (rnnctl/sim/replay.py)
+scan_replay: auto  # with the scan, its blocks as the recorded kernels of one iteration from a C++ loop (rnnctl/sim/replay.py); auto: where the step has no matrix products
 record: [theta, theta_d, e, tau0, tauc, y_hat, r, d, alpha, guard_count]
 record_every: 1
 record_dtype: float32  # of rollout.npz and checkpoints; the metrics are computed in sim.dtype

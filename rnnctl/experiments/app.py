@@ -62,7 +62,8 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
     chunk = default_chunk(batch.model.dtype) if cfg.sim.scan_chunk is None else cfg.sim.scan_chunk
     mode, _, threads, _ = plan_run(cfg.sim.compile, cfg.sim.threads, batch.size, steps - (start_state or {}).get("k", 0),
                                    batch.model.device.type, batch.model, chunk, concurrent_jobs,
-                                   mujoco=batch.plant is not None, unroll=cfg.sim.scan_unroll)
+                                   mujoco=batch.plant is not None, unroll=cfg.sim.scan_unroll,
+                                   replay=cfg.sim.replay_setting())
     chunks = scan_chunks(batch.size, chunk, threads) if mode == "scan" else None
     torch.manual_seed(cfg.seed)
     fingerprint = config_fingerprint(cfg)

@@ -187,7 +187,7 @@ class Batch:
                     velocity_bound=c.sim.velocity_bound, recovery_tol=c.sim.recovery_tol, progress=c.sim.progress,
                     checkpoint_every=c.sim.checkpoint_every, compile=c.sim.compile, threads=c.sim.threads,
                     scan_chunk=c.sim.scan_chunk, scan_unroll=c.sim.scan_unroll, scan_package=c.sim.scan_package,
-                    scan_replay=c.sim.scan_replay)
+                    scan_replay=c.sim.replay_setting())
         args.update(kw)
         return simulate(self.model, self.controller, self.reference, c.sim.steps, self.size, self.faults,
                         self.compensator, use_rnn=self.use_rnn, **args)

@@ -319,8 +319,9 @@ class SimConfig:
     # torch.compile's trace); false: torch.compile's program
     scan_package: bool = False
     # with the scan, run its blocks as the recorded C++ kernels of one compiled iteration, from a
-    # C++ loop with fixed buffers (rnnctl/sim/replay.py; experimental: faster at small batches)
-    scan_replay: bool = False
+    # C++ loop with fixed buffers (rnnctl/sim/replay.py: faster at small batches): auto (where the
+    # step has no matrix products: the biped, not the rigid-body robots), true or false
+    scan_replay: str = "auto"
     record: list[str] = field(default_factory=lambda: list(DEFAULT_RECORD))
     record_every: int = 1  # keep every k-th step of the recorded signals
     # dtype of the recorded signals (rollout.npz, checkpoints): float32 (half the size; 7 digits,
@@ -366,7 +367,8 @@ class SimConfig:
                               f"divides the scan's block of {SCAN_BLOCK} steps (1, 2, 4, 5, ...), "
                               f"got {self.scan_unroll!r}") from None
         _need(isinstance(self.scan_package, bool), f"sim.scan_package must be true or false, got {self.scan_package!r}")
-        _need(isinstance(self.scan_replay, bool), f"sim.scan_replay must be true or false, got {self.scan_replay!r}")
+        _need(str(self.scan_replay).lower() in ("auto", "true", "false"),
+              f"sim.scan_replay must be auto, true or false, got {self.scan_replay!r}")
         unknown = sorted(set(self.record) - set(SIGNALS))
         _need(not unknown, f"sim.record has unknown signal(s) {unknown}; choose from {list(SIGNALS)}")
         _need(isinstance(self.record_every, int) and self.record_every >= 1, "sim.record_every must be an integer >= 1")
@@ -377,6 +379,11 @@ class SimConfig:
         _need(_finite_pos(self.failure_tol), f"sim.failure_tol must be > 0 rad, got {self.failure_tol}")
         _need(isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0,
               f"sim.checkpoint_every must be an integer >= 0 (0: no checkpoints), got {self.checkpoint_every}")
+
+    def replay_setting(self) -> bool | str:
+        """sim.scan_replay as rnnctl.simulate takes it: True, False or "auto" (YAML and the
+        command line give true and false as strings here)."""
+        return {"true": True, "false": False}.get(str(self.scan_replay).lower(), "auto")
 
 
 @dataclass

@@ -60,10 +60,15 @@ L2_BATCH, EAGER_STEP_S_PAST_L2, COMPILED_STEP_S_PAST_L2 = 256, 2.0e-5, 1.65e-5
 # with sim.scan_chunk=0 or a large sim.scan_chunk).
 SCAN_STEP_S = (2.9e-5, 9.7e-6)
 SCAN_STEP_S_PAST_L2 = 2.2e-5
+# The scan replayed (sim.scan_replay, rnnctl.sim.replay; the biped's step has no matrix
+# products, so auto replays it): a + c b per chunk as the scan's, fitted on the AVX2 VM of
+# 2026-12-21 (outputs/reference/auto_costs.md; the constants above are from 2026-12-15's VM).
+REPLAY_STEP_S = (1.1e-6, 7.9e-6)
 # n threads run the eager step (from 256 rollouts: rnnctl/sim/threads.py) or the scan's chunks
 # (from two chunks) 1 + THREAD_GAIN (n - 1) times as fast: fitted to 2 threads on the 2-core VM;
-# more threads are extrapolated (unmeasured).
+# more threads are extrapolated (unmeasured). The replay's chunks: REPLAY_THREAD_GAIN.
 THREAD_GAIN = 0.65
+REPLAY_THREAD_GAIN = 0.65
 # Cold compiles (s), the largest measured, rounded up: the scan's in compile_times.md, the
 # compiled step's in the README's speed section. The biped's closed form; any other robot as the
 # rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
@@ -274,12 +279,13 @@ def normalize_setting(setting: str | bool) -> str:
 
 def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None = None) -> float:
     """Estimated seconds per step of ``batch`` biped rollouts (float64) in ``mode`` ("eager",
-    "step" or "scan") on ``threads`` threads (for the scan: the threads taking its chunks, of
-    at most ``chunk`` rollouts, default SCAN_CHUNK), from the fitted constants above."""
+    "step", "scan" or "replay": the scan replayed) on ``threads`` threads (for the scan: the
+    threads taking its chunks, of at most ``chunk`` rollouts, default SCAN_CHUNK), from the
+    fitted constants above."""
     from .scan import SCAN_CHUNK, scan_chunk_size, scan_chunks  # (scan imports this module)
 
-    def gain(n: int) -> float:
-        return 1.0 + THREAD_GAIN * (max(1, n) - 1)
+    def gain(n: int, by: float = THREAD_GAIN) -> float:
+        return 1.0 + by * (max(1, n) - 1)
 
     def linear(a: float, b: float, b_past: float, rollouts: int) -> float:
         return a + b * min(rollouts, L2_BATCH) + b_past * max(0, rollouts - L2_BATCH)
@@ -293,7 +299,12 @@ def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None =
         n = scan_chunks(batch, chunk, threads)
         per_chunk = linear(*SCAN_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
         return n * per_chunk / gain(min(threads, n))
-    raise ValueError(f"mode must be eager, step or scan, got {mode!r}")
+    if mode == "replay":
+        chunk = SCAN_CHUNK if chunk is None else chunk
+        n = scan_chunks(batch, chunk, threads)
+        per_chunk = linear(*REPLAY_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
+        return n * per_chunk / gain(min(threads, n), REPLAY_THREAD_GAIN)
+    raise ValueError(f"mode must be eager, step, scan or replay, got {mode!r}")
 
 
 def cold_compile_s(mode: str, robot=None, unroll: int = 1) -> float:
@@ -308,9 +319,19 @@ def cold_compile_s(mode: str, robot=None, unroll: int = 1) -> float:
     return grow * base * max(1.0, (int(getattr(robot, "n", 7)) / 7) ** 2)
 
 
+def replay_expected(setting: bool | str, robot=None) -> bool:
+    """Whether the scan would run replayed under sim.scan_replay = ``setting`` (True, False or
+    "auto"): for the biped (robot None or a BipedModel), whose step has no matrix products. A
+    rigid-body robot's step has them (its replay is refused before compiling), so auto costs
+    its scan as the compiled scan."""
+    from ..robots.biped import BipedModel
+
+    return setting is not False and (robot is None or isinstance(robot, BipedModel))
+
+
 def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu", threads: int = 1,
                 scan_threads: int | None = None, robot=None, chunk: int | None = None,
-                unroll: int = 1) -> tuple[str, str]:
+                unroll: int = 1, replay: bool = False) -> tuple[str, str]:
     """How to run ``batch`` rollouts x ``steps`` steps: "eager", "step" (the compiled step) or
     "scan" (rnnctl.sim.scan), and why (one phrase).
 
@@ -321,7 +342,9 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     threads: the eager run's intra-op threads; scan_threads: the threads that would take the
     scan's chunks (default: threads); robot: the RobotModel (its cold compile); chunk: the
     scan's sim.scan_chunk (None: SCAN_CHUNK); unroll: its sim.scan_unroll (a longer compile;
-    the run is estimated as with one step an iteration, which is at most slower). The step
+    the run is estimated as with one step an iteration, which is at most slower); replay: the
+    scan would run replayed (:func:`replay_expected`; its costs, "replay" in estimate_step_s,
+    and the scan's cold compile, which the replay's has not exceeded: docs/speed.md). The step
     costs are the biped's: for a heavier robot both eager and compiled steps cost more, so its
     saving is underestimated (auto is then only more careful).
     """
@@ -331,8 +354,8 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     if str(device).split(":")[0] != "cpu":
         return "eager", "auto: compiled loop measured on the CPU only"
     eager = steps * estimate_step_s("eager", batch, threads)
-    options = {"scan": steps * estimate_step_s("scan", batch, threads if scan_threads is None else scan_threads,
-                                               chunk),
+    options = {"scan": steps * estimate_step_s("replay" if replay else "scan", batch,
+                                               threads if scan_threads is None else scan_threads, chunk),
                "step": steps * estimate_step_s("step", batch)}
     if threads > 1:  # the compiled step is measured on one thread (on two it was slower: docs/speed.md)
         del options["step"]
@@ -358,12 +381,13 @@ class RunPlan(NamedTuple):
 
 def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: int, device: str = "cpu",
              robot=None, chunk: int | None = None, concurrent_jobs: int = 1, mujoco: bool = False,
-             unroll: int | None = None) -> RunPlan:
+             unroll: int | None = None, replay: bool | str = False) -> RunPlan:
     """How simulate runs (:class:`RunPlan`), by :func:`choose_mode` and
     rnnctl.sim.threads.choose_threads under the ``threads`` setting (None: torch's own count).
     mujoco: MuJoCo is the plant, which steps outside torch: eager under auto (true and scan
     are obeyed, and fall back with a word). The app calls it for its header with what it passes
-    to simulate, so both agree. unroll: the scan's sim.scan_unroll (None: its default)."""
+    to simulate, so both agree. unroll: the scan's sim.scan_unroll (None: its default);
+    replay: its sim.scan_replay (True, False or "auto": :func:`replay_expected`)."""
     from .scan import check_unroll, default_chunk, scan_chunks
 
     if mujoco and normalize_setting(compile) == "auto":
@@ -378,7 +402,7 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
         cores = choose_threads(threads, batch, concurrent_jobs, chunks=batch)  # the scan's, at most one a rollout
     scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
     mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
-                            robot=robot, chunk=chunk, unroll=unroll)
+                            robot=robot, chunk=chunk, unroll=unroll, replay=replay_expected(replay, robot))
     return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
 
 

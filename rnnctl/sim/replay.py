@@ -88,6 +88,83 @@ class Wrapper(NamedTuple):
     kernels: dict[str, list[str]]
 
 
+# Matrix products inductor leaves to a library (on the CPU, without max-autotune: extern
+# kernels around its own), which the replay cannot call.
+LIBRARY_PRODUCTS = ("mm", "bmm", "addmm", "baddbmm", "convolution")
+
+
+def library_ops(graph) -> list[str]:
+    """The ops of a post-grad FX graph (inductor's, after its own decompositions) that its
+    wrapper would run as library calls rather than generated kernels: a matrix product, a
+    fallback op, or an op inductor has no lowering for. Sorted, each once."""
+    from torch._inductor import lowering
+
+    products = {getattr(torch.ops.aten, n).default for n in LIBRARY_PRODUCTS}
+    found = set()
+    for node in graph.nodes:
+        t = node.target
+        if node.op != "call_function" or not isinstance(t, torch._ops.OpOverload):
+            continue
+        if t in products or t in lowering.fallbacks or \
+                (t not in lowering.lowerings and t.overloadpacket not in lowering.lowerings):
+            found.add(str(t))
+    return sorted(found)
+
+
+def library_products(fn, args: tuple) -> list[str]:
+    """The matrix products (LIBRARY_PRODUCTS) that ``fn(*args)`` calls, run once eagerly in the
+    traced forms (rnnctl.ops.traced_forms: the code paths torch.compile traces), on copies of
+    the tensors in ``args`` and under a dispatch mode that notes each ATen op: the replay's
+    check before compiling (tens of milliseconds for one iteration; tracing for inductor's own
+    check, library_check, takes seconds, for the Panda some ten). ``fn`` must not change what
+    it closes over (the scan's body does not: the scan requires it)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from .. import ops
+
+    names, found = set(LIBRARY_PRODUCTS), set()
+
+    class Noted(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, a=(), kw=None):
+            if func.overloadpacket.__name__ in names:
+                found.add(str(func))
+            return func(*a, **(kw or {}))
+
+    def copied(x):
+        if isinstance(x, Tensor):
+            return x.clone()
+        if isinstance(x, (tuple, list)):
+            return type(x)(copied(y) for y in x)
+        return x
+
+    args = copied(args)
+    with torch.no_grad(), ops.traced_forms(), Noted():
+        fn(*args)
+    return sorted(found)
+
+
+def library_check():
+    """inductor's last post-grad pass for the replay's iteration (``post_grad_custom_post_pass``):
+    raises ReplayError where the graph has library_ops, before inductor generates and GCC
+    builds any code (for the Panda, whose rigid-body products are batched matrix products, that
+    is most of the one-iteration compile). The wrapper's check stays the last word."""
+    from torch._inductor.custom_graph_pass import CustomGraphPass
+
+    class LibraryCheck(CustomGraphPass):
+        def __call__(self, graph) -> None:
+            found = library_ops(graph)
+            if found:
+                raise ReplayError(f"the step has library calls ({', '.join(found[:3])}"
+                                  f"{', ...' if len(found) > 3 else ''}), which the replay cannot make")
+
+        def uuid(self) -> str:  # (inductor's cache key: the check's own source)
+            import inspect
+
+            return hashlib.sha256((inspect.getsource(library_ops) + ",".join(LIBRARY_PRODUCTS)).encode()).hexdigest()
+
+    return LibraryCheck()
+
+
 def wrapper_of(program, args: tuple) -> Wrapper:
     """The inductor Python wrapper that runs when ``program(*args)`` is called (the program is
     called once, under a spy on inductor's compiled graph), checked once for what a replay
@@ -95,10 +172,11 @@ def wrapper_of(program, args: tuple) -> Wrapper:
     or the wrapper cannot be replayed."""
     from torch._inductor.output_code import CompiledFxGraph
 
-    seen, original = [], CompiledFxGraph.__call__
+    seen, original, me = [], CompiledFxGraph.__call__, threading.get_ident()
 
-    def spy(self, inputs):
-        seen.append(self)
+    def spy(self, inputs):  # (another thread's graphs pass unnoted)
+        if threading.get_ident() == me:
+            seen.append(self)
         return original(self, inputs)
 
     with _record_lock:
@@ -177,16 +255,20 @@ class Tape:
             raise ReplayError(f"the wrapper's kernels {missing[:2]} are not compiled")
         originals = {"empty_strided_cpu": wrapper["empty_strided_cpu"], **{n: wrapper[n] for n in kernels}}
 
+        me = threading.get_ident()  # (another thread running the same program is not recorded)
+
         def allocate(size, stride, dtype):
             t = originals["empty_strided_cpu"](size, stride, dtype)
-            allocs.append(t)
+            if threading.get_ident() == me:
+                allocs.append(t)
             return t
 
         def recorder(name):
             fn = originals[name]
 
             def call(*a):
-                calls.append((name, a))
+                if threading.get_ident() == me:
+                    calls.append((name, a))
                 return fn(*a)
 
             return call

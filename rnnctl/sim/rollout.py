@@ -27,7 +27,7 @@ from .compiled import Stepper, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
-from .scan import check_unroll, default_chunk, make_scan
+from .scan import check_replay, check_unroll, default_chunk, make_scan
 from .trajectory import Trajectory
 
 SIGNALS = ("theta", "theta_d", "e", "tau0", "tauc", "y_hat", "r", "d", "alpha", "guard_count", "theta_meas")
@@ -57,6 +57,9 @@ class RolloutResult:
     scan_chunk: the scan's rollouts per call of its compiled program (the batch when it
         ran in one piece; with chunks, their size, at most the scan_chunk asked for); None
         without the scan.
+    scan_replayed: whether the scan's blocks were replayed (``scan_replay``; False without the
+        scan); scan_replay_refused: why not, where the replay was asked for (True or "auto") and
+        refused (None otherwise).
     """
 
     times: Tensor
@@ -74,6 +77,8 @@ class RolloutResult:
     threads: int = 1
     scan_chunk: int | None = None
     compile_steps: int = 0
+    scan_replayed: bool = False
+    scan_replay_refused: str | None = None
 
 
 class _Recorder:
@@ -163,7 +168,7 @@ def simulate(
     scan_chunk: int | None = None,
     scan_unroll: int | None = None,
     scan_package: bool = False,
-    scan_replay: bool = False,
+    scan_replay: bool | str = "auto",
     concurrent_jobs: int = 1,
     **loop_options,
 ) -> RolloutResult:
@@ -221,10 +226,13 @@ def simulate(
             torch.compile's trace; each package is checked against the eager scan on its first
             block). Only with the scan; False (default): torch.compile's program.
         scan_replay: run the scan's blocks as the recorded kernels of one compiled iteration,
-            called from a C++ loop with fixed buffers (rnnctl.sim.replay, experimental: much
-            faster at small batches; checked against the compiled iteration on the first
-            block, the compiled scan where it cannot be replayed). Only with the scan (and
-            after scan_package's program, where that loads).
+            called from a C++ loop with fixed buffers (rnnctl.sim.replay: much faster at small
+            batches; checked against the compiled iteration on the first block, the compiled
+            scan where it cannot be replayed, after one line on stderr). "auto" (default): so,
+            where the step has no matrix products (the biped; the rigid-body robots have them:
+            they run the compiled scan without a word); True: try it in any case; False: the
+            compiled scan. Only with the scan (and after scan_package's program, where that
+            loads).
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
@@ -236,8 +244,7 @@ def simulate(
     scan_unroll = check_unroll(scan_unroll)
     if not isinstance(scan_package, bool):
         raise ValueError(f"scan_package must be True or False, got {scan_package!r}")
-    if not isinstance(scan_replay, bool):
-        raise ValueError(f"scan_replay must be True or False, got {scan_replay!r}")
+    check_replay(scan_replay)
     if threads is not None and not (threads == "auto" or str(threads).isdigit()):
         raise ValueError(f"threads must be 'auto', an integer >= 0 (0: all cores) or None, got {threads!r}")
     if not isinstance(record_every, int) or record_every < 1:
@@ -279,7 +286,7 @@ def simulate(
     scan_chunk = default_chunk(loop.model.dtype) if scan_chunk is None else scan_chunk
     k0 = int(start_state.get("k", 0)) if isinstance(start_state, dict) else 0
     plan = plan_run(compile, threads, B, max(1, steps - k0), loop.model.device.type, loop.model, scan_chunk,
-                    concurrent_jobs, mujoco=loop.plant is not None, unroll=scan_unroll)
+                    concurrent_jobs, mujoco=loop.plant is not None, unroll=scan_unroll, replay=scan_replay)
     caller_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(plan.eager_threads)
@@ -293,7 +300,7 @@ def simulate(
 
 def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_tol, progress, checkpoint_every,
            on_checkpoint, start_state, compile, record_dtype, plan, scan_chunk, scan_unroll,
-           scan_package=False, scan_replay=False) -> RolloutResult:
+           scan_package=False, scan_replay="auto") -> RolloutResult:
     """simulate's loop over the steps, with the eager thread count set; plan: plan_run's."""
     B, n, dt, compensator = loop.batch, loop.n, loop.dt, loop.compensator
     fk = loop.fk
@@ -381,7 +388,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
     return RolloutResult(times, rec.buf, diverged, state.div_step, per, guard, wall, state, dt, record_every,
                          compiled, compile_s, scan.workers if scan is not None else torch.get_num_threads(),
                          scan.chunk if scan is not None else None,
-                         int(step.compiled) + (scan.block if scan is not None and scan.warm else 0))
+                         int(step.compiled) + (scan.block if scan is not None and scan.warm else 0),
+                         scan is not None and scan.replaying, scan.replay_refused if scan is not None else None)
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

@@ -265,9 +265,17 @@ def check_unroll(unroll, block: int = SCAN_BLOCK) -> int:
     return unroll
 
 
+def check_replay(replay) -> bool | str:
+    """sim.scan_replay's value: True, False or "auto" (the replay where the step has no matrix
+    products; rnnctl.sim.replay); ValueError otherwise."""
+    if isinstance(replay, bool) or replay == "auto":
+        return replay
+    raise ValueError(f"scan_replay must be true, false or 'auto', got {replay!r}")
+
+
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
               workers: int = 1, unroll: int | None = None, package: bool = False,
-              replay: bool = False) -> "ScanBlock | None":
+              replay: bool | str = False) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -303,17 +311,20 @@ class ScanBlock:
     is an argument of it, not a constant: one compile); the last chunk is padded with copies
     of its last rollout, whose results are dropped. workers: threads taking the chunks in turn
     (inductor's kernels release the GIL), each kernel on one intra-op thread. unroll: steps per
-    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL). replay: run the
-    blocks after the first as the recorded kernels of one compiled iteration (rnnctl.sim.replay;
-    ``replay`` is then chunk 0's Tape; the compiled scan where the iteration cannot be
-    replayed, after one line on stderr). package: take the
+    iteration of the scan's loop, a divisor of ``block`` (None: SCAN_UNROLL). replay: True or
+    "auto": run the blocks after the first as the recorded kernels of one compiled iteration
+    (rnnctl.sim.replay; ``replay`` is then chunk 0's Tape), and the compiled scan where the
+    iteration cannot be replayed (``replay_refused`` says why), after one line on stderr; under
+    "auto" without that line where the check before compiling refuses it (matrix products in the
+    step, as the rigid-body model's: rnnctl.sim.replay.library_products). package: take the
     compiled program from an AOTInductor package kept on disk (rnnctl.sim.package), built there
     the first time; ``package`` is then its ScanPackage (``loaded``: it came from the disk;
     ``built``: this call made it), and None where torch.compile's program runs.
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
-                 workers: int = 1, unroll: int | None = None, package: bool = False, replay: bool = False):
+                 workers: int = 1, unroll: int | None = None, package: bool = False,
+                 replay: bool | str = False):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
@@ -333,7 +344,8 @@ class ScanBlock:
         self._want_package, self.package, self._program = bool(package), None, None
         # replay: the block as the recorded kernels of one compiled iteration (rnnctl.sim.replay);
         # ``replay`` is then its Tape, ``_replays`` each chunk's Replay
-        self._want_replay, self.replay, self._replays = bool(replay), None, []
+        self._want_replay, self.replay, self._replays = check_replay(replay), None, []
+        self.replay_refused: str | None = None
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
@@ -497,21 +509,34 @@ class ScanBlock:
         bit; return that run's outputs (chunk 0's of this block). None (after one line on
         stderr) where the iteration cannot be replayed: the compiled scan runs instead."""
         from .compiled import warn
-        from .replay import Replay, ReplayError, Tape, library, wrapper_of
+        from .replay import Replay, ReplayError, Tape, library, library_check, library_products, wrapper_of
 
+        quiet = self._want_replay == "auto"  # (a refusal before compiling costs nothing: no word)
         if self.loop.model.device.type != "cpu":
-            warn(f"sim.scan_replay: the replay runs on the CPU, the run is on {self.loop.model.device}; "
-                 f"running the compiled scan instead")
+            self.replay_refused = f"the replay runs on the CPU, the run is on {self.loop.model.device}"
+            if not quiet:
+                warn(f"sim.scan_replay: {self.replay_refused}; running the compiled scan instead")
             return None
         _, sub, _, consts = self._parts[0]
         args = self._chunk_args(0, block_args)
-        state_t, comp_t, fixed_t, ks, rows = args
+        state_t = args[0]
+        one = self._first_iteration(block_args)
+        try:
+            products = library_products(self._run_eager, one)  # (tens of ms: before any compile)
+        except Exception:  # (the compile below meets the same failure, and says so)
+            products = []
+        if products:
+            self.replay_refused = (f"the step has matrix products ({', '.join(products)}), which inductor leaves "
+                                   f"to a library and the replay cannot call")
+            if not quiet:
+                warn(f"sim.scan_replay: no replay ({self.replay_refused}); running the compiled scan instead")
+            return None
         try:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
-                _fresh_function(self._run_eager), fullgraph=True, dynamic=False))
-            one = (sub, consts, state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone())
+                _fresh_function(self._run_eager), fullgraph=True, dynamic=False,
+                options={"post_grad_custom_post_pass": library_check()}))
             with parallel_cpp_build():
                 program(*one)  # (compiles, or takes the shared program)
             wrapper = wrapper_of(program, one)
@@ -535,7 +560,8 @@ class ScanBlock:
             tape = replays[0].tape
         except Exception as exc:  # ReplayError, or torch.compile's and the loop library's many failures
             msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-            warn(f"sim.scan_replay: no replay ({type(exc).__name__}: {msg}); running the compiled scan instead")
+            self.replay_refused = f"{type(exc).__name__}: {msg}"
+            warn(f"sim.scan_replay: no replay ({self.replay_refused}); running the compiled scan instead")
             return None
         self.replay, self._replays = tape, replays
         return want
@@ -571,6 +597,24 @@ class ScanBlock:
             idx = idx.to(loop.model.device)
             parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
         return parts
+
+    def matrix_products(self, s: LoopState) -> list[str]:
+        """The matrix products (ATen ops) one iteration of the body calls from state ``s``: what
+        refuses the replay before anything compiles (rnnctl.sim.replay.library_products)."""
+        from .replay import library_products
+
+        return library_products(self._run_eager, self._first_iteration(self._block_args(s, s.k, self.unroll)))
+
+    def _first_iteration(self, block_args: tuple) -> tuple:
+        """The body's arguments for the first iteration of chunk 0's block."""
+        _, sub, _, consts = self._parts[0]
+        state_t, comp_t, fixed_t, ks, rows = self._chunk_args(0, block_args)
+        return sub, consts, state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone()
+
+    @property
+    def replaying(self) -> bool:
+        """Whether the blocks run replayed (rnnctl.sim.replay): from the first block's end on."""
+        return bool(self._replays)
 
     def steps_from(self, k: int, bound: int) -> int:
         """How many steps the next call from step k runs without passing ``bound`` (a
