@@ -115,7 +115,7 @@ def fit(records: list[dict]) -> dict:
     return out
 
 
-def markdown(records: list[dict]) -> str:
+def markdown(records: list[dict], note: str | None = None) -> str:
     from rnnctl.sim import compiled
 
     f = fit(records)
@@ -130,6 +130,7 @@ def markdown(records: list[dict]) -> str:
              f"{max(len(v[1]) for v in medians(records).values())} run(s) of the measurements. The constants are "
              "`rnnctl.sim.compiled`'s (rounded from this fit); `sim.compile=auto` compiles where the estimated "
              f"saving is at least {compiled.AUTO_MARGIN:g} cold compiles (`choose_mode`).", "",
+             *([note, ""] if note else []),
              "| mode | a (us a step) | b (us a rollout-step) | past L2 (us a rollout-step) | in the code |",
              "|---|---|---|---|---|"]
     for mode in ("eager", "step", "scan", "replay"):
@@ -167,6 +168,7 @@ def main(argv=None) -> int:
     p.add_argument("--what", nargs="+", choices=list(MODE), help="measure only these rows (default: all)")
     p.add_argument("--from-json", type=Path, nargs="+", help="fit these measurements (one or more runs' files; "
                    "the median over the runs) instead of measuring")
+    p.add_argument("--note", help="a paragraph for the table's head (where and when the measurements were made)")
     p.add_argument("--write", action="store_true",
                    help="write outputs/reference/auto_costs.md (and the measurements beside it)")
     a = p.parse_args(argv)
@@ -176,7 +178,7 @@ def main(argv=None) -> int:
         records = measure(a)
     if a.json:
         return 0
-    text = markdown(records)
+    text = markdown(records, a.note)
     print(text)
     if a.write:
         out = write_reference("auto_costs.md", text, records)

@@ -45,28 +45,31 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     """Case 2 with a noisy sensor, in chunks of 3 on two threads (each chunk its own tape: its
     kernels read its own loop's tensors), checkpoints every 100 steps; the replay runs the
     blocks after the first (which the compiled iteration runs, and checks the replay against)
-    and the tail of 50 steps, which the compiled scan would step eagerly."""
+    and the tail of 50 steps, which the compiled scan would step eagerly. Two steps an
+    iteration (sim.scan_unroll=2: each call advances the steps and reference rows by two a
+    replayed iteration; one step an iteration: the PD-only test below)."""
     eager = run(False)
     saved = {}
-    replayed = run("scan", scan_replay=True, checkpoint_every=100, scan_chunk=3, threads=2,
-                   on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    kw = dict(scan_chunk=3, threads=2, scan_unroll=2)
+    replayed = run("scan", scan_replay=True, checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st),
+                   **kw)
     assert replayed.compiled and replayed.compile_steps == SCAN_BLOCK
-    # two chunks (5 = 3 + 2, padded): the check's replays (each chunk's first step, chunk 0's
-    # first block), chunk 1's first block, then both chunks from step 100 to 200 and 200 to 250
+    # two chunks (5 = 3 + 2, padded): the check's replays (each chunk's first iteration, chunk
+    # 0's first block), chunk 1's first block, then both chunks from step 100 to 200 and 200 to 250
     assert replays_run["calls"] == 2 + 1 + 1 + 2 * 2
-    assert replays_run["steps"] == 2 * 1 + SCAN_BLOCK + SCAN_BLOCK + 2 * (100 + 50)
+    assert replays_run["steps"] == 2 * 2 + SCAN_BLOCK + SCAN_BLOCK + 2 * (100 + 50)
     assert_scan_matches_eager(eager, replayed)
     # the two chunks took their buffers from one Buffers: at most a pair a thread
     assert len(replays_run["buffers"]) == 1 and 1 <= len(replays_run["buffers"][0]._free) <= 2
     # resumed at step 100: the same steps, the same bits (a replayed step does not depend on
     # where its call began)
-    resumed = run("scan", scan_replay=True, checkpoint_every=100, scan_chunk=3, threads=2, start_state=saved[100])
+    resumed = run("scan", scan_replay=True, checkpoint_every=100, start_state=saved[100], **kw)
     for name, v in replayed.signals.items():
         assert torch.equal(v, resumed.signals[name]), name
     assert replayed.metrics == resumed.metrics
     # without checkpoints the rest of the run (150 steps) is one call of each chunk
     before = replays_run["calls"]
-    whole = run("scan", scan_replay="auto", scan_chunk=3, threads=2)  # (simulate's default: the biped replays)
+    whole = run("scan", scan_replay="auto", **kw)  # (simulate's default: the biped replays)
     assert replays_run["calls"] - before == 2 + 1 + 1 + 2
     assert whole.scan_replayed and whole.scan_replay_refused is None
     assert_scan_matches_eager(eager, whole)
