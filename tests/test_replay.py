@@ -41,13 +41,15 @@ def replays_run(monkeypatch):
 
 @pytest.mark.slow  # compiles one iteration of the body (about 30 s with an empty inductor cache)
 @needs_compiler
-def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_one(replays_run):
+def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_one(replays_run, monkeypatch):
     """Case 2 with a noisy sensor, in chunks of 3 on two threads (each chunk its own tape: its
     kernels read its own loop's tensors), checkpoints every 100 steps; the replay runs the
     blocks after the first (which the compiled iteration runs, and checks the replay against)
     and the tail of 50 steps, which the compiled scan would step eagerly. Two steps an
     iteration (sim.scan_unroll=2: each call advances the steps and reference rows by two a
-    replayed iteration; one step an iteration: the PD-only test below)."""
+    replayed iteration; one step an iteration: the PD-only test below). Every run compiles its
+    iteration here (no tapes from disk: the PD-only test below loads them)."""
+    monkeypatch.setattr(scan_module, "REPLAY_TAPES", False)
     eager = run(False)
     saved = {}
     kw = dict(scan_chunk=3, threads=2, scan_unroll=2)
@@ -77,9 +79,16 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
 
 @pytest.mark.slow
 @needs_compiler
-def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, replays_run):
-    """No compensator: only the loop's state is carried. A replay refused (here: a tape that
-    cannot be recorded) says so in one line and runs the compiled scan, with the same results."""
+def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, replays_run, tmp_path):
+    """No compensator: only the loop's state is carried. The first run keeps its tape on disk
+    (in an empty rnnctl cache), the second replays from it (nothing traced or compiled) with the
+    same bits; a stored tape that fails (another format; one whose first block misses eager) is
+    said in one line, removed, and the iteration compiled and kept again. A replay refused (here:
+    a tape that cannot be recorded) says so in one line and runs the compiled scan, with the
+    same results."""
+    from rnnctl.sim import package
+
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
     model, ctl = biped_and_pd()
     kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)  # (test_scan's: its program)
     eager = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
@@ -89,6 +98,38 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     assert (eager.signals["theta"] - replayed.signals["theta"]).abs().max() < 1e-12
     assert (eager.signals["d"] - replayed.signals["d"]).abs().max() < 1e-9
     assert torch.equal(eager.diverged_step, replayed.diverged_step)
+    (stored,) = (tmp_path / "replay-tapes").iterdir()
+    assert not replayed.scan_replay_loaded and (stored / "tape.json").exists() and (stored / "k0.so").exists()
+
+    def again() -> "RolloutResult":
+        return simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
+                        scan_replay=True, **kw)
+
+    from torch._dynamo.utils import counters
+
+    graphs, steps = counters["stats"]["unique_graphs"], replays_run["steps"]
+    loaded = again()
+    assert loaded.scan_replay_loaded and loaded.scan_replayed and counters["stats"]["unique_graphs"] == graphs
+    assert replays_run["steps"] - steps == SCAN_BLOCK + 220  # the first block replayed (and checked), the rest
+    for name, v in replayed.signals.items():
+        assert torch.equal(v, loaded.signals[name]), name
+    assert loaded.metrics == replayed.metrics
+    good = (stored / "tape.json").read_text()
+    (stored / "tape.json").write_text(good.replace('"format": 1', '"format": 0'))
+    capsys.readouterr()
+    redone = again()
+    assert "sim.scan_replay: the stored tape failed (ReplayError: the stored tape is of format 0, not 1); " \
+           "removing it and compiling the iteration again" in capsys.readouterr().err
+    assert not redone.scan_replay_loaded and redone.scan_replayed and (stored / "tape.json").read_text() == good
+    assert torch.equal(redone.signals["theta"], replayed.signals["theta"])
+    real_agree = package.agree
+    monkeypatch.setattr(package, "agree", lambda got, want: 0.5)  # (as a foreign tape's block would miss)
+    missed = again()
+    assert "the stored tape failed (ReplayError: its first block missed the eager body by 0.5 past the " \
+           "tolerance)" in capsys.readouterr().err
+    assert not missed.scan_replay_loaded and torch.equal(missed.signals["theta"], replayed.signals["theta"])
+    monkeypatch.setattr(package, "agree", real_agree)
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path / "none"))  # (the refusal below: compiled, not loaded)
 
     def refuse(*a, **k):
         raise ReplayError("a stand-in refusal")

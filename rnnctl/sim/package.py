@@ -46,6 +46,7 @@ import threading
 import types
 import zipfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -64,6 +65,8 @@ AOTI_OPTIONS: dict = {}
 _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 # rnnctl modules whose module-level values are run-time state, not read by a trace
 _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package")
+# and module-level run-time state elsewhere (a library once loaded, the programs of this process)
+_STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS")
 _source_digest: str | None = None
 # key -> why: the configurations whose package failed to build or to pass its check in this
 # process (rnnctl.sim.scan.ScanBlock goes to torch.compile for them at once, not after another try)
@@ -244,7 +247,7 @@ def module_values() -> list[str]:
         if name in _STATEFUL_MODULES or sys.modules[name] is None:
             continue
         for k, v in sorted(vars(sys.modules[name]).items()):
-            if k.startswith("__"):
+            if k.startswith("__") or f"{name}.{k}" in _STATEFUL_NAMES:
                 continue
             if isinstance(v, _SIMPLE) or (isinstance(v, (tuple, frozenset)) and all(isinstance(x, _SIMPLE) for x in v)):
                 out.append(f"{name}.{k}={v!r}")
@@ -323,6 +326,37 @@ def loop_block(run, loop, consts, places: list, tensors: tuple) -> torch.nn.Modu
     return Block()
 
 
+class Configuration(NamedTuple):
+    """A block configuration's key (None where it has none: ``why`` says why), the lines it
+    is the digest of, and per chunk the loop's distinct tensors with their places (describe's)."""
+
+    key: str | None
+    why: str | None
+    lines: list[str]
+    places: list[list]
+
+
+def configuration(parts: list, settings: list[str]) -> Configuration:
+    """The key of a block's configuration, from ``(loop, consts, args)`` per chunk (args: the
+    chunk's block arguments) and the block's own ``settings`` lines: describe's lines of every
+    chunk (which must agree: one program serves them all), the arguments' layouts, and the
+    environment."""
+    described, per_chunk = [], []
+    try:
+        for sub, consts, args in parts:
+            flat = tuple(torch.utils._pytree.tree_leaves(args))
+            lines, places = describe({"loop": sub, "consts": consts}, flat)
+            lines += [f"args={[(tuple(t.shape), t.stride(), str(t.dtype), str(t.device)) for t in flat]}"]
+            described.append(lines)
+            per_chunk.append(places)
+    except Unkeyable as exc:
+        return Configuration(None, f"cannot key the configuration ({exc})", [], per_chunk)
+    if any(d != described[0] for d in described[1:]):
+        return Configuration(None, "the chunks differ in structure", [], per_chunk)
+    lines = settings + described[0] + environment()
+    return Configuration(digest(lines), None, lines, per_chunk)
+
+
 class ScanPackage:
     """The package of one ScanBlock configuration: ``ScanPackage(run, run_eager, parts, settings, outputs)``.
 
@@ -341,27 +375,13 @@ class ScanPackage:
 
     def __init__(self, run, run_eager, parts: list, settings: list[str], outputs: tuple[int, int, int],
                  workers: int = 1):
-        self.run, self.run_eager, self.workers, self.key, self.why = run, run_eager, workers, None, None
+        self.run, self.run_eager, self.workers = run, run_eager, workers
         self.outputs = outputs
         self.loaded = self.built = False
-        self.places: list[list] = []  # per chunk: (tensor, its places) per loop tensor
-        described = []
-        try:
-            for sub, consts, args in parts:
-                flat = tuple(torch.utils._pytree.tree_leaves(args))
-                lines, places = describe({"loop": sub, "consts": consts}, flat)
-                lines += [f"args={[(tuple(t.shape), t.stride(), str(t.dtype), str(t.device)) for t in flat]}"]
-                described.append(lines)
-                self.places.append(places)
-        except Unkeyable as exc:
-            self.why = f"cannot key the configuration ({exc})"
-            return
-        if any(d != described[0] for d in described[1:]):
-            self.why = "the chunks differ in structure"
-            return
-        self.lines = settings + described[0] + environment()
-        self.key = digest(self.lines)
-        self.path = package_dir() / f"scan-{self.key}.so"
+        conf = configuration(parts, settings)
+        self.key, self.why, self.lines, self.places = conf.key, conf.why, conf.lines, conf.places
+        if self.key is not None:
+            self.path = package_dir() / f"scan-{self.key}.so"
 
     def program(self, sub, consts, args) -> tuple:
         """(program, first chunk's outputs): the package, loaded or built, and checked on chunk

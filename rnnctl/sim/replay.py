@@ -302,6 +302,7 @@ class Tape:
         self.consts: list[Tensor] = []
         self.slots: list[Slot] = []
         self.fns, self.arity = [], []
+        self.files: list[str] = []  # each call's kernel library (what store copies)
         for name, a in calls:
             types = kernels[name]
             if len(a) != len(types) or len(a) > max_args:
@@ -318,6 +319,7 @@ class Tape:
             if so is None:
                 raise ReplayError("a kernel's library is not known")
             self.fns.append(ctypes.cast(ctypes.CDLL(so).kernel, ctypes.c_void_p).value)
+            self.files.append(so)
             self.arity.append(len(a))
         carried = list(out_state) + list(out_comp)
         self.out_slots = [slot(t, []) for t in carried]
@@ -335,6 +337,123 @@ class Tape:
         self.const_versions = [c._version for c in self.consts]
         self.n_state = n_state
         self.recorded = out
+
+
+    @classmethod
+    def restored(cls, data: dict, tensors: list[Tensor], fns: list[int]) -> "Tape":
+        """A tape as :func:`store` wrote it (``data``), for a chunk whose loop tensors (in
+        package.describe's order) are ``tensors``, its kernels at the addresses ``fns``."""
+        tape = cls.__new__(cls)
+        consts = data["consts"]  # per recorded constant: (loop tensor, byte offset from its first element)
+        used = sorted({g for g, _ in consts})  # the loop tensors the kernels read, as the tape's constants
+        at = {g: i for i, g in enumerate(used)}
+        slots = []
+        for kind, index, offset in data["slots"]:
+            if kind == "const":
+                g, extra = consts[index]
+                index, offset = at[g], offset + extra
+            slots.append(Slot(kind, index, offset))
+        tape.consts = [tensors[g] for g in used]
+        tape.slots, tape.fns, tape.arity, tape.files = slots, list(fns), list(data["arity"]), []
+        tape.out_slots = [Slot(*s) for s in data["out_slots"]]
+        tape.sig_slots = [Slot(*s) for s in data["sig_slots"]]
+        tape.out_like = [(torch.Size(sz), tuple(st), _dtype(dt)) for sz, st, dt in data["out_like"]]
+        tape.sig_like = [(torch.Size(sz), _dtype(dt), nb) for sz, dt, nb in data["sig_like"]]
+        tape.allocs = [(torch.Size(sz), tuple(st), _dtype(dt)) for sz, st, dt in data["allocs"]]
+        tape.const_versions = [c._version for c in tape.consts]
+        tape.n_state, tape.recorded = data["n_state"], None
+        return tape
+
+
+# What a stored tape holds (bump when that changes): tape.json, the kernels' libraries k<i>.so.
+TAPE_FORMAT = 1
+
+
+def tape_dir(key: str) -> Path:
+    """Where the tape of the configuration ``key`` is kept: replay-tapes/<key>/ in rnnctl's
+    cache (rnnctl.sim.pool.cache_dir, inside inductor's: an empty inductor cache has none)."""
+    from .pool import cache_dir
+
+    return cache_dir() / "replay-tapes" / key
+
+
+def store(tape: Tape, tensors: list[Tensor], key: str, lines: list[str]) -> Path:
+    """Keep chunk 0's ``tape`` on disk under ``key`` (rnnctl.sim.package.configuration's),
+    with copies of its kernels' libraries, so that a later process replays the configuration
+    without tracing or compiling it (:func:`load`). tensors: the chunk's loop tensors (in
+    describe's order); every tensor a kernel reads that is no argument of the block must be one
+    of them (its place is stored, not its values), else ReplayError. Written aside and renamed:
+    a process never sees half a tape."""
+    import json
+    import os
+    import shutil
+    import tempfile
+
+    consts = []
+    for c in tape.consts:
+        at = c.untyped_storage().data_ptr()
+        g = next((i for i, t in enumerate(tensors) if t.untyped_storage().data_ptr() == at), None)
+        if g is None:
+            raise ReplayError("a kernel reads a tensor that is not the loop's (it cannot be stored)")
+        consts.append((g, c.data_ptr() - tensors[g].data_ptr()))
+    files = list(dict.fromkeys(tape.files))
+    data = {"format": TAPE_FORMAT, "consts": consts, "arity": tape.arity, "n_state": tape.n_state,
+            "slots": [(x.kind, x.index, x.offset) for x in tape.slots],
+            "file_of": [files.index(f) for f in tape.files], "files": len(files),
+            "out_slots": [(x.kind, x.index, x.offset) for x in tape.out_slots],
+            "sig_slots": [(x.kind, x.index, x.offset) for x in tape.sig_slots],
+            "out_like": [(list(sz), list(st), str(dt)) for sz, st, dt in tape.out_like],
+            "sig_like": [(list(sz), str(dt), nb) for sz, dt, nb in tape.sig_like],
+            "allocs": [(list(sz), list(st), str(dt)) for sz, st, dt in tape.allocs]}
+    final = tape_dir(key)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=".new-"))
+    try:
+        for i, f in enumerate(files):
+            shutil.copyfile(f, tmp / f"k{i}.so")
+        (tmp / "about.txt").write_text("\n".join(lines) + "\n")  # what it was keyed by, for a person
+        (tmp / "tape.json").write_text(json.dumps(data))
+        try:
+            os.rename(tmp, final)
+        except OSError:  # another process stored it meanwhile (or a stale one is there: load checks it)
+            pass
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def load(key: str, chunks: list[list[Tensor]]) -> list[Tape] | None:
+    """The stored tape of ``key`` (:func:`store`) for each chunk (its loop tensors, in
+    describe's order), or None where none is stored. Raises ReplayError (or OSError) where the
+    stored one is of another format or does not fit the chunks."""
+    import json
+
+    from .package import _open_library
+
+    d = tape_dir(key)
+    if not (d / "tape.json").exists():
+        return None
+    data = json.loads((d / "tape.json").read_text())
+    if data.get("format") != TAPE_FORMAT:
+        raise ReplayError(f"the stored tape is of format {data.get('format')}, not {TAPE_FORMAT}")
+    libs = [_open_library(d / f"k{i}.so") for i in range(data["files"])]
+    fns = [ctypes.cast(libs[f].kernel, ctypes.c_void_p).value for f in data["file_of"]]
+    if any(g >= len(t) for t in chunks for g, _ in data["consts"]):
+        raise ReplayError("the stored tape reads loop tensors the chunks do not have")
+    return [Tape.restored(data, tensors, fns) for tensors in chunks]
+
+
+def remove(key: str) -> None:
+    import shutil
+
+    shutil.rmtree(tape_dir(key), ignore_errors=True)
+
+
+def _dtype(name: str) -> torch.dtype:
+    dt = getattr(torch, name.removeprefix("torch."), None)
+    if not isinstance(dt, torch.dtype):
+        raise ReplayError(f"the stored tape names no dtype {name!r}")
+    return dt
 
 
 class Buffers:

@@ -59,7 +59,8 @@ class RolloutResult:
         without the scan.
     scan_replayed: whether the scan's blocks were replayed (``scan_replay``; False without the
         scan); scan_replay_refused: why not, where the replay was asked for (True or "auto") and
-        refused (None otherwise).
+        refused (None otherwise); scan_replay_loaded: the replay came from the tape a run of
+        the same configuration kept on disk (rnnctl.sim.replay.load: nothing traced or compiled).
     """
 
     times: Tensor
@@ -79,6 +80,7 @@ class RolloutResult:
     compile_steps: int = 0
     scan_replayed: bool = False
     scan_replay_refused: str | None = None
+    scan_replay_loaded: bool = False
 
 
 class _Recorder:
@@ -389,7 +391,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                          compiled, compile_s, scan.workers if scan is not None else torch.get_num_threads(),
                          scan.chunk if scan is not None else None,
                          int(step.compiled) + (scan.block if scan is not None and scan.warm else 0),
-                         scan is not None and scan.replaying, scan.replay_refused if scan is not None else None)
+                         scan is not None and scan.replaying, scan.replay_refused if scan is not None else None,
+                         scan is not None and scan.replay_loaded)
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

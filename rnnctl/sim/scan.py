@@ -82,6 +82,10 @@ SCAN_UNROLL = 1
 # batches was allocating them; it pays with two steps an iteration: docs/speed.md); False:
 # torch's allocator.
 SCAN_POOL = True
+# Keep each configuration's replay tape on disk, and replay a later run of it from there
+# without tracing or compiling (rnnctl.sim.replay.store and load; checked against the eager
+# body on its first block). False: every run compiles its iteration (inductor's cache helps).
+REPLAY_TAPES = True
 # The replay's longest call (ScanBlock.steps_from), in rollout-steps: its length is free (no
 # compile depends on it), and longer calls spread the per-call Python over more steps; the
 # stacked signals of a call (about 40 numbers a rollout-step) stay a few MB.
@@ -346,6 +350,8 @@ class ScanBlock:
         # ``replay`` is then its Tape, ``_replays`` each chunk's Replay
         self._want_replay, self.replay, self._replays = check_replay(replay), None, []
         self.replay_refused: str | None = None
+        # the replay's tape from disk (rnnctl.sim.replay.load: no trace, no compile), or kept there
+        self.replay_loaded = self.replay_stored = False
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
@@ -451,12 +457,18 @@ class ScanBlock:
         """make_package, from a block's arguments (_block_args)."""
         from .package import ScanPackage
 
-        settings = [f"block={self.block}", f"unroll={self.unroll}", f"signals={self._sig}",
-                    f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}"]
         outputs = (len(self._names), len(self._carried), len(self._sig))
-        return ScanPackage(self._run, self._run_eager,
-                           [(p[1], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)],
-                           settings, outputs, self.workers)
+        return ScanPackage(self._run, self._run_eager, self._configured_parts(block_args), self._settings(), outputs,
+                           self.workers)
+
+    def _settings(self) -> list[str]:
+        """The block's own settings, as a stored program's key holds them (rnnctl.sim.package)."""
+        return [f"block={self.block}", f"unroll={self.unroll}", f"signals={self._sig}",
+                f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}"]
+
+    def _configured_parts(self, block_args: tuple) -> list:
+        """(loop, constants, block arguments) per chunk: what rnnctl.sim.package keys."""
+        return [(p[1], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)]
 
     @property
     def _fn(self):
@@ -531,6 +543,21 @@ class ScanBlock:
             if not quiet:
                 warn(f"sim.scan_replay: no replay ({self.replay_refused}); running the compiled scan instead")
             return None
+        conf = None
+        if REPLAY_TAPES:
+            try:
+                conf = self._replay_configuration(block_args)
+                out = self._load_replay(conf, block_args) if conf.key is not None else None
+                if out is not None:
+                    return out
+            except Exception as exc:  # a broken or foreign file: compiled and stored again below
+                from .replay import remove
+
+                msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+                warn(f"sim.scan_replay: the stored tape failed ({type(exc).__name__}: {msg}); removing it and "
+                     f"compiling the iteration again")
+                if conf is not None and conf.key is not None:
+                    remove(conf.key)
         try:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
@@ -564,7 +591,53 @@ class ScanBlock:
             warn(f"sim.scan_replay: no replay ({self.replay_refused}); running the compiled scan instead")
             return None
         self.replay, self._replays = tape, replays
+        if conf is not None and conf.key is not None:
+            from .replay import store
+
+            try:
+                store(tape, [t for t, _ in conf.places[0]], conf.key, conf.lines)
+                self.replay_stored = True
+            except Exception as exc:  # (the run goes on replayed; the next one compiles again)
+                msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+                warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {msg})")
         return want
+
+    def _replay_configuration(self, block_args: tuple):
+        """The key of the replay's stored tape (rnnctl.sim.package.configuration): the block's
+        settings, the tape's format and the compile's own check, the loop, the environment."""
+        from .package import configuration
+        from .replay import TAPE_FORMAT, library_check
+
+        return configuration(self._configured_parts(block_args),
+                             [f"replay_tape={TAPE_FORMAT}", f"replay_check={library_check().uuid()}",
+                              *self._settings()])
+
+    def _load_replay(self, conf, block_args: tuple):
+        """Replay the first block from the tape stored under ``conf.key`` and check it against
+        the eager body in the traced forms (rnnctl.sim.package.agree's tolerance: a tape of
+        another configuration misses by orders more); its outputs (chunk 0's), or None where
+        none is stored. Raises where the stored tape fails."""
+        from .. import ops
+        from .package import agree
+        from .replay import Replay, ReplayError, load
+
+        tapes = load(conf.key, [[t for t, _ in places] for places in conf.places])
+        if tapes is None:
+            return None
+        replays, buffers = [], None
+        for tape in tapes:
+            replays.append(Replay(tape, buffers))
+            buffers = replays[0].buffers
+        _, sub, _, consts = self._parts[0]
+        args = self._chunk_args(0, block_args)
+        got = replays[0](args)
+        with torch.no_grad(), ops.traced_forms():
+            want = self._run_eager(sub, consts, *args)
+        excess = agree(got, want)
+        if excess is not None:
+            raise ReplayError(f"its first block missed the eager body by {excess:.3g} past the tolerance")
+        self.replay, self._replays, self.replay_loaded = tapes[0], replays, True
+        return got
 
     @staticmethod
     def _iterate(program, sub, consts, args) -> tuple:
