@@ -44,6 +44,8 @@ def test_every_experiment_composes_and_runs(compose_cfg, tmp_path, experiment, n
     prov = json.loads((tmp_path / "provenance.json").read_text())
     assert prov["torch"] and prov["rnnctl"] and "git_rev" in prov
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "timing.json").is_file()
+    timing = json.loads((tmp_path / "timing.json").read_text())  # (eager: nothing scanned, so nothing replayed)
+    assert timing["compiled"] is False and timing["scan_replayed"] is False and timing["scan_replay_refused"] is None
     assert np.isfinite(summary["objective"]) or experiment == "beta_sweep"
     mses = [np.inf if r["mse"] is None else r["mse"] for r in rows if r["controller"] == "pd_rnn"]
     assert summary["objective"] == np.median(mses)  # for sweepers: robust to a few diverged seeds

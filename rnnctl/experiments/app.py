@@ -111,6 +111,9 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
                                      "plant": cfg.plant.kind,
                                      "torch_threads": res.threads, "compiled": res.compiled,
                                      "compile_s": res.compile_s, "compile_steps": res.compile_steps,
+                                     # the scan's blocks replayed (sim.scan_replay), from a kept tape, or why not
+                                     "scan_replayed": res.scan_replayed, "scan_replay_loaded": res.scan_replay_loaded,
+                                     "scan_replay_refused": res.scan_replay_refused,
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None,
                                      # the same without the compile time and the steps run while compiling
                                      # (= the above when eager)
