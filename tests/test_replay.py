@@ -110,7 +110,8 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     graphs, steps = counters["stats"]["unique_graphs"], replays_run["steps"]
     loaded = again()
     assert loaded.scan_replay_loaded and loaded.scan_replayed and counters["stats"]["unique_graphs"] == graphs
-    assert replays_run["steps"] - steps == SCAN_BLOCK + 220  # the first block replayed (and checked), the rest
+    # the check's first iteration, the first block, the rest
+    assert replays_run["steps"] - steps == 1 + SCAN_BLOCK + 220
     for name, v in replayed.signals.items():
         assert torch.equal(v, loaded.signals[name]), name
     assert loaded.metrics == replayed.metrics
@@ -125,8 +126,8 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     real_agree = package.agree
     monkeypatch.setattr(package, "agree", lambda got, want: 0.5)  # (as a foreign tape's block would miss)
     missed = again()
-    assert "the stored tape failed (ReplayError: its first block missed the eager body by 0.5 past the " \
-           "tolerance)" in capsys.readouterr().err
+    assert "the stored tape failed (ReplayError: chunk 0's first iteration missed the eager body's by 0.5 past " \
+           "the tolerance)" in capsys.readouterr().err
     assert not missed.scan_replay_loaded and torch.equal(missed.signals["theta"], replayed.signals["theta"])
     monkeypatch.setattr(package, "agree", real_agree)
     monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path / "none"))  # (the refusal below: compiled, not loaded)

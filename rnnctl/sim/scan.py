@@ -613,10 +613,12 @@ class ScanBlock:
                               *self._settings()])
 
     def _load_replay(self, conf, block_args: tuple):
-        """Replay the first block from the tape stored under ``conf.key`` and check it against
-        the eager body in the traced forms (rnnctl.sim.package.agree's tolerance: a tape of
-        another configuration misses by orders more); its outputs (chunk 0's), or None where
-        none is stored. Raises where the stored tape fails."""
+        """Replay the first block from the tape stored under ``conf.key``, after checking each
+        chunk's first iteration against the eager body's in the traced forms (within
+        rnnctl.sim.package.agree's tolerance: a tape of another configuration misses by orders
+        more; one iteration, because over a block a chaotic setting, as the paper's beta,
+        amplifies the ulps in which the two differ past it); its outputs (chunk 0's), or None
+        where none is stored. Raises where the stored tape fails."""
         from .. import ops
         from .package import agree
         from .replay import Replay, ReplayError, load
@@ -625,19 +627,22 @@ class ScanBlock:
         if tapes is None:
             return None
         replays, buffers = [], None
-        for tape in tapes:
+        for i, tape in enumerate(tapes):
             replays.append(Replay(tape, buffers))
             buffers = replays[0].buffers
-        _, sub, _, consts = self._parts[0]
-        args = self._chunk_args(0, block_args)
-        got = replays[0](args)
-        with torch.no_grad(), ops.traced_forms():
-            want = self._run_eager(sub, consts, *args)
-        excess = agree(got, want)
-        if excess is not None:
-            raise ReplayError(f"its first block missed the eager body by {excess:.3g} past the tolerance")
+            _, sub, _, consts = self._parts[i]
+            state_t, comp_t, fixed_t, ks, rows = self._chunk_args(i, block_args)
+            one = (state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone())
+            got = replays[i](one)
+            with torch.no_grad(), ops.traced_forms():
+                want = self._run_eager(sub, consts, *one)
+            excess = agree(got, want)
+            if excess is not None:
+                raise ReplayError(f"chunk {i}'s first iteration missed the eager body's by {excess:.3g} past the "
+                                  f"tolerance")
+        out = replays[0](self._chunk_args(0, block_args))
         self.replay, self._replays, self.replay_loaded = tapes[0], replays, True
-        return got
+        return out
 
     @staticmethod
     def _iterate(program, sub, consts, args) -> tuple:
