@@ -57,6 +57,11 @@ PACKAGE_FORMAT = 1  # bump when what a package takes or returns changes
 # NaN where eager has NaN). The compiled programs follow eager to about 1e-15 over a block in
 # float64 (tests/test_scan.py); a package of another configuration misses by orders more.
 AGREE = {torch.float64: (1e-8, 1e-10), torch.float32: (1e-3, 1e-4)}
+# The check compares the first CHECK_STEPS steps' signals (and every output's layout): over a
+# whole block a chaotic setting (the paper's beta, c beta = 1.6) amplifies the ulps in which a
+# compiled program and eager differ past AGREE (docs/speed.md), while a program of another
+# configuration misses from its first steps on.
+CHECK_STEPS = 10
 # Inductor's options for the package: its defaults, the wrapper at -O1. (At -O2, as the torch.compile
 # scan builds its own (rnnctl.sim.compiled.BUILD_OPTIONS), GCC 12 crashes on the wrapper's C++ with
 # line tables (-g1, inductor's default); without them it builds, 2-4 s longer, and ran no faster
@@ -297,6 +302,18 @@ def agree(got, want) -> float | None:
     return None if worst <= 0 else worst
 
 
+def check_excess(got, want, steps: int | None = None) -> float | None:
+    """How far a block's outputs ``((state, carried), signals)`` miss the eager body's
+    (:func:`agree` of the signals of the first ``steps`` steps, default CHECK_STEPS; the
+    signals are stacked by iteration, (K / unroll, unroll, ...)), inf where any output's shape
+    or dtype differs; None where they agree."""
+    steps = CHECK_STEPS if steps is None else steps
+    leaves = [torch.utils._pytree.tree_leaves(out) for out in (got, want)]
+    if [(t.shape, t.dtype) for t in leaves[0]] != [(t.shape, t.dtype) for t in leaves[1]]:
+        return float("inf")
+    return agree(*([y.flatten(0, 1)[:steps] for y in out[1]] for out in (got, want)))
+
+
 def put(places: list, values) -> None:
     """Each group's tensor into its places (the loop's objects, dataclasses frozen or not)."""
     for (_, where), v in zip(places, values):
@@ -423,7 +440,7 @@ class ScanPackage:
         with torch.no_grad(), ops.traced_forms():
             want = self.run_eager(sub, consts, *args)
             got = prog(*args, self.current(0))
-        return got, agree(got, want)
+        return got, check_excess(got, want)
 
     def _build(self, sub, consts, args) -> None:
         from .compiled import parallel_object_builds

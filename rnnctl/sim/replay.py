@@ -1,5 +1,5 @@
 """The scan's block replayed from fixed buffers: inductor's kernels of one iteration, called
-from a C++ loop (``sim.scan_replay``, experimental; issue 18).
+from a C++ loop (``sim.scan_replay``: "auto" by default; issue 18).
 
 Why: at small batches most of a compiled scan's step is not arithmetic but inductor's while
 loop around it (its C++ wrapper makes some 50 buffers and hands on some 80 tensor handles in
@@ -18,6 +18,14 @@ equals the compiled one-iteration program run over the block bit for bit; ScanBl
 that on the first block of each run (each chunk's first step, and chunk 0's block against the
 program's run of it, which is that block's result) and refuses otherwise; tests/test_replay.py
 checks the replay against the eager loop.
+
+Before anything compiles, :func:`library_products` runs one iteration eagerly and looks for
+matrix products (which inductor leaves to a library: the rigid-body robots' step has them);
+under "auto" they refuse the replay without a word. Inside the compile, :func:`library_check`
+refuses any other library call before code is generated. Once checked, chunk 0's tape is kept
+on disk (:func:`store`, keyed as rnnctl.sim.package keys its programs), and a later run of the
+configuration replays from it (:func:`load`) without tracing or compiling, after each chunk's
+first iteration is checked against the eager body's.
 """
 from __future__ import annotations
 
@@ -115,9 +123,9 @@ def library_products(fn, args: tuple) -> list[str]:
     """The matrix products (LIBRARY_PRODUCTS) that ``fn(*args)`` calls, run once eagerly in the
     traced forms (rnnctl.ops.traced_forms: the code paths torch.compile traces), on copies of
     the tensors in ``args`` and under a dispatch mode that notes each ATen op: the replay's
-    check before compiling (tens of milliseconds for one iteration; tracing for inductor's own
-    check, library_check, takes seconds, for the Panda some ten). ``fn`` must not change what
-    it closes over (the scan's body does not: the scan requires it)."""
+    check before compiling, far cheaper than the trace inductor's own check (library_check)
+    needs (docs/speed.md). ``fn`` must not change what it closes over (the scan's body does
+    not: the scan requires it)."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from .. import ops
@@ -337,7 +345,6 @@ class Tape:
         self.const_versions = [c._version for c in self.consts]
         self.n_state = n_state
         self.recorded = out
-
 
     @classmethod
     def restored(cls, data: dict, tensors: list[Tensor], fns: list[int]) -> "Tape":

@@ -83,8 +83,9 @@ SCAN_UNROLL = 1
 # torch's allocator.
 SCAN_POOL = True
 # Keep each configuration's replay tape on disk, and replay a later run of it from there
-# without tracing or compiling (rnnctl.sim.replay.store and load; checked against the eager
-# body on its first block). False: every run compiles its iteration (inductor's cache helps).
+# without tracing or compiling (rnnctl.sim.replay.store and load; each chunk's first iteration
+# checked against the eager body's). False: every run compiles its iteration (inductor's cache
+# helps).
 REPLAY_TAPES = True
 # The replay's longest call (ScanBlock.steps_from), in rollout-steps: its length is free (no
 # compile depends on it), and longer calls spread the per-call Python over more steps; the
@@ -534,7 +535,7 @@ class ScanBlock:
         state_t = args[0]
         one = self._first_iteration(block_args)
         try:
-            products = library_products(self._run_eager, one)  # (tens of ms: before any compile)
+            products = library_products(self._run_eager, one)  # (one eager iteration, before any compile)
         except Exception:  # (the compile below meets the same failure, and says so)
             products = []
         if products:
@@ -547,7 +548,11 @@ class ScanBlock:
         if REPLAY_TAPES:
             try:
                 conf = self._replay_configuration(block_args)
-                out = self._load_replay(conf, block_args) if conf.key is not None else None
+            except Exception:  # (a loop describe did not foresee: no tape, as for an unkeyable one)
+                conf = None
+        if conf is not None and conf.key is not None:
+            try:
+                out = self._load_replay(conf, block_args)
                 if out is not None:
                     return out
             except Exception as exc:  # a broken or foreign file: compiled and stored again below
@@ -556,8 +561,7 @@ class ScanBlock:
                 msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
                 warn(f"sim.scan_replay: the stored tape failed ({type(exc).__name__}: {msg}); removing it and "
                      f"compiling the iteration again")
-                if conf is not None and conf.key is not None:
-                    remove(conf.key)
+                remove(conf.key)
         try:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
