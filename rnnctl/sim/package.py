@@ -29,7 +29,8 @@ on stderr.
 A key that misses something would load a program traced from another configuration; so the
 first block of every loaded or new program is also run by the eager scan body, in the traced
 forms of rnnctl.ops, on the first chunk (a fraction of a second), and a stored program whose
-outputs leave eager's by more than :data:`AGREE`, or that does not load or takes other inputs,
+outputs differ in layout or whose signals leave eager's by more than :data:`AGREE` over the
+first :data:`CHECK_STEPS` steps (:func:`check_excess`), or that does not load or takes other inputs,
 is reported, removed and built again; a new one that fails so raises, and ScanBlock falls back
 to ``torch.compile`` after one line on stderr.
 """
