@@ -196,8 +196,11 @@ def test_once_replaying_a_call_runs_as_many_whole_iterations_as_fit():
         ScanBlock(loop, SCAN_BLOCK)(loop.init_state(), 0, 50)
 
 
-def test_scan_replay_is_true_false_or_auto():
+def test_scan_replay_is_true_false_or_auto(compose_cfg):
     model, ctl = biped_and_pd()
+    # from the command line (Hydra gives the bools to the str field as "True" and "False")
+    assert [compose_cfg(*o).sim.replay_setting() for o in ((), ("sim.scan_replay=true",), ("sim.scan_replay=false",))] \
+        == ["auto", True, False]
     with pytest.raises(ValueError, match="scan_replay must be true, false or 'auto'"):
         simulate(model, ctl, GaitTrajectory(), 10, 1, compile="scan", scan_replay="yes")
     with pytest.raises(ConfigError, match="sim.scan_replay must be auto, true or false"):
