@@ -1,5 +1,11 @@
 """The scan's blocks replayed from fixed buffers (rnnctl.sim.replay, ``sim.scan_replay``)
 against the eager step, the reference (float64), and what the replay refuses."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -77,6 +83,20 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     assert_scan_matches_eager(eager, whole)
 
 
+# The PD-only test's run in a process of its own (float64 by default, as the tests' processes)
+FRESH_RUN = """
+import json, sys, torch
+torch.set_default_dtype(torch.float64)
+from rnnctl import FaultSet, GaitTrajectory, simulate
+from tests.common import biped_and_pd
+model, ctl = biped_and_pd()
+r = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan", scan_replay=True,
+             record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)
+print(json.dumps({"loaded": r.scan_replay_loaded, "dynamo": "torch._dynamo" in sys.modules,
+                  "inductor": "torch._inductor" in sys.modules, "theta": r.signals["theta"].sum().item()}))
+"""
+
+
 @pytest.mark.slow
 @needs_compiler
 def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, replays_run, tmp_path):
@@ -115,6 +135,23 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     for name, v in replayed.signals.items():
         assert torch.equal(v, loaded.signals[name]), name
     assert loaded.metrics == replayed.metrics
+    # a fresh process replays from the tape without importing dynamo or inductor
+    fresh = subprocess.run([sys.executable, "-c", FRESH_RUN], capture_output=True, text=True, timeout=300,
+                           env={**os.environ, "RNNCTL_CACHE_DIR": str(tmp_path)}, cwd=Path(__file__).parents[1])
+    assert fresh.returncode == 0, fresh.stderr[-2000:]
+    got = json.loads(fresh.stdout.strip().splitlines()[-1])
+    assert got == {"loaded": True, "dynamo": False, "inductor": False, "theta": replayed.signals["theta"].sum().item()}
+    # a kept tape needs no C++ compiler; without one and without a tape, the run is eager after one line
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    capsys.readouterr()
+    assert again().scan_replay_loaded and "compiler" not in capsys.readouterr().err
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path / "empty"))
+    bare = again()
+    assert "sim.compile=scan: no usable C++ compiler (g++ not found); running eagerly" in capsys.readouterr().err
+    assert not bare.compiled and torch.equal(bare.diverged_step, eager.diverged_step)
+    assert (bare.signals["theta"] - eager.signals["theta"]).abs().max() == 0
+    monkeypatch.setattr(compiled, "compiler_problem", lambda: None)
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
     good = (stored / "tape.json").read_text()
     (stored / "tape.json").write_text(good.replace('"format": 1', '"format": 0'))
     capsys.readouterr()

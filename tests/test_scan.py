@@ -194,6 +194,8 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1)
     scan = ScanBlock(loop, 8)
     assert prefetched == [1]  # a CPU scan starts inductor's ISA probe as it is set up
+    ScanBlock(loop, 8, replay="auto")
+    assert prefetched == [1]  # (not where a kept replay tape may spare the compile: as one starts)
     with pytest.raises(ValueError, match="passes the run"):
         scan(loop.init_state(), 4)
     with pytest.raises(ValueError, match="block"):
@@ -380,8 +382,10 @@ def test_the_app_says_how_the_scan_cuts_the_batch(compose_cfg, tmp_path, monkeyp
     """sim.compile=scan sim.scan_chunk=2 on 3 rollouts: the header names the chunks and the
     threads taking them (no more than the chunks); without a compiler the run is eager."""
     from rnnctl.experiments.app import run as run_app
+    from rnnctl.sim import scan as scan_module
 
     monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
+    monkeypatch.setattr(scan_module, "REPLAY_TAPES", False)  # (a kept tape would need no compiler: test_replay.py)
     cfg = compose_cfg("sim.compile=scan", "sim.scan_chunk=2", "sweep.seeds=2", "sim.steps=120", "sim.threads=8",
                       "experiment.plots=false", "sim.progress=false")
     run_app(cfg, tmp_path)

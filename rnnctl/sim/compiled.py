@@ -256,12 +256,18 @@ def compiler_problem() -> str | None:
     return None
 
 
-def loop_problem(loop: ClosedLoop) -> str | None:
+class NoCompiler(RuntimeError):
+    """No usable C++ compiler, found as a compile was about to start (the scan checks only then
+    where a replay kept on disk may spare the compile: rnnctl.sim.scan). The message says why."""
+
+
+def loop_problem(loop: ClosedLoop, compiler: bool = True) -> str | None:
     """Why this loop cannot run compiled, as the step or as the scan (the MuJoCo plant, no C++
-    compiler, check_autograd), or None."""
+    compiler, check_autograd), or None. compiler: False to leave the compiler out (checked
+    later)."""
     if loop.plant is not None:
         return "the MuJoCo plant steps outside torch"
-    problem = compiler_problem() if loop.model.device.type == "cpu" else None  # imports inductor: seconds
+    problem = compiler_problem() if compiler and loop.model.device.type == "cpu" else None  # imports inductor
     if problem is None and loop.compensator is not None and loop.compensator.check_autograd:
         problem = "check_autograd reads the sensitivity back every step"
     return problem

@@ -73,6 +73,9 @@ _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package")
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
 _STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS")
+# rnnctl's layers above the loop, which no step reads (the app, its reports): whether a process
+# has imported them must not change a key (a script's run finds the app's package or tape)
+_ABOVE_THE_LOOP = ("rnnctl.experiments", "rnnctl.report")
 _source_digest: str | None = None
 # key -> why: the configurations whose package failed to build or to pass its check in this
 # process (rnnctl.sim.scan.ScanBlock goes to torch.compile for them at once, not after another try)
@@ -250,7 +253,7 @@ def module_values() -> list[str]:
     one since import: SCAN_POOL, a constant a step reads, ...)."""
     out = []
     for name in sorted(m for m in sys.modules if m == "rnnctl" or m.startswith("rnnctl.")):
-        if name in _STATEFUL_MODULES or sys.modules[name] is None:
+        if name in _STATEFUL_MODULES or sys.modules[name] is None or name.startswith(_ABOVE_THE_LOOP):
             continue
         for k, v in sorted(vars(sys.modules[name]).items()):
             if k.startswith("__") or f"{name}.{k}" in _STATEFUL_NAMES:
@@ -262,17 +265,34 @@ def module_values() -> list[str]:
     return out
 
 
-def environment() -> list[str]:
-    """What a package depends on beyond the objects traced: torch and its settings, the CPU."""
+def inductor_overrides() -> list:
+    """Inductor's options that differ from its defaults (less those it writes itself as it
+    builds, _WRITTEN), sorted; [] where inductor is not imported (nothing can have set one but
+    the TORCHINDUCTOR_ variables, which environment() lists). So a key holds inductor's options
+    without importing inductor (a replay from a kept tape needs nothing else of it)."""
+    if "torch._inductor.config" not in sys.modules:
+        return []
     import torch._inductor.config as inductor_config
 
+    items = inductor_config.save_config_portable()
+    entries = getattr(inductor_config, "_config", None)  # (torch's ConfigModule: each option's default)
+    if not isinstance(entries, dict):  # (another torch: all of them)
+        return sorted(((k, v) for k, v in items.items() if k not in _WRITTEN), key=repr)
+    # by value: torch itself sets some to their defaults as it compiles (deterministic=False),
+    # which its own _is_default counts as set
+    return sorted(((k, v) for k, v in items.items() if k not in _WRITTEN and
+                   (k not in entries or v != getattr(entries[k], "default", object()))), key=repr)
+
+
+def environment() -> list[str]:
+    """What a package depends on beyond the objects traced: torch and its settings, the CPU."""
     return [f"format={PACKAGE_FORMAT}", f"rnnctl={source_digest()}", f"torch={torch.__version__}",
             f"python={sys.version_info[:2]}", f"machine={platform.machine()}",
             f"cpu={torch.backends.cpu.get_cpu_capability()}", f"default_dtype={torch.get_default_dtype()}",
             f"threads={torch.get_num_threads()}", f"grad={torch.is_grad_enabled()}",
             f"deterministic={torch.are_deterministic_algorithms_enabled()}",
             f"matmul={torch.get_float32_matmul_precision()}",
-            f"inductor={sorted(((k, v) for k, v in inductor_config.save_config_portable().items() if k not in _WRITTEN), key=repr)!r}",
+            f"inductor_overrides={inductor_overrides()!r}",
             f"aoti_options={sorted(AOTI_OPTIONS.items(), key=repr)!r}",  # this module's values are not in module_values()
             *(f"env {k}={v}" for k, v in sorted(os.environ.items()) if k.startswith(("TORCHINDUCTOR_", "ATEN_CPU"))),
             *module_values()]

@@ -38,9 +38,29 @@ def cache_dir() -> Path:
     directory (so that an empty inductor cache, a machine's first compile, builds it too)."""
     if os.environ.get("RNNCTL_CACHE_DIR"):
         return Path(os.environ["RNNCTL_CACHE_DIR"])
-    from torch._inductor.runtime.cache_dir_utils import cache_dir as inductor_cache_dir
+    return Path(_inductor_cache_dir_utils().cache_dir()) / "rnnctl"
 
-    return Path(inductor_cache_dir()) / "rnnctl"
+
+def _inductor_cache_dir_utils():
+    """Inductor's module that names its cache directory (torch._inductor.runtime.cache_dir_utils),
+    without importing torch._inductor where it is not imported yet: importing any of its
+    modules runs the package's __init__, which imports dynamo (a second or two), and a replay
+    from a kept tape needs nothing else of inductor. That module has no torch dependencies of its
+    own (its own words), so it is loaded from its file; tests/test_replay.py checks the two agree."""
+    import sys
+
+    name = "torch._inductor.runtime.cache_dir_utils"
+    if "torch._inductor" in sys.modules or name in sys.modules:
+        import importlib
+
+        return importlib.import_module(name)
+    import importlib.util
+
+    path = Path(torch.__file__).parent / "_inductor" / "runtime" / "cache_dir_utils.py"
+    spec = importlib.util.spec_from_file_location("rnnctl._inductor_cache_dir_utils", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def build_library(source: Path, target: Path, with_torch: bool = True) -> None:

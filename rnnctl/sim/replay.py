@@ -133,6 +133,12 @@ def library_products(fn, args: tuple) -> list[str]:
     names, found = set(LIBRARY_PRODUCTS), set()
 
     class Noted(TorchDispatchMode):
+        @classmethod
+        def _should_skip_dynamo(cls) -> bool:
+            # (else torch wraps __torch_dispatch__ in torch._disable_dynamo, whose first call
+            # imports dynamo: a second or two a replay from a kept tape does without)
+            return False
+
         def __torch_dispatch__(self, func, types, a=(), kw=None):
             if func.overloadpacket.__name__ in names:
                 found.add(str(func))
@@ -165,12 +171,18 @@ def library_check():
                 raise ReplayError(f"the step has library calls ({', '.join(found[:3])}"
                                   f"{', ...' if len(found) > 3 else ''}), which the replay cannot make")
 
-        def uuid(self) -> str:  # (inductor's cache key: the check's own source)
-            import inspect
-
-            return hashlib.sha256((inspect.getsource(library_ops) + ",".join(LIBRARY_PRODUCTS)).encode()).hexdigest()
+        def uuid(self) -> str:  # (inductor's cache key)
+            return library_check_id()
 
     return LibraryCheck()
+
+
+def library_check_id() -> str:
+    """library_check's identity (its source and the products it refuses), without importing
+    inductor: inductor's cache key for the compile it runs in, and part of a kept tape's key."""
+    import inspect
+
+    return hashlib.sha256((inspect.getsource(library_ops) + ",".join(LIBRARY_PRODUCTS)).encode()).hexdigest()
 
 
 def wrapper_of(program, args: tuple) -> Wrapper:

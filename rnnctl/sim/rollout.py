@@ -23,7 +23,7 @@ from torch import Tensor
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
 from ..robots.base import RobotModel
-from .compiled import Stepper, normalize_setting, plan_run, warn
+from .compiled import NoCompiler, Stepper, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
@@ -354,8 +354,11 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                 if scan.warm:
                     raise
                 first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-                warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: "
-                     f"{first}); running eagerly")
+                if isinstance(exc, NoCompiler):  # (the scan checks the compiler as it starts compiling)
+                    warn(f"sim.compile={normalize_setting(compile)}: {first}; running eagerly")
+                else:
+                    warn(f"sim.compile={normalize_setting(compile)}: torch.compile failed ({type(exc).__name__}: "
+                         f"{first}); running eagerly")
                 scan = None
                 torch.set_num_threads(eager_threads)
         if done:  # the block's samples in one go (its stacked signals)

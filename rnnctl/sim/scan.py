@@ -52,6 +52,7 @@ carried tensors, which the body reads back at its end.
 from __future__ import annotations
 
 import copy
+import functools
 import threading
 import time
 import warnings
@@ -270,6 +271,13 @@ def check_unroll(unroll, block: int = SCAN_BLOCK) -> int:
     return unroll
 
 
+def _tape_first(loop: ClosedLoop, package: bool, replay) -> bool:
+    """Whether a scan of ``loop`` first looks for a replay tape kept on disk (and so needs no
+    compiler, nor inductor, until that fails): the replay asked for (True or "auto"), tapes
+    on, no package, the CPU."""
+    return bool(replay) and REPLAY_TAPES and not package and loop.model.device.type == "cpu"
+
+
 def check_replay(replay) -> bool | str:
     """sim.scan_replay's value: True, False or "auto" (the replay where the step has no matrix
     products; rnnctl.sim.replay); ValueError otherwise."""
@@ -287,7 +295,8 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan",
     from .compiled import loop_problem, warn
 
     t0 = time.perf_counter()
-    problem = loop_problem(loop)
+    # (where a kept replay tape may spare the compile, the compiler is checked when one starts)
+    problem = loop_problem(loop, compiler=not _tape_first(loop, package, replay))
     check_s = time.perf_counter() - t0
     if problem is not None:  # (auto stays eager with MuJoCo without a word, as the compiled step)
         if loop.plant is None or setting == "scan":
@@ -339,8 +348,12 @@ class ScanBlock:
                 raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
         if loop.plant is not None:
             raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
+        # _lazy: a replay kept on disk may spare the compile, so what only a compile needs
+        # (inductor's import, its ISA probe, a C++ compiler) waits for one (_before_compiling)
+        self._lazy = _tape_first(loop, package, replay)
         if loop.model.device.type == "cpu":
-            prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
+            if not self._lazy:
+                prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
             if SCAN_POOL:
                 prefetch_pool()  # the pool's library too (built once: a few seconds)
             if replay:
@@ -419,11 +432,9 @@ class ScanBlock:
         self._run = _fresh_function(run)  # (the package exports it as it is)
         self._compiled = None  # torch.compile's program of run (made or shared at its first use: _fn)
         # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
-        self._options = inductor_options(SCAN_OPTIONS)  # (the key's, and the compile's)
-        self._share_key = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())),
-                           repr(sorted(self._options.items())), str(loop.model.device),
-                           str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk,
-                           len(self._parts))
+        # (with _options, made at first use: inductor_options imports inductor, which a replay
+        # from a kept tape does without)
+        self._share_parts = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())))
         self.shared = False  # its program is one that an earlier block of this configuration compiled
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
@@ -461,6 +472,18 @@ class ScanBlock:
         outputs = (len(self._names), len(self._carried), len(self._sig))
         return ScanPackage(self._run, self._run_eager, self._configured_parts(block_args), self._settings(), outputs,
                            self.workers)
+
+    @functools.cached_property
+    def _options(self) -> dict:
+        """Inductor's options for the scan's compile (and its share key)."""
+        return inductor_options(SCAN_OPTIONS)
+
+    @functools.cached_property
+    def _share_key(self) -> tuple:
+        """What a program this block's configuration compiled is shared by (SHARED_PROGRAMS)."""
+        loop = self.loop
+        return (*self._share_parts, repr(sorted(self._options.items())), str(loop.model.device),
+                str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk, len(self._parts))
 
     def _settings(self) -> list[str]:
         """The block's own settings, as a stored program's key holds them (rnnctl.sim.package)."""
@@ -562,6 +585,7 @@ class ScanBlock:
                 warn(f"sim.scan_replay: the stored tape failed ({type(exc).__name__}: {msg}); removing it and "
                      f"compiling the iteration again")
                 remove(conf.key)
+        self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         try:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
@@ -606,14 +630,28 @@ class ScanBlock:
                 warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {msg})")
         return want
 
+    def _before_compiling(self) -> None:
+        """What a compile needs, where a kept tape might have spared it (``_lazy``): a C++
+        compiler (NoCompiler, with compiled.compiler_problem's reason, where there is none) and
+        inductor's ISA probe started."""
+        if not self._lazy:
+            return
+        self._lazy = False
+        from .compiled import NoCompiler, compiler_problem
+
+        problem = compiler_problem()
+        if problem is not None:
+            raise NoCompiler(problem)
+        prefetch_vec_isa()
+
     def _replay_configuration(self, block_args: tuple):
         """The key of the replay's stored tape (rnnctl.sim.package.configuration): the block's
         settings, the tape's format and the compile's own check, the loop, the environment."""
         from .package import configuration
-        from .replay import TAPE_FORMAT, library_check
+        from .replay import TAPE_FORMAT, library_check_id
 
         return configuration(self._configured_parts(block_args),
-                             [f"replay_tape={TAPE_FORMAT}", f"replay_check={library_check().uuid()}",
+                             [f"replay_tape={TAPE_FORMAT}", f"replay_check={library_check_id()}",
                               *self._settings()])
 
     def _load_replay(self, conf, block_args: tuple):
@@ -741,6 +779,7 @@ class ScanBlock:
             elif self._want_replay and (out0 := self._open_replay(block_args)) is not None:
                 first = [out0]
             else:  # alone: the first call compiles, which must not race
+                self._before_compiling()
                 from torch._dynamo.utils import counters
 
                 graphs = counters["stats"]["unique_graphs"]
