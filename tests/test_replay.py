@@ -83,6 +83,17 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     assert_scan_matches_eager(eager, whole)
 
 
+def _keys_differ(tapes: Path) -> str:
+    """How the tapes kept under ``tapes`` differ in what they were keyed by (about.txt)."""
+    import difflib
+
+    abouts = [d / "about.txt" for d in sorted(tapes.iterdir(), key=lambda d: d.stat().st_mtime)]
+    if len(abouts) < 2:
+        return f"{len(abouts)} tape(s) kept"
+    return "\n".join(difflib.unified_diff(abouts[0].read_text().splitlines(), abouts[-1].read_text().splitlines(),
+                                          lineterm="", n=0))
+
+
 # The PD-only test's run in a process of its own (float64 by default, as the tests' processes)
 FRESH_RUN = """
 import json, sys, torch
@@ -135,12 +146,22 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     for name, v in replayed.signals.items():
         assert torch.equal(v, loaded.signals[name]), name
     assert loaded.metrics == replayed.metrics
-    # a fresh process replays from the tape without importing dynamo or inductor
+    # a fresh process replays from the tape without importing dynamo or inductor (given rnnctl's
+    # two libraries in the cache, as on any machine after its first run: building them needs
+    # inductor's compiler)
+    import shutil
+
+    from rnnctl.sim import pool
+
+    for lib in (pool.library(), replay_module.library()):
+        if not (tmp_path / Path(lib._name).name).exists():
+            shutil.copyfile(lib._name, tmp_path / Path(lib._name).name)
     fresh = subprocess.run([sys.executable, "-c", FRESH_RUN], capture_output=True, text=True, timeout=300,
                            env={**os.environ, "RNNCTL_CACHE_DIR": str(tmp_path)}, cwd=Path(__file__).parents[1])
     assert fresh.returncode == 0, fresh.stderr[-2000:]
     got = json.loads(fresh.stdout.strip().splitlines()[-1])
-    assert got == {"loaded": True, "dynamo": False, "inductor": False, "theta": replayed.signals["theta"].sum().item()}
+    assert got == {"loaded": True, "dynamo": False, "inductor": False,
+                   "theta": replayed.signals["theta"].sum().item()}, _keys_differ(tmp_path / "replay-tapes")
     # a kept tape needs no C++ compiler; without one and without a tape, the run is eager after one line
     monkeypatch.setattr(compiled, "compiler_problem", lambda: "no usable C++ compiler (g++ not found)")
     capsys.readouterr()
