@@ -293,3 +293,24 @@ def test_the_check_before_compiling_finds_the_rigid_body_models_products_and_non
         else:
             assert "aten.bmm.default" in found
         assert all(torch.equal(v, net.state_dict()[k]) for k, v in before.items())
+
+
+def test_rnnctls_cache_is_in_inductors_without_importing_inductor(monkeypatch, tmp_path):
+    """pool.cache_dir loads inductor's cache_dir_utils from its file where inductor is not
+    imported (a replay from a kept tape does without inductor): the same directory as inductor's
+    own module names, with TORCHINDUCTOR_CACHE_DIR set or not."""
+    from torch._inductor.runtime import cache_dir_utils
+
+    from rnnctl.sim import pool
+
+    monkeypatch.delenv("RNNCTL_CACHE_DIR", raising=False)
+    for env in (None, str(tmp_path / "inductor")):
+        if env is None:
+            monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+            want = Path(cache_dir_utils.default_cache_dir())
+        else:
+            monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", env)
+            want = Path(env)
+        loaded = pool._inductor_cache_dir_utils(from_file=True)
+        assert loaded is not cache_dir_utils and Path(loaded.cache_dir()) == Path(cache_dir_utils.cache_dir()) == want
+        assert pool.cache_dir() == want / "rnnctl"

@@ -41,16 +41,17 @@ def cache_dir() -> Path:
     return Path(_inductor_cache_dir_utils().cache_dir()) / "rnnctl"
 
 
-def _inductor_cache_dir_utils():
+def _inductor_cache_dir_utils(from_file: bool = False):
     """Inductor's module that names its cache directory (torch._inductor.runtime.cache_dir_utils),
     without importing torch._inductor where it is not imported yet: importing any of its
     modules runs the package's __init__, which imports dynamo (a second or two), and a replay
     from a kept tape needs nothing else of inductor. That module has no torch dependencies of its
-    own (its own words), so it is loaded from its file; tests/test_replay.py checks the two agree."""
+    own (its own words), so it is loaded from its file (from_file: so in any case);
+    tests/test_replay.py checks that the two name the same directory."""
     import sys
 
     name = "torch._inductor.runtime.cache_dir_utils"
-    if "torch._inductor" in sys.modules or name in sys.modules:
+    if not from_file and ("torch._inductor" in sys.modules or name in sys.modules):
         import importlib
 
         return importlib.import_module(name)
