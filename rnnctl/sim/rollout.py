@@ -225,16 +225,18 @@ def simulate(
             longer (docs/speed.md). Only with the scan.
         scan_package: take the scan's compiled program from an AOTInductor package on disk, made
             the first time a configuration runs (rnnctl.sim.package: a warm start without
-            torch.compile's trace; each package is checked against the eager scan on its first
-            block). Only with the scan; False (default): torch.compile's program.
+            torch.compile's trace; each package is checked against the eager scan over its
+            first steps). Only with the scan; False (default): torch.compile's program.
         scan_replay: run the scan's blocks as the recorded kernels of one compiled iteration,
             called from a C++ loop with fixed buffers (rnnctl.sim.replay: much faster at small
             batches; checked against the compiled iteration on the first block, the compiled
             scan where it cannot be replayed, after one line on stderr). "auto" (default): so,
             where the step has no matrix products (the biped; the rigid-body robots have them:
             they run the compiled scan without a word); True: try it in any case; False: the
-            compiled scan. Only with the scan (and after scan_package's program, where that
-            loads).
+            compiled scan. Each configuration's replay is kept on disk (rnnctl.sim.replay.store)
+            and a later run replays from it without tracing or compiling
+            (``scan_replay_loaded``). Only with the scan (and after scan_package's program,
+            where that loads).
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
