@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import hashlib
 import os
 import subprocess
@@ -55,6 +56,13 @@ def _inductor_cache_dir_utils(from_file: bool = False):
         import importlib
 
         return importlib.import_module(name)
+    return _cache_dir_utils_from_file()
+
+
+@functools.cache
+def _cache_dir_utils_from_file():
+    """inductor's cache_dir_utils loaded from its file, once a process (its functions read the
+    environment each call, so one copy serves)."""
     import importlib.util
 
     path = Path(torch.__file__).parent / "_inductor" / "runtime" / "cache_dir_utils.py"
