@@ -32,6 +32,10 @@ from __future__ import annotations
 import ast
 import ctypes
 import hashlib
+import json
+import os
+import shutil
+import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -403,11 +407,6 @@ def store(tape: Tape, tensors: list[Tensor], key: str, lines: list[str]) -> Path
     describe's order); every tensor a kernel reads that is no argument of the block must be one
     of them (its place is stored, not its values), else ReplayError. Written aside and renamed:
     a process never sees half a tape."""
-    import json
-    import os
-    import shutil
-    import tempfile
-
     consts = []
     for c in tape.consts:
         at = c.untyped_storage().data_ptr()
@@ -445,8 +444,6 @@ def load(key: str, chunks: list[list[Tensor]]) -> list[Tape] | None:
     """The stored tape of ``key`` (:func:`store`) for each chunk (its loop tensors, in
     describe's order), or None where none is stored. Raises ReplayError (or OSError) where the
     stored one is of another format or does not fit the chunks."""
-    import json
-
     from .package import _open_library
 
     d = tape_dir(key)
@@ -463,8 +460,7 @@ def load(key: str, chunks: list[list[Tensor]]) -> list[Tape] | None:
 
 
 def remove(key: str) -> None:
-    import shutil
-
+    """Remove the tape kept under ``key`` (if any)."""
     shutil.rmtree(tape_dir(key), ignore_errors=True)
 
 
