@@ -300,16 +300,12 @@ def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None =
         return linear(*EAGER_STEP_S, EAGER_STEP_S_PAST_L2, batch) / gain(threads)
     if mode == "step":
         return linear(*COMPILED_STEP_S, COMPILED_STEP_S_PAST_L2, batch)  # one thread (two were slower)
-    if mode == "scan":
+    if mode in ("scan", "replay"):  # per chunk, the chunks over the threads
+        step_s, by = (SCAN_STEP_S, THREAD_GAIN) if mode == "scan" else (REPLAY_STEP_S, REPLAY_THREAD_GAIN)
         chunk = SCAN_CHUNK if chunk is None else chunk
         n = scan_chunks(batch, chunk, threads)
-        per_chunk = linear(*SCAN_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
-        return n * per_chunk / gain(min(threads, n))
-    if mode == "replay":
-        chunk = SCAN_CHUNK if chunk is None else chunk
-        n = scan_chunks(batch, chunk, threads)
-        per_chunk = linear(*REPLAY_STEP_S, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
-        return n * per_chunk / gain(min(threads, n), REPLAY_THREAD_GAIN)
+        per_chunk = linear(*step_s, SCAN_STEP_S_PAST_L2, scan_chunk_size(batch, chunk, threads))
+        return n * per_chunk / gain(min(threads, n), by)
     raise ValueError(f"mode must be eager, step, scan or replay, got {mode!r}")
 
 
@@ -595,8 +591,7 @@ class Stepper:
         try:
             return step(state, k)
         except Exception as exc:  # torch.compile's failures are many and version-dependent
-            first_line = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-            warn(f"torch.compile failed ({type(exc).__name__}: {first_line}); running eagerly "
+            warn(f"torch.compile failed ({type(exc).__name__}: {first_line(exc)}); running eagerly "
                  "(sim.compile=false skips the attempt)")
             self._compiled = None
             return self.loop.step(state, k)
@@ -617,3 +612,10 @@ def _skip_guards():
 def warn(message: str) -> None:
     """One line on stderr, as the rest of rnnctl's run-time warnings."""
     print(f"rnnctl: warning: {message}", file=sys.stderr, flush=True)
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception's message as a warning quotes it: its first line, at most 160 characters
+    (torch.compile's failures run to pages)."""
+    text = str(exc).strip()
+    return text.splitlines()[0][:160] if text else ""

@@ -23,7 +23,7 @@ from torch import Tensor
 from ..control.compensator import RNNCompensator
 from ..control.controller import ComputedTorquePD
 from ..robots.base import RobotModel
-from .compiled import NoCompiler, Stepper, normalize_setting, plan_run, warn
+from .compiled import NoCompiler, Stepper, first_line, normalize_setting, plan_run, warn
 from .faults import FaultSet
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics
@@ -355,7 +355,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
             except Exception as exc:  # the first call compiles; torch.compile's failures are many
                 if scan.warm:
                     raise
-                first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+                first = first_line(exc)
                 if isinstance(exc, NoCompiler):  # (the scan checks the compiler as it starts compiling)
                     warn(f"sim.compile={normalize_setting(compile)}: {first}; running eagerly")
                 else:

@@ -64,8 +64,8 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
-from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, inductor_options, pack_state,
-                       parallel_cpp_build, prefetch_vec_isa, unpack_state)
+from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
+                       pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
 from .pool import pooled_buffers, prefetch as prefetch_pool
 from .replay import prefetch as prefetch_replay
@@ -530,7 +530,7 @@ class ScanBlock:
             _, sub, _, consts = self._parts[0]
             program, out = pkg.program(sub, consts, self._chunk_args(0, block_args))
         except Exception as exc:  # export's and AOTInductor's failures are many
-            msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+            msg = first_line(exc)
             if pkg is not None and pkg.key is not None:
                 FAILED_BUILDS[pkg.key] = f"{type(exc).__name__}: {msg}"
             warn(f"sim.scan_package: no package ({type(exc).__name__}: {msg}); compiling with torch.compile instead")
@@ -581,9 +581,8 @@ class ScanBlock:
             except Exception as exc:  # a broken or foreign file: compiled and stored again below
                 from .replay import remove
 
-                msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-                warn(f"sim.scan_replay: the stored tape failed ({type(exc).__name__}: {msg}); removing it and "
-                     f"compiling the iteration again")
+                warn(f"sim.scan_replay: the stored tape failed ({type(exc).__name__}: {first_line(exc)}); "
+                     f"removing it and compiling the iteration again")
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         try:
@@ -599,14 +598,12 @@ class ScanBlock:
             # ClosedLoop.select). Each chunk's first iteration replayed against the program's
             # (the recording call's), and chunk 0's whole block against the program's run of it.
             replays, buffers = [], None
-            for i, (_, sub_i, _, consts_i) in enumerate(self._parts):
-                args_i = self._chunk_args(i, block_args)
-                one_i = (sub_i, consts_i, *args_i[:3], args_i[3][0:1].clone(), args_i[4][0:1].clone())
+            for i in range(len(self._parts)):
+                one_i = self._first_iteration(block_args, i)
                 tape = Tape(wrapper, program, one_i, len(state_t))
                 replays.append(Replay(tape, buffers))
                 buffers = replays[0].buffers  # (the chunks share the buffer sets: Buffers)
-                if not all(_same(a, b) for a, b in zip(_flat(replays[i]((*args_i[:3], *one_i[5:]))),
-                                                       _flat(tape.recorded))):
+                if not all(_same(a, b) for a, b in zip(_flat(replays[i](one_i[2:])), _flat(tape.recorded))):
                     raise ReplayError(f"chunk {i}'s replayed first step differs from the compiled iteration's")
             want = self._iterate(program, sub, consts, args)
             got = replays[0](args)
@@ -614,8 +611,7 @@ class ScanBlock:
                 raise ReplayError("the replayed block differs from the compiled iteration's run of it")
             tape = replays[0].tape
         except Exception as exc:  # ReplayError, or torch.compile's and the loop library's many failures
-            msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-            self.replay_refused = f"{type(exc).__name__}: {msg}"
+            self.replay_refused = f"{type(exc).__name__}: {first_line(exc)}"
             warn(f"sim.scan_replay: no replay ({self.replay_refused}); running the compiled scan instead")
             return None
         self.replay, self._replays = tape, replays
@@ -626,8 +622,7 @@ class ScanBlock:
                 store(tape, [t for t, _ in conf.places[0]], conf.key, conf.lines)
                 self.replay_stored = True
             except Exception as exc:  # (the run goes on replayed; the next one compiles again)
-                msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
-                warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {msg})")
+                warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
         return want
 
     def _before_compiling(self) -> None:
@@ -672,12 +667,10 @@ class ScanBlock:
         for i, tape in enumerate(tapes):
             replays.append(Replay(tape, buffers))
             buffers = replays[0].buffers
-            _, sub, _, consts = self._parts[i]
-            state_t, comp_t, fixed_t, ks, rows = self._chunk_args(i, block_args)
-            one = (state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone())
-            got = replays[i](one)
+            one = self._first_iteration(block_args, i)
+            got = replays[i](one[2:])
             with torch.no_grad(), ops.traced_forms():
-                want = self._run_eager(sub, consts, *one)
+                want = self._run_eager(*one)
             excess = agree(got, want)
             if excess is not None:
                 raise ReplayError(f"chunk {i}'s first iteration missed the eager body's by {excess:.3g} past the "
@@ -725,10 +718,11 @@ class ScanBlock:
 
         return library_products(self._run_eager, self._first_iteration(self._block_args(s, s.k, self.unroll)))
 
-    def _first_iteration(self, block_args: tuple) -> tuple:
-        """The body's arguments for the first iteration of chunk 0's block."""
-        _, sub, _, consts = self._parts[0]
-        state_t, comp_t, fixed_t, ks, rows = self._chunk_args(0, block_args)
+    def _first_iteration(self, block_args: tuple, i: int = 0) -> tuple:
+        """The body's arguments (its loop, constants, then the block's) for the first iteration
+        of chunk i's block."""
+        _, sub, _, consts = self._parts[i]
+        state_t, comp_t, fixed_t, ks, rows = self._chunk_args(i, block_args)
         return sub, consts, state_t, comp_t, fixed_t, ks[0:1].clone(), rows[0:1].clone()
 
     @property
