@@ -30,8 +30,8 @@ def replays_run(monkeypatch):
     seen = {"calls": 0, "steps": 0, "buffers": []}
     call, init = Replay.__call__, replay_module.Buffers.__init__
 
-    def noted(self, allocs):
-        init(self, allocs)
+    def noted(self, allocs, rings):
+        init(self, allocs, rings)
         seen["buffers"].append(self)
 
     monkeypatch.setattr(replay_module.Buffers, "__init__", noted)
@@ -126,6 +126,11 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     replayed = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
                         scan_replay=True, **kw)
     assert replays_run["steps"] == 1 + SCAN_BLOCK + 220  # one chunk: its first step, its first block, the rest
+    # theta(k) and e(k) are carried on unchanged as theta(k-1), e(k-1): read where they were
+    # written, from rings of three copies, not copied (Replay.source); a buffer within one
+    # iteration is one copy
+    (rings,) = [b.rings for b in replays_run["buffers"]]
+    assert 3 in rings and 1 in rings and set(rings) <= {1, 2, 3}
     assert (eager.signals["theta"] - replayed.signals["theta"]).abs().max() < 1e-12
     assert (eager.signals["d"] - replayed.signals["d"]).abs().max() < 1e-9
     assert torch.equal(eager.diverged_step, replayed.diverged_step)
@@ -174,10 +179,12 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     monkeypatch.setattr(compiled, "compiler_problem", lambda: None)
     monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
     good = (stored / "tape.json").read_text()
-    (stored / "tape.json").write_text(good.replace('"format": 1', '"format": 0'))
+    fmt = replay_module.TAPE_FORMAT
+    assert f'"format": {fmt}' in good
+    (stored / "tape.json").write_text(good.replace(f'"format": {fmt}', '"format": 0'))
     capsys.readouterr()
     redone = again()
-    assert "sim.scan_replay: the stored tape failed (ReplayError: the stored tape is of format 0, not 1); " \
+    assert f"sim.scan_replay: the stored tape failed (ReplayError: the stored tape is of format 0, not {fmt}); " \
            "removing it and compiling the iteration again" in capsys.readouterr().err
     assert not redone.scan_replay_loaded and redone.scan_replayed and (stored / "tape.json").read_text() == good
     assert torch.equal(redone.signals["theta"], replayed.signals["theta"])
@@ -314,3 +321,44 @@ def test_rnnctls_cache_is_in_inductors_without_importing_inductor(monkeypatch, t
         loaded = pool._inductor_cache_dir_utils(from_file=True)
         assert loaded is not cache_dir_utils and Path(loaded.cache_dir()) == Path(cache_dir_utils.cache_dir()) == want
         assert pool.cache_dir() == want / "rnnctl"
+
+
+def _tape_of(out_slots: list, n_allocs: int = 9) -> Tape:
+    """A Tape with only the carried outputs' slots and its allocations (what the rings of
+    buffers are made from)."""
+    from rnnctl.sim.replay import Slot
+
+    tape = Tape.__new__(Tape)
+    tape.out_slots = [Slot(*s) for s in out_slots]
+    tape.allocs = [((2,), (1,), torch.float64)] * n_allocs
+    tape.slots, tape.sig_slots, tape.fns, tape.arity, tape.sig_like = [], [], [], [], []
+    return tape
+
+
+def test_a_carried_input_passed_on_is_read_from_where_it_was_written_not_copied():
+    """Carries (P, P_prev, y): P in buffer 4 of the step, P_prev <- P unchanged (the carried
+    input, as P(k-2) <- P(k-1)), y in buffer 7. Buffer 4 is a ring of three copies: the P that
+    iteration i wrote into copy i mod 3 is read as P by iteration i + 1 and as P_prev by
+    iteration i + 2, and only iteration i + 3 writes that copy again; buffer 7 a pair, the rest
+    (within an iteration) one copy; the first two iterations read the block's inputs."""
+    from rnnctl.sim.replay import Source, passed_on
+
+    tape = _tape_of([("buffer", 4, 0), ("input", 0, 0), ("buffer", 7, 8)])
+    rep = Replay(tape)
+    assert passed_on(tape.out_slots) == [(4, 0), (4, 1), (7, 0)] and rep.passed == 1
+    assert rep.rings == rep.buffers.rings == [1, 1, 1, 1, 3, 1, 1, 2, 1] and rep.period == 6
+    assert [len(r) for r in rep.buffers.acquire()] == rep.rings
+    assert rep.source(0, 0) == Source(None, 0, 0) and rep.source(1, 0) == Source(None, 1, 0)
+    assert rep.source(1, 1) == Source(None, 0, 0)  # iteration 1's P_prev: the block's P
+    for i in range(1, 13):
+        assert rep.source(0, i) == Source((i - 1) % 3, 4, 0)
+        assert rep.source(2, i) == Source((i - 1) % 2, 7, 8)
+        if i >= 2:
+            assert rep.source(1, i) == Source((i - 2) % 3, 4, 0)
+            # what iteration i reads of buffer 4 is not the copy it writes
+            assert i % 3 not in {rep.source(0, i).copy, rep.source(1, i).copy}
+    # inputs that only pass one another on (a swap) have no buffer to come from
+    with pytest.raises(ReplayError, match="pass one another on"):
+        Replay(_tape_of([("input", 1, 0), ("input", 0, 0)]))
+    with pytest.raises(ReplayError, match="allocate differently"):
+        Replay(tape, Replay(_tape_of([("buffer", 4, 0), ("buffer", 7, 0)])).buffers)

@@ -9,9 +9,10 @@ and that wrapper's work is recorded once (:class:`Tape`, one per chunk): the buf
 allocates and, in order, the C++ kernels it calls with their buffers. If that is all it does (no library call
 such as a matrix product, nothing written into an input), the block runs as the recorded
 kernel calls, iteration after iteration, from ``replay.cpp``: every buffer is allocated once,
-the carried outputs of an iteration are the inputs of the next (two buffer sets, used in
-turn, shared by the chunks a thread runs: :class:`Buffers`), and each iteration's signals are
-copied into the block's stacked outputs.
+the carried outputs of an iteration are the inputs of the next (a buffer that holds one is a
+ring of two or three copies, shared by the chunks a thread runs: :class:`Buffers`; a carry
+passed on unchanged, as P(k-2) <- P(k-1), is read where it was written, not copied), and each
+iteration's signals are copied into the block's stacked outputs.
 
 The kernels are the compiled program's own, given the same inputs, so a replayed block
 equals the compiled one-iteration program run over the block bit for bit; ScanBlock checks
@@ -33,6 +34,7 @@ import ast
 import ctypes
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -250,6 +252,35 @@ def _check_wrapper(path: str) -> tuple[dict[str, list[str]], set[str]]:
     return kernels, called
 
 
+def passed_on(out_slots: list) -> list[tuple[int, int]]:
+    """Per carried output, (the buffer of the step it comes from, how many iterations it was
+    passed on unchanged before): an output that is a carried input (as P(k-2) <- P(k-1)) is
+    followed back to the buffer it was written into, which :class:`Replay` then keeps for that
+    many more iterations instead of copying it. ReplayError where a chain of such outputs
+    comes to no buffer of the step (carried inputs that swap)."""
+    found = []
+    for j in range(len(out_slots)):
+        depth, seen = 0, {j}
+        while out_slots[j].kind == "input":
+            j, depth = out_slots[j].index, depth + 1
+            if j in seen:
+                raise ReplayError("carried inputs pass one another on with no buffer of the step among them")
+            seen.add(j)
+        found.append((out_slots[j].index, depth))
+    return found
+
+
+def rings(n_allocs: int, out_slots: list) -> list[int]:
+    """How many copies of each allocation of the step a replay cycles through (iteration i
+    writes copy i mod that): one for a buffer used within an iteration; for one holding a
+    carried output, 2 + the iterations it is passed on (written by iteration i, read by
+    i + 1 and by as many more, written again by the first after those)."""
+    size = [1] * n_allocs
+    for b, depth in passed_on(out_slots):
+        size[b] = max(size[b], 2 + depth)
+    return size
+
+
 @dataclass
 class Slot:
     """Where one pointer of an iteration comes from: kind "buffer" (index into the recorded
@@ -259,6 +290,15 @@ class Slot:
     offset from that tensor's first element."""
 
     kind: str
+    index: int
+    offset: int
+
+
+class Source(NamedTuple):
+    """Where a carried input of an iteration lies: copy ``copy`` of the step's buffer ``index``
+    (copy None: the block's own carried input ``index``), ``offset`` bytes in."""
+
+    copy: int | None
     index: int
     offset: int
 
@@ -349,10 +389,11 @@ class Tape:
         self.out_slots = [slot(t, []) for t in carried]
         self.sig_slots = [slot(t, []) for t in ys]
         for s, t, like in zip(self.out_slots, carried, inputs):
-            if s.kind != "buffer":
-                raise ReplayError("a carried output is not a buffer of the step")
+            if s.kind not in ("buffer", "input"):
+                raise ReplayError("a carried output is neither a buffer of the step nor one of its carried inputs")
             if (t.shape, t.stride(), t.dtype) != (like.shape, like.stride(), like.dtype):
                 raise ReplayError("a carried output's layout differs from its input's")
+        passed_on(self.out_slots)  # (raises where the carried inputs only pass one another on)
         if any(s.kind != "buffer" or not t.is_contiguous() for s, t in zip(self.sig_slots, ys)):
             raise ReplayError("a signal is not a contiguous buffer of the step")
         self.out_like = [(t.shape, t.stride(), t.dtype) for t in carried]
@@ -389,7 +430,8 @@ class Tape:
 
 
 # What a stored tape holds (bump when that changes): tape.json, the kernels' libraries k<i>.so.
-TAPE_FORMAT = 1
+# 2: a carried output may be a carried input (Slot kind "input").
+TAPE_FORMAT = 2
 
 
 def tape_dir(key: str) -> Path:
@@ -472,22 +514,25 @@ def _dtype(name: str) -> torch.dtype:
 
 
 class Buffers:
-    """Pairs of buffer sets for a tape's allocations, one pair per replay running at once: the
-    chunks a thread runs in turn take the pair it left (still in its cache), and a batch of
-    many chunks holds as many pairs as threads run them, not one a chunk."""
+    """A tape's allocations, each as a ring of copies (sizes ``rings``: iteration i writes copy
+    i mod its size), one set of rings per replay running at once: the chunks a thread runs in
+    turn take the set it left (still in its cache), and a batch of many chunks holds as many
+    as threads run them, not one a chunk."""
 
-    def __init__(self, allocs: list):
-        self.allocs, self._free, self._lock = allocs, [], threading.Lock()
+    def __init__(self, allocs: list, rings: list[int]):
+        self.allocs, self.rings, self._free, self._lock = allocs, list(rings), [], threading.Lock()
 
     def acquire(self) -> list:
+        """Per allocation, its ring of buffers."""
         with self._lock:
             if self._free:
                 return self._free.pop()
-        return [[torch.empty_strided(sz, st, dtype=dt) for sz, st, dt in self.allocs] for _ in range(2)]
+        return [[torch.empty_strided(sz, st, dtype=dt) for _ in range(r)] for (sz, st, dt), r in zip(self.allocs,
+                                                                                                      self.rings)]
 
-    def release(self, sets: list) -> None:
+    def release(self, bufs: list) -> None:
         with self._lock:
-            self._free.append(sets)
+            self._free.append(bufs)
 
 
 class Replay:
@@ -497,9 +542,15 @@ class Replay:
     returns what the compiled scan returns."""
 
     def __init__(self, tape: Tape, buffers: Buffers | None = None):
-        if buffers is not None and buffers.allocs != tape.allocs:
+        # Each allocation a ring of copies (rings): a carried output lies where the iteration
+        # wrote it until the iterations that read it are done, and nothing is copied to pass
+        # it on; a buffer of one iteration only is one copy.
+        self.rings = rings(len(tape.allocs), tape.out_slots)
+        self.passed = max((d for _, d in passed_on(tape.out_slots)), default=0)
+        self.period = math.lcm(*self.rings) if self.rings else 1
+        if buffers is not None and (buffers.allocs, buffers.rings) != (tape.allocs, self.rings):
             raise ReplayError("the chunks' programs allocate differently")
-        self.tape, self.buffers = tape, buffers if buffers is not None else Buffers(tape.allocs)
+        self.tape, self.buffers = tape, buffers if buffers is not None else Buffers(tape.allocs, self.rings)
         slots = tape.slots + tape.sig_slots
 
         def cols(kind: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
@@ -509,34 +560,42 @@ class Replay:
 
         self._slots = slots
         self._ks, self._rows, self._fixed, self._inputs = cols("ks"), cols("rows"), cols("fixed"), cols("input")
-        self._by_sets: dict[int, tuple] = {}  # id(buffer sets) -> (pointers by parity, carried outputs by parity)
+        self._by_bufs: dict[int, np.ndarray] = {}  # id(Buffers.acquire's rings) -> _pointers
         self._fns = np.array(tape.fns, dtype=np.uint64)
         self._arity = np.array(tape.arity, dtype=np.int64)
         self._nbytes = np.array([nb for _, _, nb in tape.sig_like], dtype=np.int64)
         self.runs = 0  # blocks this replay ran (what a test reads to see that it ran)
 
-    def _pointers(self, sets: list) -> tuple:
-        """(p, outs) for these buffer sets: p (2, n), an iteration's pointers by its parity
-        before the block's own; outs, the carried outputs where an iteration of each parity
-        leaves them (cloned out of a block)."""
-        got = self._by_sets.get(id(sets))
+    def source(self, j: int, i: int) -> Source:
+        """Where carried input j of iteration i lies: the carried output j of iteration i - 1,
+        followed back through the outputs that pass an input on (iteration 0: the block's)."""
+        outs, extra = self.tape.out_slots, 0
+        while i > 0:
+            o = outs[j]
+            if o.kind == "buffer":
+                return Source((i - 1) % self.rings[o.index], o.index, o.offset + extra)
+            j, i, extra = o.index, i - 1, extra + o.offset
+        return Source(None, j, extra)
+
+    def _pointers(self, bufs: list) -> np.ndarray:
+        """p (period, n): the pointers of an iteration i past the first ``passed + 1`` (whose
+        carried inputs may be the block's own) by i mod period, before the block's own."""
+        got = self._by_bufs.get(id(bufs))
         if got is not None:
             return got
-        tape, slots = self.tape, self._slots
-        p = np.zeros((2, len(slots)), dtype=np.int64)
+        tape, slots, R = self.tape, self._slots, self.period
+        p = np.zeros((R, len(slots)), dtype=np.int64)
         for j, s in enumerate(slots):
-            for parity in range(2):
+            for r in range(R):
                 if s.kind == "buffer":
-                    p[parity, j] = sets[parity][s.index].data_ptr() + s.offset
-                elif s.kind == "input":  # from the other set's carried output (iteration 0: the block's input)
-                    o = tape.out_slots[s.index]
-                    p[parity, j] = sets[1 - parity][o.index].data_ptr() + o.offset + s.offset
+                    p[r, j] = bufs[s.index][r % self.rings[s.index]].data_ptr() + s.offset
+                elif s.kind == "input":  # a carried output of an iteration before
+                    src = self.source(s.index, r + R * (self.passed + 1))  # (any i = r mod R past the first)
+                    p[r, j] = bufs[src.index][src.copy].data_ptr() + src.offset + s.offset
                 elif s.kind == "const":
-                    p[parity, j] = tape.consts[s.index].data_ptr() + s.offset
-        outs = [[_at(sets[parity][s.index], s.offset, sz, st, dt) for s, (sz, st, dt) in zip(tape.out_slots, tape.out_like)]
-                for parity in range(2)]
-        self._by_sets[id(sets)] = got = (p, outs)
-        return got
+                    p[r, j] = tape.consts[s.index].data_ptr() + s.offset
+        self._by_bufs[id(bufs)] = p
+        return p
 
     def __call__(self, args: tuple):
         tape = self.tape
@@ -546,10 +605,10 @@ class Replay:
         inputs = (*state_t, *comp_t)
         its = ks.shape[0]
         it = np.arange(its, dtype=np.int64)
-        sets = self.buffers.acquire()
+        bufs = self.buffers.acquire()
         try:
-            p, outs = self._pointers(sets)
-            table = p[it % 2]  # (its, n), a new array
+            p = self._pointers(bufs)
+            table = p[it % self.period]  # (its, n), a new array
             for (js, offs, _), t in ((self._ks, ks), (self._rows, rows)):  # one row of the block's an iteration
                 if len(js):
                     table[:, js] = t.data_ptr() + offs + it[:, None] * (t.stride(0) * t.element_size())
@@ -557,16 +616,23 @@ class Replay:
             if len(js):
                 table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
             js, offs, idx = self._inputs
-            if len(js):  # the first iteration reads the block's carried inputs
-                table[0, js] = np.array([inputs[i].data_ptr() for i in idx], dtype=np.int64) + offs
+            for i in range(min(its, self.passed + 1)):  # these read the block's carried inputs, or may
+                for j, off, c in zip(js, offs, idx):
+                    src = self.source(c, i)
+                    table[i, j] = (inputs[src.index] if src.copy is None else bufs[src.index][src.copy]).data_ptr() + \
+                        src.offset + int(off)
             ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
             dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
             library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
                                         table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
                                         dst.ctypes.data)
-            carried = [t.clone() for t in outs[(its - 1) % 2]]
+            carried = []
+            for j, (sz, st, dt) in enumerate(tape.out_like):  # where the last iteration left each
+                src = self.source(j, its)
+                buf = inputs[src.index] if src.copy is None else bufs[src.index][src.copy]
+                carried.append(_at(buf, src.offset, sz, st, dt).clone())
         finally:
-            self.buffers.release(sets)
+            self.buffers.release(bufs)
         self.runs += 1
         n = tape.n_state
         return (tuple(carried[:n]), tuple(carried[n:])), tuple(ys)

@@ -397,7 +397,12 @@ class ScanBlock:
 
         U = self.unroll = unroll
 
-        def body_of(loop, consts, fixed_t):
+        def body_of(loop, consts, fixed_t, passthrough=False):
+            """The scan's body. passthrough: a carry that is one of the body's inputs unchanged
+            (P(k-2) <- P(k-1), theta(k-1) <- theta(k), ...) is returned as that input, not as a
+            copy: the replay's iteration (rnnctl.sim.replay rotates its buffers instead of
+            copying them); a scan's carry may not alias its inputs."""
+
             def body(carry, xs):
                 state_t, comp_t = carry
                 k_t, rows = xs  # (U,), (U, 3, n)
@@ -407,9 +412,10 @@ class ScanBlock:
                 for j in range(U):
                     s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
                     outs.append(tuple(_signal(out, view, n, s.theta) for n in sig))
-                # A carry may not alias the body's inputs nor another carry: copy only those
-                # (after U >= 2 steps, P(k-1) is a tensor of this body, not the carried one).
-                taken = list(state_t) + list(comp_t) + list(fixed_t)
+                # A carry may not alias the body's inputs (unless passed through) nor another
+                # carry: copy only those (after U >= 2 steps, P(k-1) is a tensor of this body,
+                # not the carried one).
+                taken = [] if passthrough else list(state_t) + list(comp_t) + list(fixed_t)
                 out_state = tuple(_distinct(getattr(s, n), taken) for n in names)
                 out_comp = tuple(_distinct(getattr(view, n), taken) for n in carried) if view is not None else ()
                 ys = outs[0] if U == 1 else tuple(torch.stack(col) for col in zip(*outs))
@@ -420,15 +426,21 @@ class ScanBlock:
         def run(loop, consts, state_t, comp_t, fixed_t, ks, rows):
             return scan(body_of(loop, consts, fixed_t), (state_t, comp_t), (ks, rows))
 
-        def run_eager(loop, consts, state_t, comp_t, fixed_t, ks, rows):
-            """run without the scan (whose eager call compiles the body): the steps in Python."""
-            body, carry, ys = body_of(loop, consts, fixed_t), (state_t, comp_t), []
-            for i in range(ks.shape[0]):
-                carry, y = body(carry, (ks[i], rows[i]))
-                ys.append(y)
-            return carry, tuple(torch.stack(col) for col in zip(*ys))
+        def stepped(passthrough: bool):
+            def run_eager(loop, consts, state_t, comp_t, fixed_t, ks, rows):
+                """run without the scan (whose eager call compiles the body): the steps in Python."""
+                body, carry, ys = body_of(loop, consts, fixed_t, passthrough), (state_t, comp_t), []
+                for i in range(ks.shape[0]):
+                    carry, y = body(carry, (ks[i], rows[i]))
+                    ys.append(y)
+                return carry, tuple(torch.stack(col) for col in zip(*ys))
 
-        self._run_eager = run_eager
+            return run_eager
+
+        self._run_eager = stepped(False)
+        # what the replay compiles: one iteration whose unchanged carries are its inputs
+        # (rnnctl.sim.replay.Tape notes them as such and rotates its buffers)
+        self._run_iteration = stepped(True)
         self._run = _fresh_function(run)  # (the package exports it as it is)
         self._compiled = None  # torch.compile's program of run (made or shared at its first use: _fn)
         # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
@@ -589,7 +601,7 @@ class ScanBlock:
             library()
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
-                _fresh_function(self._run_eager), fullgraph=True, dynamic=False,
+                _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
                 options={"post_grad_custom_post_pass": library_check()}))
             with parallel_cpp_build():
                 program(*one)  # (compiles, or takes the shared program)
