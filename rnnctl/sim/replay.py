@@ -560,7 +560,7 @@ class Replay:
 
         self._slots = slots
         self._ks, self._rows, self._fixed, self._inputs = cols("ks"), cols("rows"), cols("fixed"), cols("input")
-        self._by_bufs: dict[int, np.ndarray] = {}  # id(Buffers.acquire's rings) -> _pointers
+        self._by_bufs: dict[int, _Pointers] = {}  # id(Buffers.acquire's rings) -> _pointers
         self._fns = np.array(tape.fns, dtype=np.uint64)
         self._arity = np.array(tape.arity, dtype=np.int64)
         self._nbytes = np.array([nb for _, _, nb in tape.sig_like], dtype=np.int64)
@@ -577,25 +577,49 @@ class Replay:
             j, i, extra = o.index, i - 1, extra + o.offset
         return Source(None, j, extra)
 
-    def _pointers(self, bufs: list) -> np.ndarray:
-        """p (period, n): the pointers of an iteration i past the first ``passed + 1`` (whose
-        carried inputs may be the block's own) by i mod period, before the block's own."""
+    def _pointers(self, bufs: list) -> "_Pointers":
+        """The pointer tables of these rings (made once per rings: Buffers hands the same ones
+        out again)."""
         got = self._by_bufs.get(id(bufs))
         if got is not None:
             return got
-        tape, slots, R = self.tape, self._slots, self.period
+        tape, slots, R, first = self.tape, self._slots, self.period, self.passed + 1
         p = np.zeros((R, len(slots)), dtype=np.int64)
         for j, s in enumerate(slots):
             for r in range(R):
                 if s.kind == "buffer":
                     p[r, j] = bufs[s.index][r % self.rings[s.index]].data_ptr() + s.offset
                 elif s.kind == "input":  # a carried output of an iteration before
-                    src = self.source(s.index, r + R * (self.passed + 1))  # (any i = r mod R past the first)
+                    src = self.source(s.index, r + R * first)  # (any i = r mod R past the first)
                     p[r, j] = bufs[src.index][src.copy].data_ptr() + src.offset + s.offset
                 elif s.kind == "const":
                     p[r, j] = tape.consts[s.index].data_ptr() + s.offset
-        self._by_bufs[id(bufs)] = p
-        return p
+        # The first iterations, whose carried inputs may be the block's own: those from the
+        # rings are fixed, those from the block are (iteration, column, input, offset).
+        head, block = p[np.arange(first) % R], []
+        js, offs, idx = self._inputs
+        for i in range(first):
+            for j, off, c in zip(js, offs, idx):
+                src = self.source(c, i)
+                if src.copy is None:
+                    block.append((i, j, src.index, src.offset + int(off)))
+                else:
+                    head[i, j] = bufs[src.index][src.copy].data_ptr() + src.offset + int(off)
+        cols = np.array(block, dtype=np.int64).reshape(-1, 4).T
+        # where a block's last iteration i leaves the carried outputs, by i + 1 mod period
+        # (for i + 1 > passed; a shorter block's are found as it ends)
+        outs = [self._carried(bufs, (), r + R * first) for r in range(R)]
+        self._by_bufs[id(bufs)] = got = _Pointers(p, head, cols, outs)
+        return got
+
+    def _carried(self, bufs: list, inputs: tuple, its: int) -> list[Tensor]:
+        """The carried outputs of a block of ``its`` iterations, where they lie (views)."""
+        views = []
+        for j, (sz, st, dt) in enumerate(self.tape.out_like):
+            src = self.source(j, its)
+            buf = inputs[src.index] if src.copy is None else bufs[src.index][src.copy]
+            views.append(_at(buf, src.offset, sz, st, dt))
+        return views
 
     def __call__(self, args: tuple):
         tape = self.tape
@@ -607,35 +631,46 @@ class Replay:
         it = np.arange(its, dtype=np.int64)
         bufs = self.buffers.acquire()
         try:
-            p = self._pointers(bufs)
-            table = p[it % self.period]  # (its, n), a new array
+            ptr = self._pointers(bufs)
+            table = ptr.steady[it % self.period]  # (its, n), a new array
+            m = min(its, self.passed + 1)  # the first iterations read the block's carried inputs, or may
+            table[:m] = ptr.head[:m]
+            i, j, c, off = ptr.block
+            if len(i):
+                at = np.array([t.data_ptr() for t in inputs], dtype=np.int64)
+                keep = i < m
+                table[i[keep], j[keep]] = at[c[keep]] + off[keep]
             for (js, offs, _), t in ((self._ks, ks), (self._rows, rows)):  # one row of the block's an iteration
                 if len(js):
                     table[:, js] = t.data_ptr() + offs + it[:, None] * (t.stride(0) * t.element_size())
             js, offs, idx = self._fixed
             if len(js):
                 table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
-            js, offs, idx = self._inputs
-            for i in range(min(its, self.passed + 1)):  # these read the block's carried inputs, or may
-                for j, off, c in zip(js, offs, idx):
-                    src = self.source(c, i)
-                    table[i, j] = (inputs[src.index] if src.copy is None else bufs[src.index][src.copy]).data_ptr() + \
-                        src.offset + int(off)
             ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
             dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
             library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
                                         table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
                                         dst.ctypes.data)
-            carried = []
-            for j, (sz, st, dt) in enumerate(tape.out_like):  # where the last iteration left each
-                src = self.source(j, its)
-                buf = inputs[src.index] if src.copy is None else bufs[src.index][src.copy]
-                carried.append(_at(buf, src.offset, sz, st, dt).clone())
+            last = ptr.outs[its % self.period] if its > self.passed else self._carried(bufs, inputs, its)
+            carried = [t.clone() for t in last]
         finally:
             self.buffers.release(bufs)
         self.runs += 1
         n = tape.n_state
         return (tuple(carried[:n]), tuple(carried[n:])), tuple(ys)
+
+
+class _Pointers(NamedTuple):
+    """A Replay's pointer tables for one set of rings: ``steady`` (period, n), an iteration's
+    pointers past the first passed + 1 by its number mod period; ``head``, the first passed + 1
+    iterations' with their carried inputs from the rings; ``block``, the (iteration, column,
+    input, byte offset) rows whose carried input is the block's own (4, m); ``outs``, the
+    carried outputs after a block's last iteration by the block's length mod period."""
+
+    steady: np.ndarray
+    head: np.ndarray
+    block: np.ndarray
+    outs: list
 
 
 def _at(buf: Tensor, offset: int, size, stride, dtype) -> Tensor:
