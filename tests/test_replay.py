@@ -67,7 +67,7 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     assert replays_run["calls"] == 2 + 1 + 1 + 2 * 2
     assert replays_run["steps"] == 2 * 2 + SCAN_BLOCK + SCAN_BLOCK + 2 * (100 + 50)
     assert_scan_matches_eager(eager, replayed)
-    # the two chunks took their buffers from one Buffers: at most a pair a thread
+    # the two chunks took their buffers from one Buffers: at most one set of rings a thread
     assert len(replays_run["buffers"]) == 1 and 1 <= len(replays_run["buffers"][0]._free) <= 2
     # resumed at step 100: the same steps, the same bits (a replayed step does not depend on
     # where its call began)

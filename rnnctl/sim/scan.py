@@ -614,7 +614,7 @@ class ScanBlock:
                 one_i = self._first_iteration(block_args, i)
                 tape = Tape(wrapper, program, one_i, len(state_t))
                 replays.append(Replay(tape, buffers))
-                buffers = replays[0].buffers  # (the chunks share the buffer sets: Buffers)
+                buffers = replays[0].buffers  # (the chunks share the rings of buffers: Buffers)
                 if not all(_same(a, b) for a, b in zip(_flat(replays[i](one_i[2:])), _flat(tape.recorded))):
                     raise ReplayError(f"chunk {i}'s replayed first step differs from the compiled iteration's")
             want = self._iterate(program, sub, consts, args)
