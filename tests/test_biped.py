@@ -238,3 +238,20 @@ def test_table_1_is_the_papers_printed_table():
         got = tuple(float(getattr(m, f)[link - 1]) for f in ("length", "mass", "com", "inertia"))
         assert got == printed[k], (link, got, printed[k])
     assert m.g == 9.81
+
+
+def test_the_traced_angle_terms_equal_the_eager_ones_bit_for_bit():
+    """Under torch.compile the sines and cosines are multiplied by exp(0 theta) (so that
+    inductor computes them once, not in every loop that reads them): exactly 1, so the same
+    bits, NaN where theta is not finite as the eager ones are, and -0.0 kept."""
+    from rnnctl import ops
+    from rnnctl.robots.biped import angle_terms
+
+    theta = torch.randn(64, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 4
+    theta[0, :4] = torch.tensor([float("nan"), float("inf"), -float("inf"), -0.0], dtype=torch.float64)
+    eager = angle_terms(theta)
+    with ops.traced_forms():
+        traced = angle_terms(theta)
+    for a, b in zip(eager, traced):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+        assert torch.equal(torch.signbit(a[~a.isnan()]), torch.signbit(b[~b.isnan()]))
