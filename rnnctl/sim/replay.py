@@ -270,13 +270,14 @@ def passed_on(out_slots: list) -> list[tuple[int, int]]:
     return found
 
 
-def rings(n_allocs: int, out_slots: list) -> list[int]:
+def rings(n_allocs: int, chains: list[tuple[int, int]]) -> list[int]:
     """How many copies of each allocation of the step a replay cycles through (iteration i
-    writes copy i mod that): one for a buffer used within an iteration; for one holding a
-    carried output, 2 + the iterations it is passed on (written by iteration i, read by
-    i + 1 and by as many more, written again by the first after those)."""
+    writes copy i mod that), from the carried outputs' :func:`passed_on`: one for a buffer used
+    within an iteration; for one holding a carried output, 2 + the iterations it is passed on
+    (written by iteration i, read by i + 1 and by as many more, written again by the first
+    after those)."""
     size = [1] * n_allocs
-    for b, depth in passed_on(out_slots):
+    for b, depth in chains:
         size[b] = max(size[b], 2 + depth)
     return size
 
@@ -545,8 +546,9 @@ class Replay:
         # Each allocation a ring of copies (rings): a carried output lies where the iteration
         # wrote it until the iterations that read it are done, and nothing is copied to pass
         # it on; a buffer of one iteration only is one copy.
-        self.rings = rings(len(tape.allocs), tape.out_slots)
-        self.passed = max((d for _, d in passed_on(tape.out_slots)), default=0)
+        chains = passed_on(tape.out_slots)
+        self.rings = rings(len(tape.allocs), chains)
+        self.passed = max((d for _, d in chains), default=0)
         self.period = math.lcm(*self.rings) if self.rings else 1
         if buffers is not None and (buffers.allocs, buffers.rings) != (tape.allocs, self.rings):
             raise ReplayError("the chunks' programs allocate differently")
