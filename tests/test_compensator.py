@@ -348,3 +348,26 @@ def test_teacher_student_training_is_l2_stable(beta):
 
 # The guarded bracket's divergences are counted over teachers and betas in
 # tests/test_evidence.py (test_theorem2_outcomes_counted_over_teachers_and_betas).
+
+
+@pytest.mark.parametrize("n, start", [(6, 8), (7, 12), (4, 0), (2, 4), (1, 2)])
+def test_the_traced_recurrent_columns_are_widened_and_equal_the_eager_ones(n, start, monkeypatch):
+    """The traced form multiplies W's columns from ``widened_start`` on (a multiple of 16
+    columns where W has them: the biped's 12 recurrent columns from column 8) and keeps the
+    recurrent ones: the same A_r as the library product, to rounding."""
+    from rnnctl import ops
+    from rnnctl.control import compensator
+
+    assert compensator.widened_start(2 * n, 4 * n) == start
+    asked = []
+    real = compensator.widened_start
+    monkeypatch.setattr(compensator, "widened_start", lambda *a: asked.append(a) or real(*a))
+    net = RNNCompensator(n, n, 50, batch=3, dtype=torch.float64, init="paper", generator=gens(3))
+    h = torch.sigmoid(torch.randn(3, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(1)))
+    eager = net._recurrent_columns(h)
+    assert not asked  # (eager: the library product of the recurrent columns alone)
+    with ops.traced_forms():
+        traced = net._recurrent_columns(h)
+    assert asked == [(2 * n, 4 * n)]
+    assert traced.shape == eager.shape == (3, n, 2 * n)
+    torch.testing.assert_close(traced, eager, rtol=1e-14, atol=1e-14)

@@ -55,6 +55,19 @@ from .. import ops
 
 LAWS = ("conic", "nlms", "fixed")
 INITS = ("paper", "zero_output")
+# The traced product A's recurrent columns is vectorized by inductor over its columns, 8 or 16
+# to a vector; the biped's 2Y = 12 columns left a masked tail of 4, whose partial loads and
+# reductions made that small product (6 x 50 by 50 x 12) 19 % of the float32 step's kernel
+# (perf, B = 64). So it is traced over a multiple of this many columns, taken from W's left
+# (products of u's columns, computed and dropped); each column's sum is the same.
+TRACED_COLUMNS = 16
+
+
+def widened_start(first: int, total: int, multiple: int = TRACED_COLUMNS) -> int:
+    """The first of W's columns to multiply so that columns first..total-1 are a multiple of
+    ``multiple`` wide, where W has enough columns to the left (else ``first`` itself)."""
+    wide = -(-(total - first) // multiple) * multiple
+    return total - wide if wide <= total else first
 
 
 class RNNCompensator(nn.Module):
@@ -302,7 +315,11 @@ class RNNCompensator(nn.Module):
     def _recurrent_columns(self, h: Tensor) -> Tensor:
         """The columns of A = V diag(H'(W x)) W that multiply yhat(k-1), yhat(k-2): (B, Y, 2Y)."""
         hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
-        return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, 2 * self.n_u:])
+        first = 2 * self.n_u
+        if ops.tracing():
+            start = widened_start(first, self.W.shape[-1])
+            return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, start:])[:, :, first - start:]
+        return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, first:])
 
     def _sensitivity_fused(self, h: Tensor) -> Tensor:
         """The same recursion as ``_sensitivity``, out of place, as products that
