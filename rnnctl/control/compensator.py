@@ -120,7 +120,9 @@ class RNNCompensator(nn.Module):
     ``||Q||^2`` and ``s`` are taken from Q *before* ``delta h`` is added on its diagonal, so they
     never suffer the cancellation of ``P - delta h`` when ``||Q|| << ||h||`` (as in the biped
     loop); ``S = sum_i Q[:, i, :]`` runs its own small recursion,
-    ``S(k) = A1 sum_i P(k-1)[:, i, :] + A2 sum_i P(k-2)[:, i, :]``.
+    ``S(k) = A1 sum_i P(k-1)[:, i, :] + A2 sum_i P(k-2)[:, i, :]`` (one batched product eager;
+    the traced form, where Q is a fused loop's own values, sums it from Q instead, 6 additions
+    an entry where the recursion took 12 products).
     """
 
     def __init__(
@@ -332,7 +334,7 @@ class RNNCompensator(nn.Module):
         A_r = self._recurrent_columns(h)
         Q = ops.matmul(A_r[:, :, :Y], self.dy_dV.view(B, Y, Y * H)) + \
             ops.matmul(A_r[:, :, Y:], self.dy_dV_prev.view(B, Y, Y * H))  # (B, Y, Y H)
-        S = ops.matmul(A_r, self.S_hist)  # (B, Y, H)
+        S = Q.view(B, Y, Y, H).sum(2)  # sum_i Q[:, :, i, :] (B, Y, H), from Q itself: 6 adds, not 12 products
         s = (torch.diagonal(Q.view(B, Y, Y, H), dim1=1, dim2=2).sum(-1) * h).sum(-1)
         self.q_terms = torch.stack((Q.square().sum((1, 2)), s, S.square().sum((1, 2))), dim=-1)
         self.S_hist = torch.cat((S + h.unsqueeze(1), self.S_hist[:, :Y]), dim=1)
