@@ -11,4 +11,7 @@ if [[ "${1:-}" == "--time-tests" ]]; then
     start=$(date +%s)
     python -m pytest -q
     echo "pytest: $(( $(date +%s) - start )) s on $(nproc) cores"
+    start=$(date +%s)
+    python -m pytest -q -m slow  # the tests a plain pytest leaves out (CI runs both)
+    echo "pytest -m slow: $(( $(date +%s) - start )) s on $(nproc) cores"
 fi
