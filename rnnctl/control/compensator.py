@@ -55,11 +55,11 @@ from .. import ops
 
 LAWS = ("conic", "nlms", "fixed")
 INITS = ("paper", "zero_output")
-# The traced product A's recurrent columns is vectorized by inductor over its columns, 8 or 16
-# to a vector; the biped's 2Y = 12 columns left a masked tail of 4, whose partial loads and
-# reductions made that small product (6 x 50 by 50 x 12) 19 % of the float32 step's kernel
-# (perf, B = 64). So it is traced over a multiple of this many columns, taken from W's left
-# (products of u's columns, computed and dropped); each column's sum is the same.
+# The traced product of A's recurrent columns is vectorized by inductor over its columns, 8 or
+# 16 to a vector; the biped's 2Y = 12 columns left a masked tail of 4, whose partial loads made
+# that small product (6 x 50 by 50 x 12) one of the costliest loops of the float32 step's kernel
+# (perf: docs/speed.md). So it is traced over a multiple of this many columns, taken from W's
+# left (products of u's columns, computed and dropped); each column's sum is the same.
 TRACED_COLUMNS = 16
 
 
