@@ -77,6 +77,22 @@ def dot(a: Tensor, b: Tensor) -> Tensor:
     return torch.bmm(a.unsqueeze(1), b.unsqueeze(-1)).view(-1)
 
 
+def sin_cos(x: Tensor) -> tuple[Tensor, Tensor]:
+    """sin(x), cos(x), the same values in both forms.
+
+    Traced, inductor computes a pointwise value again in every loop nest that reads it unless
+    it holds an op it counts as costly (on the CPU: exp, log, sigmoid, tanh; not sin or cos), and
+    nests that run one rollout at a time make each of those a libm call (38 in the biped's
+    replayed step; docs/speed.md). Times exp(0 * x), which is exactly 1 (and NaN where x is not
+    finite, as the sine is), they are computed once, as a vector buffer.
+    """
+    s, c = torch.sin(x), torch.cos(x)
+    if tracing():
+        one = torch.exp(x * 0)
+        s, c = s * one, c * one
+    return s, c
+
+
 def solve_spd(M: Tensor, rhs: Tensor) -> Tensor:
     """x = M^-1 rhs for symmetric positive definite M (B, n, n), rhs (B, n).
 

@@ -318,10 +318,8 @@ class RNNCompensator(nn.Module):
         """The columns of A = V diag(H'(W x)) W that multiply yhat(k-1), yhat(k-2): (B, Y, 2Y)."""
         hp = self.lam * h * (1 - h)  # H'(Wx), (B, H)
         first = 2 * self.n_u
-        if ops.tracing():
-            start = widened_start(first, self.W.shape[-1])
-            return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, start:])[:, :, first - start:]
-        return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, first:])
+        start = widened_start(first, self.W.shape[-1]) if ops.tracing() else first
+        return ops.matmul(self.V * hp.unsqueeze(-2), self.W[:, :, start:])[:, :, first - start:]
 
     def _sensitivity_fused(self, h: Tensor) -> Tensor:
         """The same recursion as ``_sensitivity``, out of place, as products that

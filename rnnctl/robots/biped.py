@@ -341,15 +341,7 @@ def angle_terms(theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
     Computed once per state and shared by every model evaluated at it (nominal and true).
     """
-    s, co = torch.sin(theta), torch.cos(theta)
-    if ops.tracing():
-        # inductor computes a pointwise value again in every loop nest that reads it unless it
-        # holds an op it counts as costly (on the CPU: exp, log, sigmoid, tanh; not sin or cos),
-        # and its nests that read these run one rollout at a time, each sine a libm call (38 in
-        # the replayed step; docs/speed.md). Times exp(0 * theta), which is exactly 1 (and NaN
-        # where theta is not finite, as the sine is), they are computed once: the same values.
-        one = torch.exp(theta * 0)
-        s, co = s * one, co * one
+    s, co = ops.sin_cos(theta)  # (traced: computed once, not in every loop that reads them)
     cos_d = co[..., :, None] * co[..., None, :] + s[..., :, None] * s[..., None, :]
     sin_d = s[..., :, None] * co[..., None, :] - co[..., :, None] * s[..., None, :]
     return cos_d, sin_d, s
