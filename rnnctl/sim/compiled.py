@@ -42,6 +42,7 @@ from typing import NamedTuple
 
 import torch
 
+from . import strides
 from .loop import ClosedLoop, LoopState, StepSignals
 from .threads import choose_threads, usable_cores
 
@@ -480,6 +481,7 @@ class CompiledStep:
     def __init__(self, loop: ClosedLoop):
         t_setup = time.perf_counter()
         if loop.model.device.type == "cpu":
+            strides.install()  # (an exact shortcut for inductor's stride analysis: rnnctl.sim.strides)
             prefetch_vec_isa()  # (its imports are part of compiling: in compile_s)
         self.loop = loop
         self.compile_s = 0.0

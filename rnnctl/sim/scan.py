@@ -64,6 +64,7 @@ import torch
 from torch import Tensor
 
 from ..control.compensator import RNNCompensator
+from . import strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -353,6 +354,7 @@ class ScanBlock:
         self._lazy = _tape_first(loop, package, replay)
         if loop.model.device.type == "cpu":
             if not self._lazy:
+                strides.install()  # an exact shortcut for inductor's stride analysis
                 prefetch_vec_isa()  # inductor's ISA probe, meanwhile the first call traces
             if SCAN_POOL:
                 prefetch_pool()  # the pool's library too (built once: a few seconds)
@@ -649,6 +651,8 @@ class ScanBlock:
         problem = compiler_problem()
         if problem is not None:
             raise NoCompiler(problem)
+        if self.loop.model.device.type == "cpu":
+            strides.install()
         prefetch_vec_isa()
 
     def _replay_configuration(self, block_args: tuple):
