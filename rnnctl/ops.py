@@ -70,6 +70,32 @@ def matvec(A: Tensor, x: Tensor) -> Tensor:
     return (A @ x.unsqueeze(-1)).squeeze(-1)
 
 
+def einsum(equation: str, a: Tensor, b: Tensor) -> Tensor:
+    """torch.einsum of two operands (eager); traced, the same contraction as one broadcast
+    product and a sum, which inductor fuses (it keeps a traced einsum a library product).
+
+    The traced form takes explicit subscripts (no ``...``), each letter once an operand."""
+    if not tracing():
+        return torch.einsum(equation, a, b)
+    eq = equation.replace(" ", "")
+    ins, arrow, out = eq.partition("->")
+    subs = ins.split(",")
+    if not arrow or len(subs) != 2 or "." in eq or any(len(set(s)) != len(s) for s in (*subs, out)) or \
+            any(len(s) != t.ndim for s, t in zip(subs, (a, b))) or not set(out) <= set(subs[0] + subs[1]):
+        raise ValueError(f"ops.einsum's traced form takes 'ab,bc->ac'-like subscripts of two operands, each "
+                         f"letter once an operand and no '...', matching their dimensions; got {equation!r} for "
+                         f"shapes {tuple(a.shape)} and {tuple(b.shape)}")
+    summed = [c for c in dict.fromkeys(subs[0] + subs[1]) if c not in out]
+    order = list(out) + summed
+
+    def aligned(t: Tensor, letters: str) -> Tensor:
+        t = t.permute([letters.index(c) for c in order if c in letters])
+        return t.reshape([t.shape[sorted(letters, key=order.index).index(c)] if c in letters else 1 for c in order])
+
+    prod = aligned(a, subs[0]) * aligned(b, subs[1])
+    return prod.sum(list(range(len(out), len(order)))) if summed else prod
+
+
 def dot(a: Tensor, b: Tensor) -> Tensor:
     """sum_i a_i b_i over the last axis, (B, n) -> (B,) (a batched product eager)."""
     if tracing():

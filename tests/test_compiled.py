@@ -196,15 +196,16 @@ def test_plan_run_gives_the_threads_of_the_mode_it_chose():
     assert plan_run("false", "1", 4096, 10**6)[::2] == ("eager", 1)
     assert plan_run("scan", 3, 4096, 10, chunk=0)[::2] == ("scan", 1)  # chunk 0: the batch in one piece
     assert plan_run("auto", None, 1, 1000)[2] == torch.get_num_threads()
-    # sim.scan_replay: the biped's scan is costed replayed under auto and true, a rigid-body
-    # robot's as the compiled scan (its step's matrix products refuse the replay)
+    # sim.scan_replay: every robot's scan is costed replayed under auto and true (the biped's
+    # and the rigid-body model's traced steps have no library products), none under false
     from types import SimpleNamespace
 
     from rnnctl.sim.compiled import replay_expected
 
     biped = biped_and_pd()[0]
     assert replay_expected("auto", biped) and replay_expected(True, biped) and not replay_expected(False, biped)
-    assert not replay_expected("auto", SimpleNamespace(n=7)) and replay_expected("auto", None)
+    assert replay_expected("auto", SimpleNamespace(n=7)) and replay_expected("auto", None)
+    assert not replay_expected(False, SimpleNamespace(n=7))
     assert plan_run("auto", 1, 1, 42_500, robot=biped, replay="auto").mode == "scan"
     assert plan_run("auto", 1, 1, 42_500, robot=biped, replay=False).mode == "eager"
 

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import rnnctl.sim.replay as replay_module
+from rnnctl import ops
 from rnnctl import ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, simulate
 from rnnctl.experiments.config import ConfigError, SimConfig
 from rnnctl.sim import compiled
@@ -275,12 +276,14 @@ def test_scan_replay_is_true_false_or_auto(compose_cfg):
         ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), 1), 8, replay="always")
 
 
-def test_the_check_before_compiling_finds_the_rigid_body_models_products_and_none_in_the_bipeds():
+def test_the_check_before_compiling_finds_no_products_in_either_robots_step_and_finds_a_library_one():
     """library_products runs one iteration of the scan's body eagerly in the traced forms: the
-    Panda's rigid-body model multiplies batched matrices (aten.bmm, which inductor leaves to a
-    library: the replay is then refused before anything compiles), the biped's closed form and
-    the network are broadcasts and sums. The run's state is left as it was."""
+    biped's closed form, the Panda's rigid-body model (rnnctl.ops.matmul and ops.einsum, traced)
+    and the network are broadcasts and sums, with no product that inductor leaves to a library;
+    a step that calls one (torch.bmm here) is found, and its replay is then refused before
+    anything compiles. The run's state is left as it was."""
     from rnnctl.robots import make_robot
+    from rnnctl.sim.replay import library_products
 
     from tests.common import seeded_net
 
@@ -294,12 +297,11 @@ def test_the_check_before_compiling_finds_the_rigid_body_models_products_and_non
         blk = ScanBlock(loop, SCAN_BLOCK)
         state = loop.init_state()
         before = {k: v.clone() for k, v in net.state_dict().items()}
-        found = blk.matrix_products(state)
-        if name == "biped":
-            assert found == []
-        else:
-            assert "aten.bmm.default" in found
+        assert blk.matrix_products(state) == [], name
         assert all(torch.equal(v, net.state_dict()[k]) for k, v in before.items())
+    A = torch.randn(3, 6, 6, dtype=torch.float64)
+    assert library_products(lambda a: torch.bmm(a, a).sum(), (A,)) == ["aten.bmm.default"]
+    assert library_products(lambda a: ops.matmul(a, a).sum(), (A,)) == []  # (traced: a broadcast and a sum)
 
 
 def test_rnnctls_cache_is_in_inductors_without_importing_inductor(monkeypatch, tmp_path):

@@ -342,6 +342,7 @@ def panda_runs(path: str) -> None:
     angles by about 8e-5 rad in 200 steps, far above the 1e-12 rad tolerance."""
     from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
     from rnnctl.robots import make_robot
+    from rnnctl.sim import replay as replay_module
 
     torch.set_default_dtype(torch.float64)
     model = make_robot("panda")
@@ -356,6 +357,7 @@ def panda_runs(path: str) -> None:
                      record_dtype=torch.float64)
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
                              "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
+                             "widest": max(replay_module._wide, default=0),
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
                              "recovery_time": [m["recovery_time"] for m in r.metrics]}
     torch.save(out, path)
@@ -367,9 +369,10 @@ def panda_runs(path: str) -> None:
 def test_the_panda_scans_as_it_steps_eagerly(background_result):
     eager, scanned = background_result["False"], background_result["scan"]
     assert scanned["compiled"] and not eager["compiled"]
-    # sim.scan_replay=auto (the default): the rigid-body model's batched products refuse the
-    # replay before anything compiles (silently), and the compiled scan runs
-    assert not scanned["replayed"] and "matrix products (aten.bmm.default" in scanned["refused"]
+    # sim.scan_replay=auto (the default): the rigid-body model's traced step has no library
+    # products (rnnctl.ops), so its scan is replayed, through a kernel of more arguments than
+    # the replay's own table holds (a library of that arity: rnnctl.sim.replay.trampoline)
+    assert scanned["replayed"] and scanned["refused"] is None and scanned["widest"] > 192
     assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
     ref = eager["tauc"]
     assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
+from .. import ops
 from .base import RobotModel, as_batch
 
 HINGE, SLIDE = "hinge", "slide"
@@ -61,7 +62,13 @@ def axis_angle(axis: Tensor, angle: Tensor) -> Tensor:
     K = skew(axis)  # (3, 3)
     s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
     eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
-    return eye + s * K + (1 - c) * (K @ K)
+    return eye + s * K + (1 - c) * ops.matmul(K, K)
+
+
+def _rotate(R: Tensor, v: Tensor) -> Tensor:
+    """R v for rotations R (..., 3, 3) and one vector v (3,): ``R @ v`` eager, a fusable
+    broadcast and sum traced (rnnctl.ops)."""
+    return (R * v).sum(-1) if ops.tracing() else R @ v
 
 
 def _cross_motion(V: Tensor, X: Tensor) -> Tensor:
@@ -209,18 +216,18 @@ class RigidBodyModel(RobotModel):
         xs: list[Tensor] = []
         for b, p in enumerate(self.parent):
             Rp, xp = (eye, zero) if p < 0 else (Rs[p], xs[p])
-            R0 = Rp @ R_rel[b]
-            x0 = xp + (Rp @ self.pos[b].unsqueeze(-1)).squeeze(-1)
+            R0 = ops.matmul(Rp, R_rel[b])
+            x0 = xp + ops.matmul(Rp, self.pos[b].unsqueeze(-1)).squeeze(-1)
             j = self.joint[b]
             if j < 0:
                 R, x = R0, x0
             elif self.joint_type[j] == HINGE:
                 # Rotate about the axis through the joint's anchor (both in the link frame).
-                R = R0 @ axis_angle(self.axis[j], q[:, j] - self.qpos0[j])
-                x = x0 + (R0 @ self.anchor[j] - R @ self.anchor[j])
+                R = ops.matmul(R0, axis_angle(self.axis[j], q[:, j] - self.qpos0[j]))
+                x = x0 + (_rotate(R0, self.anchor[j]) - _rotate(R, self.anchor[j]))
             else:
                 R = R0
-                x = x0 + (R0 @ self.axis[j]) * (q[:, j] - self.qpos0[j]).unsqueeze(-1)
+                x = x0 + _rotate(R0, self.axis[j]) * (q[:, j] - self.qpos0[j]).unsqueeze(-1)
             Rs.append(R)
             xs.append(x)
         return torch.stack(Rs, 1), torch.stack(xs, 1)
@@ -230,18 +237,18 @@ class RigidBodyModel(RobotModel):
         R, x = self.kinematics(q)
         own = self._tree["owner_t"]
         Rj, xj = R[:, own], x[:, own]  # (B, n, 3, 3), (B, n, 3): each joint's link frame
-        a = (Rj @ self.axis.unsqueeze(-1)).squeeze(-1)  # world axes (B, n, 3)
-        p = xj + (Rj @ self.anchor.unsqueeze(-1)).squeeze(-1)  # world anchors
+        a = ops.matmul(Rj, self.axis.unsqueeze(-1)).squeeze(-1)  # world axes (B, n, 3)
+        p = xj + ops.matmul(Rj, self.anchor.unsqueeze(-1)).squeeze(-1)  # world anchors
         S = torch.where(self._tree["hinge"], torch.cat((a, torch.linalg.cross(p, a)), -1), torch.cat((torch.zeros_like(a), a), -1))
-        c = x + (R @ self.com.unsqueeze(-1)).squeeze(-1)  # world coms (B, L, 3)
-        Ic = R @ self.inertia @ R.transpose(-1, -2)  # about the com, world axes
+        c = x + ops.matmul(R, self.com.unsqueeze(-1)).squeeze(-1)  # world coms (B, L, 3)
+        Ic = ops.matmul(ops.matmul(R, self.inertia), R.transpose(-1, -2))  # about the com, world axes
         m = self.mass.expand(q.shape[0], -1)
         if link_scale is not None:
             Ic = Ic * link_scale[..., None, None]
             m = m * link_scale
         cx = skew(c)
         mcx = m[..., None, None] * cx
-        top = torch.cat((Ic - mcx @ cx, mcx), -1)
+        top = torch.cat((Ic - ops.matmul(mcx, cx), mcx), -1)
         eye = torch.eye(3, dtype=q.dtype, device=q.device)
         bottom = torch.cat((-mcx, m[..., None, None] * eye), -1)
         return S, torch.cat((top, bottom), -2)
@@ -266,19 +273,19 @@ class RigidBodyModel(RobotModel):
         tree = self._tree
         S, I = self._motion_and_inertia(q2, scale)
         # CRBA: composite inertias of every subtree, then M_ij = S_i . Ic_b(j) S_j on one path.
-        Icomp = torch.einsum("bd,Bdxy->Bbxy", tree["sub"], I)[:, tree["owner_t"]]  # (B, n, 6, 6)
-        F = (Icomp @ S.unsqueeze(-1)).squeeze(-1)  # (B, n, 6)
-        G = torch.einsum("Bix,Bjx->Bij", S, F) * tree["dof_anc"]  # upper: i on the path to j
+        Icomp = ops.einsum("bd,Bdxy->Bbxy", tree["sub"], I)[:, tree["owner_t"]]  # (B, n, 6, 6)
+        F = ops.matmul(Icomp, S.unsqueeze(-1)).squeeze(-1)  # (B, n, 6)
+        G = ops.einsum("Bix,Bjx->Bij", S, F) * tree["dof_anc"]  # upper: i on the path to j
         M = G + G.transpose(-1, -2) - torch.diag_embed(torch.diagonal(G, dim1=-2, dim2=-1))
         M = M + torch.diag_embed(self.armature.expand(B, -1))
         # RNEA at qdd = 0 with gravity as the base's acceleration.
         Sqd = S * qd2.unsqueeze(-1)
-        V = torch.einsum("bi,Bix->Bbx", tree["joint_anc"], Sqd)  # (B, L, 6)
+        V = ops.einsum("bi,Bix->Bbx", tree["joint_anc"], Sqd)  # (B, L, 6)
         a0 = torch.cat((torch.zeros_like(self.gravity_vec), -self.gravity_vec))
-        A = a0 + torch.einsum("bi,Bix->Bbx", tree["joint_anc"], _cross_motion(V[:, tree["owner_t"]], Sqd))
-        IV = (I @ V.unsqueeze(-1)).squeeze(-1)
-        f = (I @ A.unsqueeze(-1)).squeeze(-1) + _cross_force(V, IV)  # (B, L, 6)
-        Fsub = torch.einsum("bd,Bdx->Bbx", tree["sub"], f)[:, tree["owner_t"]]  # (B, n, 6)
+        A = a0 + ops.einsum("bi,Bix->Bbx", tree["joint_anc"], _cross_motion(V[:, tree["owner_t"]], Sqd))
+        IV = ops.matmul(I, V.unsqueeze(-1)).squeeze(-1)
+        f = ops.matmul(I, A.unsqueeze(-1)).squeeze(-1) + _cross_force(V, IV)  # (B, L, 6)
+        Fsub = ops.einsum("bd,Bdx->Bbx", tree["sub"], f)[:, tree["owner_t"]]  # (B, n, 6)
         bias = (S * Fsub).sum(-1)
         if self.include_damping:
             bias = bias + self.damping * qd2

@@ -324,12 +324,11 @@ def cold_compile_s(mode: str, robot=None, unroll: int = 1) -> float:
 
 def replay_expected(setting: bool | str, robot=None) -> bool:
     """Whether the scan would run replayed under sim.scan_replay = ``setting`` (True, False or
-    "auto"): for the biped (robot None or a BipedModel), whose step has no matrix products. A
-    rigid-body robot's step has them (its replay is refused before compiling), so auto costs
-    its scan as the compiled scan."""
-    from ..robots.biped import BipedModel
-
-    return setting is not False and (robot is None or isinstance(robot, BipedModel))
+    "auto"): yes unless it is False, since neither the biped's closed form nor the rigid-body
+    model (rnnctl.ops' traced forms) has a matrix product that inductor leaves to a library. A
+    robot model of a user's own that has one is refused before compiling and runs the
+    compiled scan, at a cost auto has then underestimated."""
+    return setting is not False
 
 
 def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu", threads: int = 1,

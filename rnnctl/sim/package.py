@@ -70,7 +70,7 @@ CHECK_STEPS = 10
 AOTI_OPTIONS: dict = {}
 _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 # rnnctl modules whose module-level values are run-time state, not read by a trace
-_STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package")
+_STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.strides")
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
 _STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS")
 # rnnctl's layers above the loop, which no step reads (the app, its reports): whether a process

@@ -72,12 +72,13 @@ def _cache_dir_utils_from_file():
     return module
 
 
-def build_library(source: Path, target: Path, with_torch: bool = True) -> None:
+def build_library(source: Path, target: Path, with_torch: bool = True, defines: tuple[str, ...] = ()) -> None:
     """Build the C++ ``source`` into the shared library ``target`` with inductor's compiler;
-    with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop)."""
+    with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop);
+    defines: preprocessor definitions (``NAME=value``)."""
     from torch._inductor.cpp_builder import get_cpp_compiler
 
-    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC"]
+    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", *(f"-D{d}" for d in defines)]
     if with_torch:
         from torch.utils.cpp_extension import include_paths, library_paths
 

@@ -54,6 +54,7 @@ WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride"
 _build_lock = threading.Lock()
 _record_lock = threading.Lock()  # (recording patches the wrapper module's globals)
 _lib: ctypes.CDLL | None = None
+_wide: dict[int, ctypes.CDLL] = {}  # arity -> the library of that arity's trampoline
 
 
 class ReplayError(RuntimeError):
@@ -73,12 +74,33 @@ def library() -> ctypes.CDLL:
                 build_library(SOURCE, target, with_torch=False)
             lib = ctypes.CDLL(str(target))
             lib.rnnctl_replay_max_args.restype = ctypes.c_int64
+            lib.rnnctl_replay_trampoline.restype = ctypes.c_void_p
+            lib.rnnctl_replay_trampoline.argtypes = [ctypes.c_int64]
             lib.rnnctl_replay_run.restype = None
-            lib.rnnctl_replay_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
-                                              ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p,
-                                              ctypes.c_void_p]
+            lib.rnnctl_replay_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
+                                              ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                                              ctypes.c_void_p, ctypes.c_void_p]
             _lib = lib
         return _lib
+
+
+def trampoline(arity: int) -> int:
+    """The address of the function that calls a kernel of ``arity`` pointer arguments: from the
+    loop's library up to its max_args, else from a library built for that arity alone (once,
+    a second or so; kept beside the loop's)."""
+    lib = library()
+    if arity <= lib.rnnctl_replay_max_args():
+        return lib.rnnctl_replay_trampoline(arity)
+    with _build_lock:
+        if arity not in _wide:
+            from .pool import build_library, cache_dir
+
+            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+            target = cache_dir() / f"rnnctl_replay_{key}_{arity}.so"
+            if not target.exists():
+                build_library(SOURCE, target, with_torch=False, defines=(f"RNNCTL_WIDE_ARITY={arity}",))
+            _wide[arity] = ctypes.CDLL(str(target))
+        return ctypes.cast(_wide[arity].rnnctl_replay_wide, ctypes.c_void_p).value
 
 
 def prefetch() -> None:
@@ -312,8 +334,6 @@ class Tape:
     def __init__(self, wrapper: Wrapper, run, args: tuple, n_state: int):
         """wrapper: the inductor wrapper that ``run(*args)`` runs (wrapper_of)."""
         kernels, wrapper = wrapper.kernels, wrapper.names
-        lib = library()
-        max_args = lib.rnnctl_replay_max_args()
         allocs, calls = [], []
         missing = [n for n in kernels if n not in wrapper]
         if missing:
@@ -370,9 +390,8 @@ class Tape:
         self.files: list[str] = []  # each call's kernel library (what store copies)
         for name, a in calls:
             types = kernels[name]
-            if len(a) != len(types) or len(a) > max_args:
-                raise ReplayError(f"kernel {name[:40]}... takes {len(a)} arguments ({len(types)} declared, "
-                                  f"at most {max_args} replayed)")
+            if len(a) != len(types):
+                raise ReplayError(f"kernel {name[:40]}... takes {len(a)} arguments ({len(types)} declared)")
             for t, ty in zip(a, types):
                 if not isinstance(t, Tensor):
                     raise ReplayError(f"a kernel takes a {type(t).__name__} argument, not a buffer")
@@ -565,6 +584,7 @@ class Replay:
         self._by_bufs: dict[int, _Pointers] = {}  # id(Buffers.acquire's rings) -> _pointers
         self._fns = np.array(tape.fns, dtype=np.uint64)
         self._arity = np.array(tape.arity, dtype=np.int64)
+        self._tramps = np.array([trampoline(n) for n in tape.arity], dtype=np.uint64)
         self._nbytes = np.array([nb for _, _, nb in tape.sig_like], dtype=np.int64)
         self.runs = 0  # blocks this replay ran (what a test reads to see that it ran)
 
@@ -650,7 +670,8 @@ class Replay:
                 table[:, js] = np.array([fixed_t[i].data_ptr() for i in idx], dtype=np.int64) + offs
             ys = [torch.empty((its, *sz[1:]), dtype=dt) for sz, dt, _ in tape.sig_like]
             dst = np.array([y.data_ptr() for y in ys], dtype=np.uint64)
-            library().rnnctl_replay_run(self._fns.ctypes.data, self._arity.ctypes.data, len(self._fns),
+            library().rnnctl_replay_run(self._fns.ctypes.data, self._tramps.ctypes.data, self._arity.ctypes.data,
+                                        len(self._fns),
                                         table.ctypes.data, its, table.shape[1], len(ys), self._nbytes.ctypes.data,
                                         dst.ctypes.data)
             last = ptr.outs[its % self.period] if its > self.passed else self._carried(bufs, inputs, its)
