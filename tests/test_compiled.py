@@ -120,6 +120,35 @@ def test_ops_fusable_forms_match_the_library_calls():
     assert not bool(torch.isfinite(x_bad[1]).all()) and bool(torch.isfinite(x_bad[[0, 2, 3, 4]]).all())
 
 
+def test_ops_einsum_traced_form_and_the_rigid_body_terms_through_it():
+    """ops.einsum's traced form (a broadcast product and a sum) against torch.einsum, for the
+    contractions the rigid-body model makes and two more; a form it does not take is refused
+    with a message naming what it takes; the Panda's M and bias through the traced forms against
+    the eager ones (library products), float64."""
+    from rnnctl.robots import make_robot
+
+    g = torch.Generator().manual_seed(0)
+    cases = (("bd,Bdxy->Bbxy", (8, 8), (5, 8, 6, 6)), ("Bix,Bjx->Bij", (5, 7, 6), (5, 7, 6)),
+             ("bi,Bix->Bbx", (8, 7), (5, 7, 6)), ("ij,jk->ki", (3, 4), (4, 2)), ("ij,kl->ijkl", (2, 3), (4, 5)))
+    for eq, sa, sb in cases:
+        a = torch.randn(*sa, generator=g, dtype=torch.float64)
+        b = torch.randn(*sb, generator=g, dtype=torch.float64)
+        with ops.traced_forms():
+            got = ops.einsum(eq, a, b)
+        want = torch.einsum(eq, a, b)
+        assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-12, atol=1e-13), eq
+    with ops.traced_forms(), pytest.raises(ValueError, match="ops.einsum's traced form takes"):
+        ops.einsum("...ij,jk->...ik", torch.ones(2, 3, 4), torch.ones(4, 5))
+    model = make_robot("panda", dtype=torch.float64)
+    q = torch.randn(6, model.n, generator=g, dtype=torch.float64)
+    qd = torch.randn(6, model.n, generator=g, dtype=torch.float64)
+    scale = 1 + torch.rand(6, model.n_links, generator=g, dtype=torch.float64)
+    M, bias = model.terms(q, qd, scale)
+    with ops.traced_forms():
+        M_t, bias_t = model.terms(q, qd, scale)
+    assert torch.allclose(M_t, M, rtol=1e-12, atol=1e-12) and torch.allclose(bias_t, bias, rtol=1e-12, atol=1e-11)
+
+
 def test_auto_never_compiles_the_projects_runs():
     # The default run (33 rollouts), the sweeps (224, 448) and a large batch, on the threads
     # sim.threads=auto gives them on 2 cores: a compile would not pay (rnnctl/sim/compiled.py).
