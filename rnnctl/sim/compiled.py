@@ -79,7 +79,10 @@ SCAN_COLD_COMPILE_S = 23.0  # one step an iteration (sim.scan_unroll's default)
 # Each further step an iteration of the scan's body adds this share of its cold compile (two:
 # 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so it overestimates two).
 UNROLL_COMPILE_GROWTH = 0.5
-RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 40.0, 52.0
+# The rigid-body model's traced products are broadcasts and sums (so that its scan replays), a
+# larger graph than its library products were: on the AVX2 VM the Panda's scan replayed
+# compiled in 45-72 s cold and its compiled step in 67 s (docs/speed.md, sixth session).
+RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 70.0, 75.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
 # inductor cache makes a compile a few seconds, so a run that compiles gains more than estimated.
