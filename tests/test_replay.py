@@ -364,3 +364,44 @@ def test_a_carried_input_passed_on_is_read_from_where_it_was_written_not_copied(
         Replay(_tape_of([("input", 1, 0), ("input", 0, 0)]))
     with pytest.raises(ReplayError, match="allocate differently"):
         Replay(tape, Replay(_tape_of([("buffer", 4, 0), ("buffer", 7, 0)])).buffers)
+
+
+@needs_compiler
+def test_a_kernel_wider_than_the_table_is_called_with_its_arguments_in_order(monkeypatch, tmp_path):
+    """A kernel of more pointer arguments than the loop library's table (the Panda's fused step
+    has 475) goes through a trampoline library built for its arity: each argument arrives in
+    its place, iteration after iteration, and the library is built once and reused."""
+    import ctypes
+
+    import numpy as np
+
+    from rnnctl.sim import pool
+
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(replay_module, "_wide", {})
+    lib = replay_module.library()
+    n = int(lib.rnnctl_replay_max_args()) + 9
+    # the stand-in kernel: out[i] = (int64) argument i - (int64) argument 1, for every i
+    params = ", ".join(f"void* a{i}" for i in range(n))
+    body = "".join(f"out[{i}] = (long long)a{i} - (long long)a1; " for i in range(n))
+    src = tmp_path / "wide_kernel.cpp"
+    src.write_text(f'extern "C" void kernel({params}) {{ long long* out = (long long*)a0; {body}}}\n')
+    so = tmp_path / "wide_kernel.so"
+    pool.build_library(src, so, with_torch=False)
+    fn = ctypes.cast(ctypes.CDLL(str(so)).kernel, ctypes.c_void_p).value
+    tramp = replay_module.trampoline(n)
+    assert tramp == replay_module.trampoline(n) and list(replay_module._wide) == [n]
+    assert replay_module.trampoline(3) == lib.rnnctl_replay_trampoline(3)  # (the table's own)
+    outs = [np.zeros(n, dtype=np.int64) for _ in range(2)]
+    table = np.zeros((2, n), dtype=np.uint64)  # two iterations, each one call of n arguments
+    for it in range(2):
+        table[it] = 1000 * (it + 1) + 8 * np.arange(n)
+        table[it, 0] = outs[it].ctypes.data
+    fns, tramps = np.array([fn], dtype=np.uint64), np.array([tramp], dtype=np.uint64)
+    arity, nbytes = np.array([n], dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lib.rnnctl_replay_run(fns.ctypes.data, tramps.ctypes.data, arity.ctypes.data, 1, table.ctypes.data, 2, n, 0,
+                          nbytes.ctypes.data, None)
+    for it in range(2):
+        want = table[it].astype(np.int64) - int(table[it, 1])
+        want[0] = outs[it][0]  # (argument 0 is the output's own address)
+        assert np.array_equal(outs[it][1:], want[1:]), it
