@@ -97,9 +97,13 @@ def trampoline(arity: int) -> int:
 
             key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
             target = cache_dir() / f"rnnctl_replay_{key}_{arity}.so"
-            if not target.exists():
-                build_library(SOURCE, target, with_torch=False, defines=(f"RNNCTL_WIDE_ARITY={arity}",))
-            _wide[arity] = ctypes.CDLL(str(target))
+            try:
+                if not target.exists():
+                    build_library(SOURCE, target, with_torch=False, defines=(f"RNNCTL_WIDE_ARITY={arity}",))
+                _wide[arity] = ctypes.CDLL(str(target))
+            except Exception as exc:  # (no compiler where a kept tape needs a new arity, say)
+                raise ReplayError(f"no trampoline for a kernel of {arity} arguments ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
         return ctypes.cast(_wide[arity].rnnctl_replay_wide, ctypes.c_void_p).value
 
 
