@@ -60,9 +60,14 @@ def skew(v: Tensor) -> Tensor:
 def axis_angle(axis: Tensor, angle: Tensor) -> Tensor:
     """Rotation (B, 3, 3) by angle (B,) rad about the unit axis (3,) (Rodrigues)."""
     K = skew(axis)  # (3, 3)
+    return _rodrigues(K, K @ K, torch.eye(3, dtype=axis.dtype, device=axis.device), angle)
+
+
+def _rodrigues(K: Tensor, KK: Tensor, eye: Tensor, angle: Tensor) -> Tensor:
+    """axis_angle from the axis's [a]x = K, K K and the identity, given (a model's constants,
+    so that a traced step does not build them again for every joint)."""
     s, c = torch.sin(angle)[:, None, None], torch.cos(angle)[:, None, None]
-    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
-    return eye + s * K + (1 - c) * ops.matmul(K, K)
+    return eye + s * K + (1 - c) * KK
 
 
 def _rotate(R: Tensor, v: Tensor) -> Tensor:
@@ -162,6 +167,9 @@ class RigidBodyModel(RobotModel):
             # dof_anc[i, j]: joint i lies on the path to joint j (i = j included)
             "dof_anc": anc[owner_t.cpu()][:, owner_t.cpu()].to(**fk),
             "R_rel": quat_to_matrix(self.quat),
+            # each joint axis's [a]x, its square and the identity, for axis_angle (constants)
+            "axis_K": skew(self.axis).detach(), "axis_KK": (skew(self.axis) @ skew(self.axis)).detach(),
+            "eye3": torch.eye(3, **fk),
             "hinge": torch.tensor([t == HINGE for t in self.joint_type], device=self.mass.device)[:, None],
         }
         object.__setattr__(self, "_tree", tree)
@@ -223,7 +231,12 @@ class RigidBodyModel(RobotModel):
                 R, x = R0, x0
             elif self.joint_type[j] == HINGE:
                 # Rotate about the axis through the joint's anchor (both in the link frame).
-                R = ops.matmul(R0, axis_angle(self.axis[j], q[:, j] - self.qpos0[j]))
+                angle = q[:, j] - self.qpos0[j]
+                # traced, the axis's constants come from the tree (eager: from the axis itself,
+                # so that a gradient reaches a field that requires one)
+                rot = _rodrigues(tree["axis_K"][j], tree["axis_KK"][j], tree["eye3"], angle) if ops.tracing() \
+                    else axis_angle(self.axis[j], angle)
+                R = ops.matmul(R0, rot)
                 x = x0 + (_rotate(R0, self.anchor[j]) - _rotate(R, self.anchor[j]))
             else:
                 R = R0
