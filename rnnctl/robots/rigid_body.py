@@ -158,6 +158,7 @@ class RigidBodyModel(RobotModel):
                 anc[b, d] = 1.0
                 b = self.parent[b]
         fk = {"dtype": self.mass.dtype, "device": self.mass.device}
+        K = skew(self.axis).detach()  # each joint axis's [a]x (n, 3, 3)
         owner_t = torch.tensor(owner, device=self.mass.device)
         tree = {
             "owner": owner, "owner_t": owner_t,
@@ -168,8 +169,7 @@ class RigidBodyModel(RobotModel):
             "dof_anc": anc[owner_t.cpu()][:, owner_t.cpu()].to(**fk),
             "R_rel": quat_to_matrix(self.quat),
             # each joint axis's [a]x, its square and the identity, for axis_angle (constants)
-            "axis_K": skew(self.axis).detach(), "axis_KK": (skew(self.axis) @ skew(self.axis)).detach(),
-            "eye3": torch.eye(3, **fk),
+            "axis_K": K, "axis_KK": K @ K, "eye3": torch.eye(3, **fk),
             "hinge": torch.tensor([t == HINGE for t in self.joint_type], device=self.mass.device)[:, None],
         }
         object.__setattr__(self, "_tree", tree)

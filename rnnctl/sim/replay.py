@@ -61,6 +61,11 @@ class ReplayError(RuntimeError):
     """The compiled iteration cannot be replayed (the message says why)."""
 
 
+def _library_key() -> str:
+    """What the loop's libraries are built from: replay.cpp's source and torch's version."""
+    return hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+
+
 def library() -> ctypes.CDLL:
     """replay.cpp built (once per source and torch version, beside the scan's pool library)."""
     global _lib
@@ -68,8 +73,7 @@ def library() -> ctypes.CDLL:
         if _lib is None:
             from .pool import build_library, cache_dir
 
-            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
-            target = cache_dir() / f"rnnctl_replay_{key}.so"
+            target = cache_dir() / f"rnnctl_replay_{_library_key()}.so"
             if not target.exists():
                 build_library(SOURCE, target, with_torch=False)
             lib = ctypes.CDLL(str(target))
@@ -95,8 +99,7 @@ def trampoline(arity: int) -> int:
         if arity not in _wide:
             from .pool import build_library, cache_dir
 
-            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
-            target = cache_dir() / f"rnnctl_replay_{key}_{arity}.so"
+            target = cache_dir() / f"rnnctl_replay_{_library_key()}_{arity}.so"
             try:
                 if not target.exists():
                     build_library(SOURCE, target, with_torch=False, defines=(f"RNNCTL_WIDE_ARITY={arity}",))
