@@ -113,3 +113,54 @@ def test_a_block_of_samples_adds_what_the_samples_one_by_one_add():
         assert ra["mse"] == pytest.approx(rb["mse"], rel=1e-13)
     with pytest.raises(ValueError, match="2 samples and 1 times"):
         blocks.update_block([1.0], E[:2])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_sums_a_scan_carries_are_the_sums_the_samples_one_by_one_add(dtype):
+    """rnnctl.sim.metrics.accumulate (a compiled block's carry, rnnctl.sim.scan), run here
+    eagerly sample by sample from TrackingMetrics.carry and handed back by take_block, against
+    update: onsets inside blocks (one at a sample's own time, which update counts as reached),
+    the first-20 window across a block boundary, an eager sample between blocks, a checkpoint,
+    the segment counts exact and the squared sums to rounding."""
+    from rnnctl.sim.metrics import TrackingMetrics, accumulate
+
+    dt, steps = 0.01, 90
+    onsets = torch.tensor([[0.155, 0.42], [0.3, math.inf], [math.inf, math.inf]], dtype=dtype)
+    E = (torch.randn(steps, 3, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) * 0.05).to(dtype)
+    times = [(k + 1) * dt for k in range(steps)]
+
+    def fresh():
+        return TrackingMetrics(onsets, dt, steps * dt, steps, recovery_tol=0.08)
+
+    one = fresh()
+    for k in range(steps):
+        one.update(times[k], E[k])
+    carried = fresh()
+    for a, b in ((0, 13), (13, 40), (40, 41), (41, 60), (60, 90)):
+        if a == 40:  # one sample the eager way between blocks
+            carried.update(times[a], E[a])
+            continue
+        if a == 41:  # resumed between blocks from a checkpoint
+            state, carried = carried.state_dict(), fresh()
+            carried.load_state_dict(state)
+        sums = carried.carry(a)
+        for k in range(a, b):
+            kt = torch.tensor(k)
+            sums = accumulate(sums, kt, (kt + 1).to(torch.float64) * dt, E[k], onsets, carried.first_n)
+        carried.take_block(sums, E[a:b].abs().amax(-1), times[a:b])
+    assert carried.n == one.n == steps and carried.times == one.times and carried.n_first == one.n_first == 20
+    assert carried._next == one._next == 3
+    assert torch.equal(carried.emax, one.emax)
+    carried._flush(), one._flush()
+    assert torch.equal(carried.n_seg, one.n_seg) and carried.n_seg.sum() == 3 * steps
+    eps = torch.finfo(dtype).eps
+    for name in ("sum_seg", "sum_first"):  # (rad^2)
+        x, y = getattr(carried, name), getattr(one, name)
+        assert (x - y).abs().max() <= 8 * eps * y.abs().max(), name
+    div = torch.tensor([False, False, False])
+    for ra, rb in zip(carried.results(div), one.results(div)):
+        assert ra["recovery_time"] == rb["recovery_time"] and ra["max_abs_error"] == rb["max_abs_error"]
+        assert [s["t0"] for s in ra["segments"]] == [s["t0"] for s in rb["segments"]]
+        assert ra["mse"] == pytest.approx(rb["mse"], rel=8 * eps)
+    with pytest.raises(ValueError, match="a block from step 5, but 90 samples taken"):
+        carried.carry(5)

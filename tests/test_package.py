@@ -32,9 +32,10 @@ def net(batch=B, **kw):
 
 
 def first_block(batch=B, chunk=3, workers=2, signals=("theta", "e_next"), unroll=1, dtype=torch.float64,
-                coulomb=0.5, dt=DT, kp_scale=1.0, use_rnn=True, need_d=False, **net_kw) -> tuple[ScanBlock, object]:
+                coulomb=0.5, dt=DT, kp_scale=1.0, use_rnn=True, need_d=False, metrics=False,
+                **net_kw) -> tuple[ScanBlock, object]:
     """A ScanBlock of the biped with case 2 and a compensator, and the loop's first state (nothing
-    compiled)."""
+    compiled); metrics: with the metrics' sums in its carry, as simulate's scan has them."""
     model, ctl = biped_and_pd()
     if dtype != torch.float64 or dt != DT or kp_scale != 1.0:
         from rnnctl import BipedModel, ComputedTorquePD
@@ -48,7 +49,13 @@ def first_block(batch=B, chunk=3, workers=2, signals=("theta", "e_next"), unroll
     loop = ClosedLoop(model, ctl, ref, batch, faults(batch, coulomb, dtype), comp, use_rnn=use_rnn, need_d=need_d)
     state = loop.init_state(None)
     comp.reset(u_prev=loop.rnn_input_of(state))
-    return ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll), state
+    acc = None
+    if metrics:
+        from rnnctl.sim.metrics import TrackingMetrics
+
+        acc = TrackingMetrics(loop.faults.onsets(loop.steps * dt), dt, loop.steps * dt, loop.steps, n=loop.n)
+    return ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll,
+                     metrics=acc), state
 
 
 def key_of(**kw) -> str:
@@ -308,7 +315,7 @@ def package_runs(path: str) -> None:
     import io
 
     said = io.StringIO()
-    same = dict(signals=(*DEFAULT_RECORD, "e_next"), use_rnn=use, need_d=True)  # as simulate's scan above
+    same = dict(signals=DEFAULT_RECORD, use_rnn=use, need_d=True, metrics=True)  # as simulate's scan above
     for name, change in (("slope", dict(lam=0.5, **same)), ("law", dict(lr=0.3, law="fixed", **same)),
                          ("signals", dict(signals=("theta", "e_next")))):
         blk, state = first_block(**change)
@@ -351,4 +358,6 @@ def test_a_package_runs_as_eager_and_a_second_run_loads_it(background_result):
     said = r["stderr"].splitlines()
     assert len(said) == 3 and all("removing it and building it again" in x for x in said)
     assert "missed the eager scan by" in said[0] and "missed the eager scan by" in said[1]
-    assert "failed (the program returns 32 tensors, the block 23)" in said[2]
+    # (its 21 tensors of state and the networks', 3 of the metrics' sums, 10 signals and emax;
+    # the other block's 21 and 2 signals)
+    assert "failed (the program returns 35 tensors, the block 23)" in said[2]

@@ -10,6 +10,7 @@ import torch
 
 from rnnctl import BipedModel, ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, make_fault, simulate
 from rnnctl.sim import compiled
+from rnnctl.sim.metrics import TrackingMetrics
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
 from tests.common import DT, KD, KP, assert_scan_matches_eager, biped_and_pd, dynamo_traces, seeded_net
 
@@ -65,6 +66,11 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
         unrolls.append(self.unroll)
 
     monkeypatch.setattr(ScanBlock, "__init__", noting_init)
+
+    def not_here(*a, **kw):
+        raise AssertionError("the scan's blocks add the metrics' samples in their carry, not through update_block")
+
+    monkeypatch.setattr(TrackingMetrics, "update_block", not_here)
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
@@ -206,6 +212,8 @@ def test_scan_refuses_a_block_past_the_run_and_bad_sizes(monkeypatch):
             ScanBlock(loop, 8, chunk=bad)
     with pytest.raises(ValueError, match="workers"):
         ScanBlock(loop, 8, workers=0)
+    with pytest.raises(ValueError, match="metrics are for 2 rollouts of 6 joints, the loop has 1 of 6"):
+        ScanBlock(loop, 8, metrics=TrackingMetrics(torch.zeros(2, 0, dtype=torch.float64), DT, 0.05, 10))
     for bad in (0, 3, True):  # 3 does not divide the block of 8
         with pytest.raises(ValueError, match="scan_unroll"):
             ScanBlock(loop, 8, unroll=bad)
@@ -254,7 +262,7 @@ def test_the_default_chunk_is_the_same_bytes_in_each_dtype_and_simulate_takes_it
     assert scan_module.default_chunk(torch.float32) == 64
     seen = []
 
-    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False, replay=False):
+    def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False, replay=False, metrics=None):
         seen.append((loop.model.dtype, chunk))
         return None  # (simulate then steps eagerly, as where the scan cannot work)
 

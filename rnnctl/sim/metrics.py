@@ -125,6 +125,32 @@ class TrackingMetrics:
                 self.n += b - a
             a = b
 
+    def carry(self, k: int) -> tuple[Tensor, Tensor, Tensor]:
+        """The sums a compiled block adds to in its carry (rnnctl.sim.scan): (sum_first (B, n),
+        sum_seg (B, F+1, n), n_seg (B, F+1)), after folding in what :meth:`update` held back.
+        k: the block's first step, which must be this accumulator's sample count (sample k is
+        the error at step k + 1, as the driver adds them); ValueError otherwise."""
+        if k != self.n:
+            raise ValueError(f"TrackingMetrics.carry: a block from step {k}, but {self.n} samples taken")
+        self._flush()
+        self._hot = None  # (the next update finds the segments again)
+        return self.sum_first, self.sum_seg, self.n_seg
+
+    def take_block(self, sums: tuple[Tensor, Tensor, Tensor], emax: Tensor, times: list[float]) -> None:
+        """Take over a compiled block's sums (:func:`accumulate`, from :meth:`carry`'s) and its
+        per-sample max_j |e_j| (K, B) at the K ``times`` (s)."""
+        K = emax.shape[0]
+        if K != len(times) or self.n + K > self.emax.shape[0]:
+            raise ValueError(f"take_block: {K} samples, {len(times)} times, {self.emax.shape[0] - self.n} left")
+        # copies: a replayed block's carries are its buffers, which a later call writes again
+        self.sum_first, self.sum_seg, self.n_seg = (t.clone() for t in sums)
+        self.n_first = min(self.first_n, self.n_first + K)
+        self.emax[self.n:self.n + K] = emax
+        self.times.extend(times)
+        self.n += K
+        while self._at_change(times[-1]):
+            self._next += 1
+
     _STATE = ("sum_first", "n_first", "sum_seg", "n_seg", "_acc", "_n_acc", "_hot", "_next", "emax", "times", "n")
 
     def state_dict(self) -> dict:
@@ -225,6 +251,25 @@ class TrackingMetrics:
                 "recovery_time": rec,
             })
         return out
+
+
+def accumulate(sums: tuple[Tensor, Tensor, Tensor], k: Tensor, t: Tensor, e: Tensor, onsets: Tensor,
+               first_n: int) -> tuple[Tensor, Tensor, Tensor]:
+    """TrackingMetrics' sums after the sample e (B, n), the error at step k + 1, taken at t
+    (s): a function of tensors alone, so that a compiled scan adds it in its carry
+    (rnnctl.sim.scan). sums: (sum_first, sum_seg, n_seg), as TrackingMetrics.carry gives them;
+    k: a 0-d int64 tensor; t: a 0-d float64 tensor; onsets: (B, F) as TrackingMetrics'. The
+    segment of each sample is the one :meth:`TrackingMetrics.update` puts it in: an onset is
+    reached where t + 1e-12 >= onset in float64, as update finds the change times (in float32 a
+    sample at t = 0.3 s would otherwise reach an onset of float32(0.3), 1.2e-8 s later); each
+    sum takes the squares as update does, one sample after the other (update folds a stretch's
+    sum into the segment's at its end instead)."""
+    sum_first, sum_seg, n_seg = sums
+    seg = (onsets.to(torch.float64) <= t + 1e-12).sum(-1)  # (B,) segment index
+    hot = (seg[:, None] == torch.arange(sum_seg.shape[1], device=e.device)).to(e.dtype)
+    sq = e * e
+    return (torch.where(k < first_n, sum_first + sq, sum_first), sum_seg + hot[:, :, None] * sq[:, None, :],
+            n_seg + hot)
 
 
 def cvar(values: Tensor, level: float = 0.9) -> float:

@@ -336,9 +336,9 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         workers = plan_threads
         eager_threads = torch.get_num_threads()
         torch.set_num_threads(1)
-        scan = make_scan(loop, tuple(dict.fromkeys((*rec.buf, "e_next"))), normalize_setting(compile),
-                         chunk=scan_chunk, workers=workers, unroll=scan_unroll, package=scan_package,
-                         replay=scan_replay)
+        scan = make_scan(loop, tuple(rec.buf), normalize_setting(compile), chunk=scan_chunk, workers=workers,
+                         unroll=scan_unroll, package=scan_package, replay=scan_replay,
+                         metrics=metrics)  # (the metrics' sums in the scan's carry)
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
     k = k0
@@ -363,9 +363,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                          f"{first}); running eagerly")
                 scan = None
                 torch.set_num_threads(eager_threads)
-        if done:  # the block's samples in one go (its stacked signals)
+        if done:  # the block's samples in one go (its stacked signals; the scan took the metrics' share)
             rec.block(k, ys)
-            metrics.update_block([(k + i + 1) * dt for i in range(done)], ys["e_next"])
         else:
             state, sig = step(state, k)
             rec(k, sig, compensator)

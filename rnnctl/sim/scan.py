@@ -4,10 +4,11 @@ Experimental (issue 18; ``simulate(compile="scan")``, ``sim.compile=scan``):
 :class:`ScanBlock` runs K steps of ``ClosedLoop.advance`` inside one
 ``torch._higher_order_ops.scan`` compiled by inductor, so the per-call cost of the compiled
 step (dynamo's frame, the wrapper, the driver; most of a step at small B) is paid once per
-block. The carry is the loop state and the compensator's changing tensors; the stacked outputs
-are the step signals, which the driver records and the metrics take a block at a time (one
-slice assignment per signal, one reduction per stretch between fault onsets:
-``TrackingMetrics.update_block``). The eager step stays the reference: tests/test_scan.py checks
+block. The carry is the loop state, the compensator's changing tensors and the metrics' sums
+(rnnctl.sim.metrics.accumulate: per-segment and first-20 squared errors, which the run's
+TrackingMetrics takes over after each block); the stacked outputs are the step signals the
+driver records (one slice assignment per signal) and each sample's max_j |e_j| for the
+recovery times. The eager step stays the reference: tests/test_scan.py checks
 the scan against it; ``sim.compile=auto`` chooses it where the measured costs say it pays
 (rnnctl.sim.compiled.choose_mode). With ``unroll`` (``sim.scan_unroll``) of two or more, the
 body runs that many steps, so that what a step shifts (P(k-1) <- P(k), ...) is not copied out
@@ -68,6 +69,7 @@ from . import strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
+from .metrics import TrackingMetrics, accumulate
 from .pool import pooled_buffers, prefetch as prefetch_pool
 from .replay import prefetch as prefetch_replay
 
@@ -178,6 +180,8 @@ def _signal(sig: StepSignals, view, name: str, like: Tensor) -> Tensor:
     if name == "guard_count":  # the compensator's count after this step, as the eager recorder reads it
         return view.guard_count.clone() if view is not None else torch.zeros(like.shape[0], dtype=torch.int64,
                                                                                device=like.device)
+    if name == "emax":  # max_j |e_j(k + 1)| (B,), the metrics' per-sample buffer (TrackingMetrics.emax)
+        return sig.e_next.abs().amax(-1)
     return getattr(sig, name).clone()
 
 
@@ -289,7 +293,7 @@ def check_replay(replay) -> bool | str:
 
 def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan", chunk: int = 0,
               workers: int = 1, unroll: int | None = None, package: bool = False,
-              replay: bool | str = False) -> "ScanBlock | None":
+              replay: bool | str = False, metrics: TrackingMetrics | None = None) -> "ScanBlock | None":
     """The ScanBlock simulate uses (``setting``: "scan", or "auto" where it chose the scan), or
     None (after one line on stderr) where it cannot work: no C++ compiler, the MuJoCo plant
     (silently under auto, as the compiled step), check_autograd."""
@@ -304,7 +308,7 @@ def make_scan(loop: ClosedLoop, signals: tuple[str, ...], setting: str = "scan",
             warn(f"sim.compile={setting}: {problem}; running eagerly")
         return None
     scan = ScanBlock(loop, SCAN_BLOCK, signals=signals, chunk=chunk, workers=workers, unroll=unroll, package=package,
-                     replay=replay)
+                     replay=replay, metrics=metrics)
     scan._setup_s += check_s  # the compiler check is part of compiling, as in Stepper
     return scan
 
@@ -335,11 +339,17 @@ class ScanBlock:
     compiled program from an AOTInductor package kept on disk (rnnctl.sim.package), built there
     the first time; ``package`` is then its ScanPackage (``loaded``: it came from the disk;
     ``built``: this call made it), and None where torch.compile's program runs.
+
+    metrics: the run's TrackingMetrics, whose sums the blocks then accumulate in their carry
+    (rnnctl.sim.metrics.accumulate) and take over after each block, with the per-sample
+    max_j |e_j| (the stacked signal "emax", which the block then returns too); a block must
+    start at the step the metrics have reached (TrackingMetrics.carry). None: the caller adds
+    the samples (the signal "e_next", TrackingMetrics.update_block).
     """
 
     def __init__(self, loop: ClosedLoop, block: int, signals: tuple[str, ...] | None = None, chunk: int = 0,
                  workers: int = 1, unroll: int | None = None, package: bool = False,
-                 replay: bool | str = False):
+                 replay: bool | str = False, metrics: TrackingMetrics | None = None):
         t_setup = time.perf_counter()
         if not isinstance(block, int) or block < 1:
             raise ValueError(f"block must be a positive integer, got {block!r}")
@@ -349,6 +359,9 @@ class ScanBlock:
                 raise ValueError(f"{name} must be an integer >= {0 if name == 'chunk' else 1}, got {v!r}")
         if loop.plant is not None:
             raise ValueError("the MuJoCo plant steps outside torch: nothing to scan")
+        if metrics is not None and (metrics.emax.shape[1] != loop.batch or metrics.sum_first.shape[1] != loop.n):
+            raise ValueError(f"metrics are for {metrics.emax.shape[1]} rollouts of {metrics.sum_first.shape[1]} joints, "
+                             f"the loop has {loop.batch} of {loop.n}: build them for this loop")
         # _lazy: a replay kept on disk may spare the compile, so what only a compile needs
         # (inductor's import, its ISA probe, a C++ compiler) waits for one (_before_compiling)
         self._lazy = _tape_first(loop, package, replay)
@@ -377,19 +390,26 @@ class ScanBlock:
         sig_names = [f.name for f in fields(StepSignals)]
         have = [n for n in sig_names if n not in ("d", "alpha")] + (["d"] if loop.need_d else []) + \
                (["alpha"] if comp is not None else []) + ["guard_count"]
-        unknown = set(signals or ()) - set(sig_names) - {"guard_count"}
+        unknown = set(signals or ()) - set(sig_names) - {"guard_count", "emax"}
         if unknown:
-            raise ValueError(f"unknown signals {sorted(unknown)}; choose from {have}")
+            raise ValueError(f"unknown signals {sorted(unknown)}; choose from {have + ['emax']}")
         # What this loop does not produce (d unless asked for, alpha without a compensator) is
         # None, as in the eager StepSignals.
-        self._sig = [n for n in (have if signals is None else signals) if n in have]
-        self._parts = self._split(loop, chunk, workers)
+        self._sig = [n for n in (have if signals is None else signals) if n in have or n == "emax"]
+        if metrics is not None:
+            if "emax" not in self._sig:
+                self._sig.append("emax")
+        self._metrics = metrics
+        first_n = metrics.first_n if metrics is not None else None
+        self._n_sums = 3 if metrics is not None else 0  # TrackingMetrics.carry's sums, after the loop state
+        self._parts = self._split(loop, chunk, workers, metrics.onsets if metrics is not None else None)
         self.chunk, self.workers = self._parts[0][2], max(1, min(workers, len(self._parts)))
 
         names, sig, aliases = self._names, self._sig, dict(self._aliases)
+        n_loop = len(names)
 
         def unpack(tensors) -> LoopState:  # (a closure, not a method: a shared program must not hold this block)
-            return unpack_state(tensors, names, aliases)
+            return unpack_state(tensors[:n_loop], names, aliases)
 
         self._unpack = unpack
         from torch._higher_order_ops.scan import scan
@@ -409,16 +429,20 @@ class ScanBlock:
                 state_t, comp_t = carry
                 k_t, rows = xs  # (U,), (U, 3, n)
                 s = unpack(state_t)
+                sums = state_t[n_loop:]  # the metrics' (with metrics)
                 view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
                 outs = []
                 for j in range(U):
                     s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
+                    if first_n is not None:  # sample k of the metrics: the true error at k + 1
+                        sums = accumulate(sums, k_t[j], loop.time_of(k_t[j] + 1), out.e_next, loop.metric_onsets,
+                                          first_n)
                     outs.append(tuple(_signal(out, view, n, s.theta) for n in sig))
                 # A carry may not alias the body's inputs (unless passed through) nor another
                 # carry: copy only those (after U >= 2 steps, P(k-1) is a tensor of this body,
                 # not the carried one).
                 taken = [] if passthrough else list(state_t) + list(comp_t) + list(fixed_t)
-                out_state = tuple(_distinct(getattr(s, n), taken) for n in names)
+                out_state = tuple(_distinct(getattr(s, n), taken) for n in names) + tuple(sums)
                 out_comp = tuple(_distinct(getattr(view, n), taken) for n in carried) if view is not None else ()
                 ys = outs[0] if U == 1 else tuple(torch.stack(col) for col in zip(*outs))
                 return (out_state, out_comp), ys
@@ -448,7 +472,8 @@ class ScanBlock:
         # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
         # (with _options, made at first use: inductor_options imports inductor, which a replay
         # from a kept tape does without)
-        self._share_parts = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())))
+        self._share_parts = (block, U, tuple(sig), carried, fixed, tuple(names), tuple(sorted(aliases.items())),
+                             first_n)
         self.shared = False  # its program is one that an earlier block of this configuration compiled
         self._setup_s = time.perf_counter() - t_setup  # importing the scan and dynamo: part of compiling
 
@@ -458,6 +483,8 @@ class ScanBlock:
         comp, U = self.loop.compensator, self.unroll
         K = self.block if K is None else K
         state_t = pack_state(s, self._names)
+        if self._metrics is not None:
+            state_t += self._metrics.carry(k0)
         comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
         fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
@@ -483,7 +510,7 @@ class ScanBlock:
         """make_package, from a block's arguments (_block_args)."""
         from .package import ScanPackage
 
-        outputs = (len(self._names), len(self._carried), len(self._sig))
+        outputs = (len(self._names) + self._n_sums, len(self._carried), len(self._sig))
         return ScanPackage(self._run, self._run_eager, self._configured_parts(block_args), self._settings(), outputs,
                            self.workers)
 
@@ -502,7 +529,8 @@ class ScanBlock:
     def _settings(self) -> list[str]:
         """The block's own settings, as a stored program's key holds them (rnnctl.sim.package)."""
         return [f"block={self.block}", f"unroll={self.unroll}", f"signals={self._sig}",
-                f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}"]
+                f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}",
+                f"metrics={self._metrics.first_n if self._metrics is not None else None}"]
 
     def _configured_parts(self, block_args: tuple) -> list:
         """(loop, constants, block arguments) per chunk: what rnnctl.sim.package keys."""
@@ -710,12 +738,15 @@ class ScanBlock:
         return (state_t, comp_t), tuple(torch.cat(col) for col in zip(*ys))
 
     @staticmethod
-    def _split(loop: ClosedLoop, chunk: int, workers: int) -> list:
-        """(index or None, loop, rollouts it holds, constants) per chunk."""
+    def _split(loop: ClosedLoop, chunk: int, workers: int, onsets: Tensor | None = None) -> list:
+        """(index or None, loop, rollouts it holds, constants) per chunk; onsets: the metrics'
+        (B, F), which each chunk's loop then holds as ``metric_onsets`` (its rollouts')."""
         B, comp = loop.batch, loop.compensator
         if scan_chunks(B, chunk, workers) == 1:
             part = copy.copy(_traceable(loop))
             part.compensator = None  # as a chunk's below (the body reads the networks' state from the carry)
+            if onsets is not None:
+                part.metric_onsets = onsets
             return [(None, part, B, _Constants(comp) if comp is not None else None)]
         size, parts = scan_chunk_size(B, chunk, workers), []
         for lo in range(0, B, size):
@@ -724,6 +755,8 @@ class ScanBlock:
             part = _traceable(loop.select(idx))
             part.compensator = None  # the scan carries the networks' state itself (and no copy of it)
             idx = idx.to(loop.model.device)
+            if onsets is not None:
+                part.metric_onsets = onsets[idx]
             parts.append((idx, part, real, _Constants(comp, idx) if comp is not None else None))
         return parts
 
@@ -816,7 +849,7 @@ class ScanBlock:
             def join(i: int, dim: int, pick):
                 return torch.cat([pick(r)[i].narrow(dim, 0, m) for r, m in zip(results, reals)], dim)
 
-            state_out = [join(i, 0, lambda r: r[0][0]) for i in range(len(self._names))]
+            state_out = [join(i, 0, lambda r: r[0][0]) for i in range(len(block_args[0]))]
             comp_out = [join(i, 0, lambda r: r[0][1]) for i in range(len(comp_t))]
             ys = [results[0][1][i] if n == "theta_d" else join(i, 1, lambda r: r[1])  # theta_d: one row for all
                   for i, n in enumerate(self._sig)]
@@ -824,9 +857,13 @@ class ScanBlock:
             state_out, comp_out = _unshared(list(state_out) + list(comp_out), len(state_out))
         new = self._unpack(state_out)
         new.k = k0 + K
+        ys = dict(zip(self._sig, ys))
+        if self._metrics is not None:
+            dt = loop.dt
+            self._metrics.take_block(state_out[len(self._names):], ys["emax"], [(k0 + i + 1) * dt for i in range(K)])
         if comp is not None:
             for n, t in zip(self._carried, comp_out):
                 setattr(comp, n, t)
             comp._P_spare = torch.zeros_like(comp.dy_dV)
             comp._set_pending(False)
-        return new, dict(zip(self._sig, ys))
+        return new, ys
