@@ -125,10 +125,13 @@ def summarize(records: list[dict]) -> list[dict]:
                "replay_s": comp("closed_loop_scan", True),
                "rounds": len({r.get("round") for r in mine})}
         # "before": the best row without the scan (eager or the compiled step); "now": the best.
-        before = max(x for x in (row["eager_1"], row["eager_2"], row["compiled"]) if x is not None)
-        now = max(x for x in (before, row["scan"], row["scan_2"], row["replay"], row["replay_2"]) if x is not None)
-        row.update(before=before, now=now, ratio_before=before / row["anchor"] if row["anchor"] else None,
-                   ratio_now=now / row["anchor"] if row["anchor"] else None)
+        # (a round cut short, or a row that failed, leaves some rows out: None, not a crash)
+        before = max((x for x in (row["eager_1"], row["eager_2"], row["compiled"]) if x is not None), default=None)
+        now = max((x for x in (before, row["scan"], row["scan_2"], row["replay"], row["replay_2"]) if x is not None),
+                  default=None)
+        row.update(before=before, now=now,
+                   ratio_before=before / row["anchor"] if row["anchor"] and before is not None else None,
+                   ratio_now=now / row["anchor"] if row["anchor"] and now is not None else None)
         out.append(row)
     return out
 
@@ -209,8 +212,12 @@ def main(argv=None) -> int:
     for row in rows:
         if a.json:
             print(json.dumps({"summary": row}))
-        print(f"{row['dtype']:<8} {row['batch']:>6} {row['anchor']:>10,.0f} {row['before']:>12,.0f} {row['now']:>10,.0f} "
-              f"{row['ratio_before']:>6.2f}x {row['ratio_now']:>6.2f}x", flush=True)
+        def f(x, fmt):  # (a row left out: "-")
+            return "-" if x is None else format(x, fmt)
+
+        print(f"{row['dtype']:<8} {row['batch']:>6} {f(row['anchor'], ',.0f'):>10} {f(row['before'], ',.0f'):>12} "
+              f"{f(row['now'], ',.0f'):>10} {f(row['ratio_before'], '.2f'):>6}x {f(row['ratio_now'], '.2f'):>6}x",
+              flush=True)
     if a.paste:
         steps = next((r["steps"] for r in records if "steps" in r), a.steps)
         repeats = max([r.get("repeats") or 1 for r in records if r.get("what") != "anchor"] or [1])
