@@ -105,8 +105,10 @@ def trampoline(arity: int) -> int:
                     build_library(SOURCE, target, with_torch=False, defines=(f"RNNCTL_WIDE_ARITY={arity}",))
                 _wide[arity] = ctypes.CDLL(str(target))
             except Exception as exc:  # (no compiler where a kept tape needs a new arity, say)
+                from .compiled import first_line
+
                 raise ReplayError(f"no trampoline for a kernel of {arity} arguments ({type(exc).__name__}: "
-                                  f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+                                  f"{first_line(exc)})") from exc
         return ctypes.cast(_wide[arity].rnnctl_replay_wide, ctypes.c_void_p).value
 
 

@@ -859,8 +859,8 @@ class ScanBlock:
         new.k = k0 + K
         ys = dict(zip(self._sig, ys))
         if self._metrics is not None:
-            dt = loop.dt
-            self._metrics.take_block(state_out[len(self._names):], ys["emax"], [(k0 + i + 1) * dt for i in range(K)])
+            self._metrics.take_block(state_out[len(self._names):], ys["emax"],
+                                     [(k0 + i + 1) * loop.dt for i in range(K)])
         if comp is not None:
             for n, t in zip(self._carried, comp_out):
                 setattr(comp, n, t)
