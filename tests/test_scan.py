@@ -331,6 +331,47 @@ def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
     assert seen[0]["unsafe_marked_cacheable_functions"] == scan_module.CACHE_SCAN
 
 
+def test_a_fixed_w_reaches_the_forward_laid_out_by_columns(monkeypatch):
+    """A W that no step changes (train_w off) is read twice: as itself (the recurrent columns
+    A_r) and as W_columns, the same values with each rollout's columns contiguous, which the
+    forward's traced product reads (scan._hidden_input); each chunk gets its own rollouts' copy,
+    laid out the same. The view's forward product is the network's, bit for bit, eagerly and
+    in the traced forms. With train_w, W is carried and there is no copy."""
+    from rnnctl import ops
+    from rnnctl.sim import scan as scan_module
+
+    monkeypatch.setattr(scan_module, "prefetch_vec_isa", lambda: None)
+    model, ctl = biped_and_pd()
+    B, H, X = 33, 50, 24
+    net = seeded_net(B, 6, 6, H, init="paper")
+    loop = ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), B, None, net)
+    block = ScanBlock(loop, 8, chunk=32)
+    assert block._fixed == ("W", "W_columns") and "W" not in block._carried
+    s = loop.init_state()
+    for fixed_t, rows in [(block._block_args(s, 0)[2], torch.arange(B))] + \
+            [(block._chunk_args(i, block._block_args(s, 0))[2], p[0]) for i, p in enumerate(block._parts)]:
+        W, W_columns = fixed_t
+        assert W.is_contiguous() and torch.equal(W, net.W[rows])
+        assert torch.equal(W_columns, net.W[rows]) and W_columns.stride() == (H * X, 1, H)
+    assert len(block._parts) == 2  # (so that the chunks' copies above were checked)
+
+    consts = scan_module._Constants(net)
+    view = scan_module._view(consts, block._carried + block._fixed,
+                             tuple(getattr(net, n) for n in block._carried) + block._block_args(s, 0)[2])
+    x = torch.randn(B, X, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(view._hidden_input(x), net._hidden_input(x))  # eager: W itself, the library product
+    with ops.traced_forms():
+        traced = view._hidden_input(x)
+        assert torch.equal(traced, net._hidden_input(x))  # the same sums, in the same order
+        view.W = torch.zeros_like(view.W)
+        assert torch.equal(view._hidden_input(x), traced)  # read from W_columns, not W
+    assert (traced - net._hidden_input(x)).abs().max() < 1e-13  # and the library's, to rounding
+
+    trained = seeded_net(B, 6, 6, H, init="paper", train_w=True, lr_w=0.1)
+    carried = ScanBlock(ClosedLoop(model, ctl, GaitTrajectory().table(10, DT), B, None, trained), 8, chunk=32)
+    assert "W" in carried._carried and carried._fixed == ()
+
+
 def test_a_scan_auto_chose_falls_back_like_one_asked_for(monkeypatch, capsys):
     """sim.compile=auto where the cost model picks the scan: the scan path runs (its warning
     names auto) and, without a compiler, the run is the eager one."""

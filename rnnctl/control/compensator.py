@@ -272,7 +272,7 @@ class RNNCompensator(nn.Module):
         """
         u, unbatched = self._check_input("u", u, self.n_u)
         x = torch.cat((u, self.u_last, self.y_last, self.y_last2), dim=-1)  # (B, X)     Eq. 7
-        h = torch.sigmoid(self.lam * ops.matvec(self.W, x))  # (B, H)
+        h = torch.sigmoid(self.lam * self._hidden_input(x))  # (B, H)
         y = ops.matvec(self.V, h)  # (B, Y)                                               Eq. 6
         with torch.no_grad():
             hd = h.detach().clone()  # own storage: nothing done to the state touches the graph
@@ -286,6 +286,12 @@ class RNNCompensator(nn.Module):
         self.u_last, self.y_last2, self.y_last = u.detach().clone(), self.y_last, y.detach().clone()
         self._set_pending(True)
         return y.squeeze(0) if unbatched else y
+
+    def _hidden_input(self, x: Tensor) -> Tensor:
+        """W x (B, H), the hidden layer's input (Eq. 6). The scan's view of the network reads
+        a copy of W laid out column by column instead (rnnctl.sim.scan: the same values and
+        sums)."""
+        return ops.matvec(self.W, x)
 
     def _sensitivity(self, h: Tensor) -> Tensor:
         """P(k) = delta h(k) + Q(k), Q(k) = A1 P(k-1) + A2 P(k-2), (B, Y, Y, H), Eq. 20.

@@ -64,6 +64,7 @@ from dataclasses import fields
 import torch
 from torch import Tensor
 
+from .. import ops
 from ..control.compensator import RNNCompensator
 from . import strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
@@ -142,6 +143,18 @@ for _name, _fn in vars(RNNCompensator).items():
         setattr(_CompensatorView, _name, getattr(_fn, "__wrapped__", _fn))
 
 
+def _hidden_input(self, x: Tensor) -> Tensor:
+    """W x (B, H) as RNNCompensator._hidden_input, traced from W_columns where the scan reads
+    a fixed W (COLUMN_COPIES): the traced product sums W's columns times x's entries, and
+    from W itself a column's 50 numbers lie 24 apart, which inductor gathered into vectors
+    eight rollouts at a time. Eager (the scan's fallback), W itself: the eager loop's product."""
+    W = getattr(self, "W_columns", None)
+    return ops.matvec(W if W is not None and ops.tracing() else self.W, x)
+
+
+_CompensatorView._hidden_input = _hidden_input
+
+
 class _Constants:
     """What the compensator's methods read and a step does not change: its settings (plain
     Python values) and beta (the rollouts' own). A plain object, not the module, so that the
@@ -153,6 +166,35 @@ class _Constants:
         self.beta = comp.beta if index is None else comp.beta[index]
         if index is not None:
             self.batch = int(index.numel())
+
+
+# Copies of fixed tensors that the scan reads laid out otherwise, by the tensor they copy: W
+# column by column (per rollout, its (X, H) transpose contiguous), for the forward's product
+# (_hidden_input); the recurrent columns A_r still read W itself, along its rows.
+COLUMN_COPIES = {"W_columns": "W"}
+
+
+def columns(t: Tensor) -> Tensor:
+    """t (B, m, k) with the same values, laid out so that each column of each rollout is
+    contiguous (strides (m k, 1, m))."""
+    return t.transpose(1, 2).contiguous().transpose(1, 2)
+
+
+def fixed_names(comp: RNNCompensator) -> tuple[str, ...]:
+    """The compensator's tensors the scan reads and no step changes: CARRIED's that
+    carried_names leaves out, and their COLUMN_COPIES."""
+    fixed = tuple(n for n in CARRIED if n not in carried_names(comp))
+    return fixed + tuple(c for c, of in COLUMN_COPIES.items() if of in fixed)
+
+
+def fixed_tensors(comp: RNNCompensator, names: tuple[str, ...], index: Tensor | None = None) -> tuple[Tensor, ...]:
+    """The tensors of fixed_names(comp), the rollouts of ``index`` (None: all)."""
+    def own(n: str) -> Tensor:
+        t = getattr(comp, COLUMN_COPIES.get(n, n))
+        t = t if index is None else t[index]
+        return columns(t) if n in COLUMN_COPIES else t
+
+    return tuple(own(n) for n in names)
 
 
 def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
@@ -415,7 +457,7 @@ class ScanBlock:
         from torch._higher_order_ops.scan import scan
 
         carried = self._carried = carried_names(comp) if comp is not None else ()
-        fixed = self._fixed = tuple(n for n in CARRIED if n not in carried) if comp is not None else ()  # read
+        fixed = self._fixed = fixed_names(comp) if comp is not None else ()  # read
 
         U = self.unroll = unroll
 
@@ -486,7 +528,7 @@ class ScanBlock:
         if self._metrics is not None:
             state_t += self._metrics.carry(k0)
         comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
-        fixed_t = tuple(getattr(comp, n) for n in self._fixed)  # read, not carried
+        fixed_t = fixed_tensors(comp, self._fixed) if comp is not None else ()  # read, not carried
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
         ks = self._ks[k0:k0 + K].reshape(K // U, U).clone()
@@ -499,7 +541,8 @@ class ScanBlock:
         if idx is None:
             return block_args
         state_t, comp_t, fixed_t, ks, rows = block_args
-        return tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), tuple(t[idx] for t in fixed_t), ks, rows
+        fixed_t = tuple(columns(t[idx]) if n in COLUMN_COPIES else t[idx] for n, t in zip(self._fixed, fixed_t))
+        return tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), fixed_t, ks, rows
 
     def make_package(self, s: LoopState, k0: int):
         """The rnnctl.sim.package.ScanPackage of this block's configuration, its key computed
@@ -700,7 +743,6 @@ class ScanBlock:
         more; one iteration, because over a block a chaotic setting, as the paper's beta,
         amplifies the ulps in which the two differ past it); its outputs (chunk 0's), or None
         where none is stored. Raises where the stored tape fails."""
-        from .. import ops
         from .package import agree
         from .replay import Replay, ReplayError, load
 
