@@ -23,7 +23,9 @@ from torch import Tensor
 # row of every rollout ends in a horizontal vector reduction, which made the network's forward
 # (the 50 x 24 product W x) the costliest loop of the compiled scan (perf, B = 32). Not 64: that
 # also unrolls V h (50 columns), which lengthened the scan's cold compile without a gain that
-# showed through the noise.
+# showed through the noise. Unrolled, each column A[..., i] is read along the rows, contiguous
+# only where A is laid out by columns: the scan passes such a copy of the network's fixed W
+# (rnnctl.sim.scan.COLUMN_COPIES), since from W's own layout inductor gathered every column.
 UNROLL_MAX = 32
 
 

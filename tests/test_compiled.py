@@ -218,7 +218,7 @@ def test_plan_run_gives_the_threads_of_the_mode_it_chose():
     leaves torch's count."""
     from rnnctl.sim.compiled import plan_run
 
-    assert plan_run("auto", 2, 64, 10**6)[::2] == ("scan", 2)  # two chunks of 32, a thread each
+    assert plan_run("auto", 2, 64, 10**6)[::2] == ("scan", 2)  # four chunks of 16, the threads taking them in turn
     assert plan_run("auto", 2, 16, 10**6)[::2] == ("scan", 2)  # one chunk of 16, cut in two for two threads
     assert plan_run("auto", 2, 15, 10**6)[::2] == ("scan", 1)  # (not into chunks of fewer than 8)
     assert plan_run("auto", 2, 64, 1000)[::2] == ("eager", 2)  # (2 asked for: 2, as choose_threads)

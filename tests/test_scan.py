@@ -252,14 +252,14 @@ def test_the_scan_unrolls_as_asked_and_copies_only_what_it_must(monkeypatch):
 
 
 def test_the_default_chunk_is_the_same_bytes_in_each_dtype_and_simulate_takes_its_dtypes(monkeypatch):
-    """sim.scan_chunk: null is 32 rollouts in float64 and 64 in float32 (a chunk keeps its
+    """sim.scan_chunk: null is 16 rollouts in float64 and 32 in float32 (a chunk keeps its
     sensitivity buffers in L2; docs/speed.md), and simulate passes the run's own to the scan."""
     from rnnctl import ComputedTorquePD
     from rnnctl.sim import rollout
     from rnnctl.sim import scan as scan_module
 
-    assert scan_module.default_chunk(torch.float64) == scan_module.SCAN_CHUNK == 32
-    assert scan_module.default_chunk(torch.float32) == 64
+    assert scan_module.default_chunk(torch.float64) == scan_module.SCAN_CHUNK == 16
+    assert scan_module.default_chunk(torch.float32) == 32
     seen = []
 
     def no_scan(loop, signals, setting, chunk=0, workers=1, unroll=None, package=False, replay=False, metrics=None):
@@ -271,7 +271,7 @@ def test_the_default_chunk_is_the_same_bytes_in_each_dtype_and_simulate_takes_it
         model = biped_and_pd()[0].to(dtype)
         simulate(model, ComputedTorquePD(model, DT, 0.01, 0.2), GaitTrajectory(), 3, 2, compile="scan",
                  threads=1, record=())
-    assert seen == [(torch.float64, 32), (torch.float32, 64)]
+    assert seen == [(torch.float64, 16), (torch.float32, 32)]
     simulate(model, ComputedTorquePD(model, DT, 0.01, 0.2), GaitTrajectory(), 3, 2, compile="scan", threads=1,
              record=(), scan_chunk=5)
     assert seen[-1] == (torch.float32, 5)  # one asked for is kept

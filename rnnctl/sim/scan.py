@@ -19,8 +19,10 @@ chunks: each chunk a :meth:`ClosedLoop.select` of its rollouts, all through the 
 program (the loop is its argument, so one compile serves every chunk), so that a chunk's
 sensitivity buffers stay in cache; threads (``sim.threads``) take the chunks in turn, since
 inductor's kernels release the GIL and the chunks share nothing but the end of the block.
-SCAN_CHUNK is the best of 8 to 128 rollouts measured at B = 1024 by benchmarks/scan_chunks.py
-(outputs/reference/scan_chunks.md) in float64; float32 takes the same bytes, 64 rollouts. A
+SCAN_CHUNK is 16 rollouts in float64 and, in float32, the same bytes, 32 rollouts: the replay
+at B = 1024 on two threads ran 1.21 and 1.32 times as fast as in chunks of 32 and 64 on a VM
+with 512 KiB of L2 a core, and within the noise of them with 1 MiB (docs/speed.md, eighth
+session; the earlier compiled scan's best of 8 to 128 was 32: outputs/reference/scan_chunks.md). A
 configuration compiled once is loaded from inductor's on-disk cache the next time
 (:data:`CACHE_SCAN`); the first time, it is built as two C++ files (:data:`SCAN_OPTIONS`,
 rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
@@ -48,7 +50,9 @@ as many steps as fit before the next checkpoint (:meth:`ScanBlock.steps_from`).
 A scan body may not change objects made outside it, and the compensator is a stateful
 ``nn.Module``; so the body runs the compensator's own methods on a stand-in
 (:class:`_CompensatorView`), a plain object holding its constants and, as attributes, the
-carried tensors, which the body reads back at its end.
+carried tensors, which the body reads back at its end. What no step changes it reads as fixed
+arguments (:func:`fixed_names`): W unless ``train_w``, once as itself and once laid out column
+by column for the forward's product (:data:`COLUMN_COPIES`).
 """
 from __future__ import annotations
 
@@ -96,7 +100,7 @@ REPLAY_TAPES = True
 # compile depends on it), and longer calls spread the per-call Python over more steps; the
 # stacked signals of a call (about 40 numbers a rollout-step) stay a few MB.
 REPLAY_ROLLOUT_STEPS = 32768
-SCAN_CHUNK = 32  # float64 rollouts per call of the compiled program: the best measured (module docstring)
+SCAN_CHUNK = 16  # float64 rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
 # times as fast as one chunk on one thread; the gain grows with the chunk).
@@ -280,10 +284,9 @@ def _same(a: Tensor, b: Tensor) -> bool:
 
 def default_chunk(dtype: torch.dtype) -> int:
     """The scan's rollouts per chunk by default (``sim.scan_chunk: null``) for a run in ``dtype``:
-    SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (64
-    in float32), since what a chunk must keep in L2 is its sensitivity buffers. float32 at
-    B = 1024 on two threads ran faster in chunks of 64 than of 32 (docs/speed.md, "float32 in
-    chunks of 64")."""
+    SCAN_CHUNK in float64, and as many rollouts as fill the same bytes in a narrower dtype (32
+    in float32), since what a chunk must keep in L2 is its sensitivity buffers (docs/speed.md:
+    float32 in chunks of 32 against 64, on two L2 sizes)."""
     return max(1, SCAN_CHUNK * 8 // dtype.itemsize)
 
 
