@@ -191,14 +191,10 @@ def fixed_names(comp: RNNCompensator) -> tuple[str, ...]:
     return fixed + tuple(c for c, of in COLUMN_COPIES.items() if of in fixed)
 
 
-def fixed_tensors(comp: RNNCompensator, names: tuple[str, ...], index: Tensor | None = None) -> tuple[Tensor, ...]:
-    """The tensors of fixed_names(comp), the rollouts of ``index`` (None: all)."""
-    def own(n: str) -> Tensor:
-        t = getattr(comp, COLUMN_COPIES.get(n, n))
-        t = t if index is None else t[index]
-        return columns(t) if n in COLUMN_COPIES else t
-
-    return tuple(own(n) for n in names)
+def fixed_tensors(comp: RNNCompensator, names: tuple[str, ...]) -> tuple[Tensor, ...]:
+    """The tensors of ``names`` (fixed_names(comp)): the network's own, or their copies laid out
+    by columns (ScanBlock._chunk_args lays out each chunk's again)."""
+    return tuple(columns(getattr(comp, COLUMN_COPIES[n])) if n in COLUMN_COPIES else getattr(comp, n) for n in names)
 
 
 def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
