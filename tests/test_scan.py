@@ -348,16 +348,18 @@ def test_a_fixed_w_reaches_the_forward_laid_out_by_columns(monkeypatch):
     block = ScanBlock(loop, 8, chunk=32)
     assert block._fixed == ("W", "W_columns") and "W" not in block._carried
     s = loop.init_state()
-    for fixed_t, rows in [(block._block_args(s, 0)[2], torch.arange(B))] + \
-            [(block._chunk_args(i, block._block_args(s, 0))[2], p[0]) for i, p in enumerate(block._parts)]:
+    assert all(t is net.W for t in block._block_args(s, 0)[2])  # the block's: W itself, laid out per chunk
+    whole = ScanBlock(loop, 8, chunk=0)  # one chunk of the whole batch: laid out all the same
+    chunks = [(block._chunk_args(i, block._block_args(s, 0))[2], p[0]) for i, p in enumerate(block._parts)]
+    for fixed_t, rows in [(whole._chunk_args(0, whole._block_args(s, 0))[2], torch.arange(B))] + chunks:
         W, W_columns = fixed_t
         assert W.is_contiguous() and torch.equal(W, net.W[rows])
         assert torch.equal(W_columns, net.W[rows]) and W_columns.stride() == (H * X, 1, H)
-    assert len(block._parts) == 2  # (so that the chunks' copies above were checked)
+    assert len(block._parts) == 2 and whole._parts[0][0] is None  # (so that both kinds above were checked)
 
     consts = scan_module._Constants(net)
-    view = scan_module._view(consts, block._carried + block._fixed,
-                             tuple(getattr(net, n) for n in block._carried) + block._block_args(s, 0)[2])
+    view = scan_module._view(consts, block._carried + block._fixed, tuple(getattr(net, n) for n in block._carried)
+                             + scan_module.laid_out(block._fixed, block._block_args(s, 0)[2]))
     x = torch.randn(B, X, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     assert torch.equal(view._hidden_input(x), net._hidden_input(x))  # eager: W itself, the library product
     with ops.traced_forms():

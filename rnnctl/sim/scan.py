@@ -192,9 +192,16 @@ def fixed_names(comp: RNNCompensator) -> tuple[str, ...]:
 
 
 def fixed_tensors(comp: RNNCompensator, names: tuple[str, ...]) -> tuple[Tensor, ...]:
-    """The tensors of ``names`` (fixed_names(comp)): the network's own, or their copies laid out
-    by columns (ScanBlock._chunk_args lays out each chunk's again)."""
-    return tuple(columns(getattr(comp, COLUMN_COPIES[n])) if n in COLUMN_COPIES else getattr(comp, n) for n in names)
+    """The network's own tensors of ``names`` (fixed_names(comp)), a COLUMN_COPIES name as the
+    tensor it copies: ScanBlock._chunk_args lays out each chunk's copy (:func:`laid_out`)."""
+    return tuple(getattr(comp, COLUMN_COPIES.get(n, n)) for n in names)
+
+
+def laid_out(names: tuple[str, ...], tensors: tuple[Tensor, ...], idx=None) -> tuple[Tensor, ...]:
+    """``tensors`` (fixed_tensors' for ``names``), rollouts ``idx`` of each (all: None), with
+    each COLUMN_COPIES name's laid out by columns: what a program call reads."""
+    pick = (lambda t: t) if idx is None else (lambda t: t[idx])
+    return tuple(columns(pick(t)) if n in COLUMN_COPIES else pick(t) for n, t in zip(names, tensors))
 
 
 def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
@@ -527,7 +534,7 @@ class ScanBlock:
         if self._metrics is not None:
             state_t += self._metrics.carry(k0)
         comp_t = tuple(getattr(comp, n) for n in self._carried) if comp is not None else ()
-        fixed_t = fixed_tensors(comp, self._fixed) if comp is not None else ()  # read, not carried
+        fixed_t = fixed_tensors(comp, self._fixed) if comp is not None else ()  # read, not carried (laid out per chunk)
         # Fresh tensors, not views at an offset into the run's tables: dynamo would guard on the
         # offset and compile again for every block (then, past its cache limit, run eagerly).
         ks = self._ks[k0:k0 + K].reshape(K // U, U).clone()
@@ -535,12 +542,13 @@ class ScanBlock:
         return state_t, comp_t, fixed_t, ks, rows
 
     def _chunk_args(self, i: int, block_args: tuple) -> tuple:
-        """Chunk i's share of the block's arguments."""
+        """Chunk i's share of the block's arguments, its fixed tensors laid out (``laid_out``):
+        what the program is called with."""
         idx = self._parts[i][0]
-        if idx is None:
-            return block_args
         state_t, comp_t, fixed_t, ks, rows = block_args
-        fixed_t = tuple(columns(t[idx]) if n in COLUMN_COPIES else t[idx] for n, t in zip(self._fixed, fixed_t))
+        fixed_t = laid_out(self._fixed, fixed_t, idx)
+        if idx is None:
+            return state_t, comp_t, fixed_t, ks, rows
         return tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), fixed_t, ks, rows
 
     def make_package(self, s: LoopState, k0: int):
