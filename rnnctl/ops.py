@@ -51,6 +51,19 @@ def traced_forms():
         _traced_forms = before
 
 
+STORED = True  # stored() on (a switch for A/B measurements)
+
+
+def stored(x: Tensor) -> Tensor:
+    """x itself; while tracing, a view of it that inductor can only make of a stored buffer, so
+    that x is computed once and read where it is used, not computed again inside every loop
+    that uses it (inductor inlines a pointwise value into its consumers' loops: a per-rollout
+    scalar used by a (B, 300) update is otherwise recomputed for each vector of 8)."""
+    if STORED and tracing():
+        return torch.as_strided(x, x.shape, x.stride())
+    return x
+
+
 def matmul(A: Tensor, B: Tensor) -> Tensor:
     """A @ B for (..., m, k) and (..., k, n) (batched BLAS eager)."""
     if tracing():

@@ -120,6 +120,34 @@ def test_ops_fusable_forms_match_the_library_calls():
     assert not bool(torch.isfinite(x_bad[1]).all()) and bool(torch.isfinite(x_bad[[0, 2, 3, 4]]).all())
 
 
+def test_ops_stored_makes_inductor_store_a_value_its_consumers_would_recompute(monkeypatch):
+    """ops.stored: eagerly x itself; compiled, the per-row scalar a (a sqrt and a division) that
+    a (B, N) update uses is written once into a (B,) buffer of its own, where without it
+    inductor inlines a into the update's loop (computed again for every vector of the row), as
+    it did with the conic rate in the network's update of V. The results are the same."""
+    from torch._inductor.utils import run_and_get_code
+
+    q = torch.rand(5, dtype=torch.float64) + 0.5
+    P = torch.randn(5, 300, dtype=torch.float64)
+    assert ops.stored(q) is q
+
+    def update(q, P):
+        a = ops.stored(torch.sqrt(q) / (1 + q))
+        return P + a[:, None] * P
+
+    want = P + (torch.sqrt(q) / (1 + q))[:, None] * P
+    wrappers = {}
+    for on in (True, False):
+        monkeypatch.setattr(ops, "STORED", on)
+        torch._dynamo.reset()
+        got, code = run_and_get_code(torch.compile(update, fullgraph=True, dynamic=False), q, P)
+        assert torch.allclose(got, want, rtol=1e-15, atol=0)
+        wrappers[on] = "\n".join(code)
+    torch._dynamo.reset()
+    row_buffer = "empty_strided_cpu((5, ), (1, ), torch.float64)"
+    assert row_buffer in wrappers[True] and row_buffer not in wrappers[False]
+
+
 def test_ops_einsum_traced_form_and_the_rigid_body_terms_through_it():
     """ops.einsum's traced form (a broadcast product and a sum) against torch.einsum, for the
     contractions the rigid-body model makes and two more; a form it does not take is refused

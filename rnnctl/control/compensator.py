@@ -463,7 +463,7 @@ class RNNCompensator(nn.Module):
         if active is not None:
             ok = ok & active.to(device=ok.device, dtype=torch.bool)
         r0 = torch.where(ok.unsqueeze(-1), r, torch.zeros_like(r))
-        step = torch.where(ok, self.beta * alpha, torch.zeros_like(alpha))  # (B,)
+        step = ops.stored(torch.where(ok, self.beta * alpha, torch.zeros_like(alpha)))  # (B,)
         if self.train_w:
             # df/dW = -(V^T r * H') x^T at the V of the last forward, x held constant (no
             # recurrent sensitivity for W).
