@@ -246,6 +246,28 @@ def test_the_replay_takes_only_a_wrapper_that_allocates_views_and_calls_kernels(
             replay_module._check_wrapper(str(bad))
 
 
+def test_the_replays_iteration_is_compiled_with_fused_multiply_adds(monkeypatch):
+    """The replay's one-iteration program reaches torch.compile with REPLAY_OPTIONS (GCC's
+    -ffp-contract=fast, which the pinned inductor has) beside the library check; the run is
+    stopped there, before anything compiles."""
+    class Stop(BaseException):  # (past the scan's fallbacks, which catch Exception)
+        pass
+
+    assert compiled.inductor_options(scan_module.REPLAY_OPTIONS) == scan_module.REPLAY_OPTIONS
+    seen = []
+
+    def spy(fn, **kw):
+        seen.append(kw.get("options", {}))
+        raise Stop
+
+    monkeypatch.setattr(scan_module, "REPLAY_TAPES", False)
+    monkeypatch.setattr(torch, "compile", spy)
+    with pytest.raises(Stop):
+        run("scan", scan_replay=True)
+    assert len(seen) == 1 and seen[0]["cpp.enable_floating_point_contract_flag"] == "fast"
+    assert "post_grad_custom_post_pass" in seen[0]
+
+
 def test_once_replaying_a_call_runs_as_many_whole_iterations_as_fit():
     model, ctl = biped_and_pd()
     loop = ClosedLoop(model, ctl, GaitTrajectory().table(100_000, DT), 4)

@@ -114,6 +114,15 @@ CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
 # Inductor's options for the scan: its build (compiled.BUILD_OPTIONS: the loop over a block's
 # steps in C++, built as two files) and the cache mark.
 SCAN_OPTIONS = {**BUILD_OPTIONS, "unsafe_marked_cacheable_functions": CACHE_SCAN}
+# Inductor's options for the replay's one-iteration program (sim.scan_replay): GCC may fuse a
+# multiply and the add that follows it into one instruction (-ffp-contract=fast; inductor's
+# default is off). Inductor writes its products as separate multiplies and adds of vectors, so
+# the Q nest (Q = A1 P(k-1) + A2 P(k-2), most of the kernel) issued twice the floating-point
+# operations it needs on a 2-core AVX2 VM; with the fused form the replay ran 1.17-1.19 times
+# as fast at B = 1, 16 and 1024 (docs/speed.md, ninth session). The rounding differs from
+# unfused products by an ulp a multiply-add: the replay is still checked bit for bit against its
+# own program, and against the eager loop to 1e-12 rad (tests/test_replay.py).
+REPLAY_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt; W only
 # with train_w: carried_names).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
@@ -682,7 +691,7 @@ class ScanBlock:
             key = ("replay",) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
-                options={"post_grad_custom_post_pass": library_check()}))
+                options={**inductor_options(REPLAY_OPTIONS), "post_grad_custom_post_pass": library_check()}))
             with parallel_cpp_build():
                 program(*one)  # (compiles, or takes the shared program)
             wrapper = wrapper_of(program, one)
