@@ -305,8 +305,8 @@ def test_a_batch_is_cut_into_as_few_equal_chunks_as_the_chunk_allows(monkeypatch
 
 
 def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
-    """The scan's options (cpp_wrapper, the two-file build with the wrapper at -O2, the cache
-    mark) reach torch.compile whole on the pinned torch: inductor_options drops only keys an
+    """The scan's options (cpp_wrapper, the two-file build with the wrapper at -O2, the fused
+    multiply-adds, the cache mark) reach torch.compile whole on the pinned torch: inductor_options drops only keys an
     older inductor lacks (one it does not know would fail the compile, and the scan run eagerly)."""
     from rnnctl.sim import scan as scan_module
 
@@ -329,6 +329,7 @@ def test_the_scan_is_built_with_options_this_inductor_has(monkeypatch):
     assert seen[0]["cpp_wrapper"] is True and seen[0]["cpp_wrapper_build_separate"] is True
     assert seen[0]["aot_inductor.compile_wrapper_opt_level"] == "O2"
     assert seen[0]["unsafe_marked_cacheable_functions"] == scan_module.CACHE_SCAN
+    assert seen[0]["cpp.enable_floating_point_contract_flag"] == "fast"  # (FUSED_MULTIPLY_ADDS)
 
 
 def test_a_fixed_w_reaches_the_forward_laid_out_by_columns(monkeypatch):

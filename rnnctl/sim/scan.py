@@ -111,18 +111,22 @@ SCAN_SPLIT_MIN = 8
 # subgraphs (the scan's body), so a changed body misses as any changed graph does, and the mark
 # is keyed by torch's version. tests/test_scan.py checks that a second compile hits the cache.
 CACHE_SCAN = {"torch.ops.higher_order.scan": torch.__version__}
+# GCC may fuse a multiply and the add that follows it into one instruction (-ffp-contract=fast;
+# inductor's default is off). Inductor writes its products as separate multiplies and adds of
+# vectors, so the Q nest (Q = A1 P(k-1) + A2 P(k-2), most of the kernel) issued twice the
+# floating-point instructions it needs. Fused, the replay and the compiled scan ran faster in
+# float64 (the replay no slower in float32); the compiled step (one call per step) gained
+# nothing, so it is built as before (docs/speed.md, ninth session, has the pairs). The rounding
+# differs from unfused products by an ulp a multiply-add: a replay is still checked bit for bit
+# against its own program, and both against the eager loop to 1e-12 rad in theta
+# (tests/test_replay.py, tests/test_scan.py).
+FUSED_MULTIPLY_ADDS = {"cpp.enable_floating_point_contract_flag": "fast"}
 # Inductor's options for the scan: its build (compiled.BUILD_OPTIONS: the loop over a block's
-# steps in C++, built as two files) and the cache mark.
-SCAN_OPTIONS = {**BUILD_OPTIONS, "unsafe_marked_cacheable_functions": CACHE_SCAN}
-# Inductor's options for the replay's one-iteration program (sim.scan_replay): GCC may fuse a
-# multiply and the add that follows it into one instruction (-ffp-contract=fast; inductor's
-# default is off). Inductor writes its products as separate multiplies and adds of vectors, so
-# the Q nest (Q = A1 P(k-1) + A2 P(k-2), most of the kernel) issued twice the floating-point
-# operations it needs on a 2-core AVX2 VM; with the fused form the replay ran 1.17-1.19 times
-# as fast at B = 1, 16 and 1024 (docs/speed.md, ninth session). The rounding differs from
-# unfused products by an ulp a multiply-add: the replay is still checked bit for bit against its
-# own program, and against the eager loop to 1e-12 rad (tests/test_replay.py).
-REPLAY_OPTIONS = {"cpp.enable_floating_point_contract_flag": "fast"}
+# steps in C++, built as two files), the fused multiply-adds and the cache mark.
+SCAN_OPTIONS = {**BUILD_OPTIONS, **FUSED_MULTIPLY_ADDS, "unsafe_marked_cacheable_functions": CACHE_SCAN}
+# Inductor's options for the replay's one-iteration program (sim.scan_replay; inductor's
+# Python wrapper, whose kernel calls the replay records), beside its library check.
+REPLAY_OPTIONS = dict(FUSED_MULTIPLY_ADDS)
 # The compensator's tensors that a step changes (RNNCompensator.forward and adapt; W only
 # with train_w: carried_names).
 CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_last", "S_hist", "q_terms", "V", "W",
