@@ -3,8 +3,8 @@
 // a hand-written kernel would gain over inductor's (docs/speed.md, ninth session):
 //
 //   0  inductor's form: for each rollout, output row n and vector of 8 of the 300 columns,
-//      the 12 terms read from P(k-1) and P(k-2) and summed by separate multiplies and adds
-//      (the loop nest inductor generates for the traced product, ops.matmul);
+//      the 12 terms read from P(k-1) and P(k-2), multiplied and added (the loop nest inductor
+//      generates for the traced product, ops.matmul);
 //   1  the same loop over a blocked layout (B, i, j / 8, n, 8), 50 columns padded to 56, so
 //      that a block's 12 rows of P stay in L1 while the 6 rows of Q read them;
 //   2  register-blocked: the 12 vectors of P read once for all 6 rows of Q, in 12
@@ -12,6 +12,10 @@
 //
 //   g++ -O3 -march=native -o /tmp/q_nest_probe benchmarks/q_nest_probe.cpp
 //   /tmp/q_nest_probe [B=16] [steps=4000] [rounds=3]
+//
+// So built (GCC's GNU dialect contracts by default), forms 0 and 1 have their multiplies and
+// adds fused as rnnctl's replay now builds them (rnnctl.sim.scan.FUSED_MULTIPLY_ADDS); add
+// -ffp-contract=off for inductor's own default.
 //
 // Prints microseconds per rollout-step for each form, in turns, after checking that the three
 // give the same P and ||Q||^2 to 1e-12 (relative). Shapes: A (B, 6, 12) (A1 | A2), P (B, 6, 300)
