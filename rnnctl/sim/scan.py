@@ -210,11 +210,10 @@ def fixed_tensors(comp: RNNCompensator, names: tuple[str, ...]) -> tuple[Tensor,
     return tuple(getattr(comp, COLUMN_COPIES.get(n, n)) for n in names)
 
 
-def laid_out(names: tuple[str, ...], tensors: tuple[Tensor, ...], idx=None) -> tuple[Tensor, ...]:
-    """``tensors`` (fixed_tensors' for ``names``), rollouts ``idx`` of each (all: None), with
-    each COLUMN_COPIES name's laid out by columns: what a program call reads."""
-    pick = (lambda t: t) if idx is None else (lambda t: t[idx])
-    return tuple(columns(pick(t)) if n in COLUMN_COPIES else pick(t) for n, t in zip(names, tensors))
+def laid_out(names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+    """``tensors`` (fixed_tensors' for ``names``, or a chunk's rows of them) with each
+    COLUMN_COPIES name's laid out by columns: what a program call reads."""
+    return tuple(columns(t) if n in COLUMN_COPIES else t for n, t in zip(names, tensors))
 
 
 def carried_names(comp: RNNCompensator) -> tuple[str, ...]:
@@ -559,10 +558,9 @@ class ScanBlock:
         what the program is called with."""
         idx = self._parts[i][0]
         state_t, comp_t, fixed_t, ks, rows = block_args
-        fixed_t = laid_out(self._fixed, fixed_t, idx)
-        if idx is None:
-            return state_t, comp_t, fixed_t, ks, rows
-        return tuple(t[idx] for t in state_t), tuple(t[idx] for t in comp_t), fixed_t, ks, rows
+        if idx is not None:
+            state_t, comp_t, fixed_t = (tuple(t[idx] for t in g) for g in (state_t, comp_t, fixed_t))
+        return state_t, comp_t, laid_out(self._fixed, fixed_t), ks, rows
 
     def make_package(self, s: LoopState, k0: int):
         """The rnnctl.sim.package.ScanPackage of this block's configuration, its key computed
