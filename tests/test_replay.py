@@ -57,12 +57,22 @@ def test_the_replay_equals_eager_and_a_resumed_replay_equals_the_uninterrupted_o
     replayed iteration; one step an iteration: the PD-only test below). Every run compiles its
     iteration here (no tapes from disk: the PD-only test below loads them)."""
     monkeypatch.setattr(scan_module, "REPLAY_TAPES", False)
+    tapes, record = [], Tape.__init__
+
+    def kept(self, *a, **kw):
+        record(self, *a, **kw)
+        tapes.append(self)
+
+    monkeypatch.setattr(Tape, "__init__", kept)
     eager = run(False)
     saved = {}
     kw = dict(scan_chunk=3, threads=2, scan_unroll=2)
     replayed = run("scan", scan_replay=True, checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st),
                    **kw)
     assert replayed.compiled and replayed.compile_steps == SCAN_BLOCK
+    # each chunk's tape calls the hand-written sensitivity nest (rnnctl.sim.nest) once an
+    # iteration of two steps, between inductor's kernels
+    assert len(tapes) == 2 and all(sum("rnnctl_nest_" in f for f in t.files) == 2 for t in tapes)
     # two chunks (5 = 3 + 2, padded): the check's replays (each chunk's first iteration, chunk
     # 0's first block), chunk 1's first block, then both chunks from step 100 to 200 and 200 to 250
     assert replays_run["calls"] == 2 + 1 + 1 + 2 * 2

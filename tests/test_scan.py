@@ -394,6 +394,7 @@ def panda_runs(path: str) -> None:
     angles by about 8e-5 rad in 200 steps, far above the 1e-12 rad tolerance."""
     from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
     from rnnctl.robots import make_robot
+    from rnnctl.sim import nest
     from rnnctl.sim import replay as replay_module
 
     torch.set_default_dtype(torch.float64)
@@ -410,6 +411,7 @@ def panda_runs(path: str) -> None:
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
                              "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
                              "widest": max(replay_module._wide, default=0),
+                             "nest_sizes": sorted({k[2] for k in nest._libs}),  # (n_y of each nest kernel built)
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
                              "recovery_time": [m["recovery_time"] for m in r.metrics]}
     torch.save(out, path)
@@ -425,6 +427,9 @@ def test_the_panda_scans_as_it_steps_eagerly(background_result):
     # products (rnnctl.ops), so its scan is replayed, through a kernel of more arguments than
     # the replay's own table holds (a library of that arity: rnnctl.sim.replay.trampoline)
     assert scanned["replayed"] and scanned["refused"] is None and scanned["widest"] > 192
+    # its compiled iteration called the hand-written sensitivity nest for the Panda's 7 joints
+    # (rnnctl.sim.nest, whose kernel the replay then calls as inductor's)
+    assert scanned["nest_sizes"] == [7]
     assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
     ref = eager["tauc"]
     assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m

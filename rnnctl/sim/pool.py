@@ -72,13 +72,15 @@ def _cache_dir_utils_from_file():
     return module
 
 
-def build_library(source: Path, target: Path, with_torch: bool = True, defines: tuple[str, ...] = ()) -> None:
+def build_library(source: Path, target: Path, with_torch: bool = True, defines: tuple[str, ...] = (),
+                  flags: tuple[str, ...] = ()) -> None:
     """Build the C++ ``source`` into the shared library ``target`` with inductor's compiler;
     with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop);
-    defines: preprocessor definitions (``NAME=value``)."""
+    defines: preprocessor definitions (``NAME=value``); flags: more compiler flags (after -O2,
+    so an -O3 among them wins)."""
     from torch._inductor.cpp_builder import get_cpp_compiler
 
-    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", *(f"-D{d}" for d in defines)]
+    cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", *flags, *(f"-D{d}" for d in defines)]
     if with_torch:
         from torch.utils.cpp_extension import include_paths, library_paths
 

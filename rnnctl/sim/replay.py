@@ -51,6 +51,10 @@ SOURCE = Path(__file__).with_name("replay.cpp")
 # What the recorded wrapper may do besides calling its kernels: allocate buffers, view them,
 # check its inputs' layout (torch 2.13's inductor Python wrapper).
 WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride", "assert_alignment"}
+# Library calls the replay makes itself: rnnctl's hand-written kernels (rnnctl.sim.nest), by the
+# op's name in the wrapper and in inductor's graph.
+HAND_WRITTEN = {"torch.ops.rnnctl.sensitivity_nest.default"}
+HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default"}
 _build_lock = threading.Lock()
 _record_lock = threading.Lock()  # (recording patches the wrapper module's globals)
 _lib: ctypes.CDLL | None = None
@@ -148,7 +152,7 @@ def library_ops(graph) -> list[str]:
     found = set()
     for node in graph.nodes:
         t = node.target
-        if node.op != "call_function" or not isinstance(t, torch._ops.OpOverload):
+        if node.op != "call_function" or not isinstance(t, torch._ops.OpOverload) or str(t) in HAND_WRITTEN_OPS:
             continue
         if t in products or t in lowering.fallbacks or \
                 (t not in lowering.lowerings and t.overloadpacket not in lowering.lowerings):
@@ -219,7 +223,8 @@ def library_check_id() -> str:
     inductor: inductor's cache key for the compile it runs in, and part of a kept tape's key."""
     import inspect
 
-    return hashlib.sha256((inspect.getsource(library_ops) + ",".join(LIBRARY_PRODUCTS)).encode()).hexdigest()
+    return hashlib.sha256((inspect.getsource(library_ops) + ",".join(LIBRARY_PRODUCTS) +
+                           ",".join(sorted(HAND_WRITTEN_OPS))).encode()).hexdigest()
 
 
 def wrapper_of(program, args: tuple) -> Wrapper:
@@ -274,6 +279,10 @@ def _check_wrapper(path: str) -> tuple[dict[str, list[str]], set[str]]:
                 called.add(f.id)
             elif isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and f.value.id == "args" \
                     and f.attr == "clear":
+                continue
+            elif ast.unparse(f) in HAND_WRITTEN:  # rnnctl's own kernel, which the tape records as inductor's
+                if node.keywords:
+                    raise ReplayError(f"the step's program calls {ast.unparse(f)} with keywords")
                 continue
             else:
                 raise ReplayError(f"the step's program calls {ast.unparse(f)} (a library call the replay cannot make)")
@@ -359,15 +368,21 @@ class Tape:
 
         def recorder(name):
             fn = originals[name]
+            so = getattr(getattr(fn, "__self__", None), "__file__", None)
 
             def call(*a):
                 if threading.get_ident() == me:
-                    calls.append((name, a))
+                    calls.append((name, kernels[name], so, a))
                 return fn(*a)
 
             return call
 
-        with _record_lock:
+        def hand_written(so, a):  # a call of rnnctl's own kernel (rnnctl.sim.nest), from this thread
+            calls.append((nest.OP, nest.ARG_TYPES, so, a))
+
+        from . import nest
+
+        with _record_lock, nest.recording(hand_written):
             wrapper["empty_strided_cpu"] = allocate
             for n in kernels:
                 wrapper[n] = recorder(n)
@@ -397,8 +412,7 @@ class Tape:
         self.slots: list[Slot] = []
         self.fns, self.arity = [], []
         self.files: list[str] = []  # each call's kernel library (what store copies)
-        for name, a in calls:
-            types = kernels[name]
+        for name, types, so, a in calls:
             if len(a) != len(types):
                 raise ReplayError(f"kernel {name[:40]}... takes {len(a)} arguments ({len(types)} declared)")
             for t, ty in zip(a, types):
@@ -408,7 +422,6 @@ class Tape:
                 if "const" not in ty and s.kind != "buffer":
                     raise ReplayError("a kernel writes into one of the program's inputs")
                 self.slots.append(s)
-            so = getattr(getattr(originals[name], "__self__", None), "__file__", None)
             if so is None:
                 raise ReplayError("a kernel's library is not known")
             self.fns.append(ctypes.cast(ctypes.CDLL(so).kernel, ctypes.c_void_p).value)

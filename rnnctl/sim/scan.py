@@ -70,7 +70,7 @@ from torch import Tensor
 
 from .. import ops
 from ..control.compensator import RNNCompensator
-from . import strides
+from . import nest, strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -171,6 +171,23 @@ def _hidden_input(self, x: Tensor) -> Tensor:
 
 _CompensatorView._hidden_input = _hidden_input
 
+# The replay's iteration computes the sensitivity recursion's costliest nest (Q, P, S and the
+# rate's terms) by rnnctl's hand-written kernel (rnnctl.sim.nest), not inductor's loops; the
+# compiled scan and the eager loop keep inductor's form. A switch for A/B measurements (the
+# replay's kept tapes are keyed by it).
+HAND_NEST = True
+
+
+def _sensitivity_fused(self, h: Tensor) -> Tensor:
+    """RNNCompensator._sensitivity_fused, or the same through rnnctl.sim.nest's op where the
+    view is the replay's (``hand_nest``) and the op takes the dtype."""
+    if self.hand_nest and not self.truncate and nest.supported(h.dtype, h.device):
+        return nest.sensitivity(self, h)
+    return RNNCompensator._sensitivity_fused(self, h)
+
+
+_CompensatorView._sensitivity_fused = _sensitivity_fused
+
 
 class _Constants:
     """What the compensator's methods read and a step does not change: its settings (plain
@@ -233,6 +250,7 @@ def _view(consts: _Constants, names: tuple[str, ...], tensors: tuple[Tensor, ...
     v._pending = False
     v.pending = torch.zeros((), dtype=torch.bool, device=tensors[0].device)
     v._P_spare = None  # the fused recursion (the traced one) does not use it
+    v.hand_nest = False
     return v
 
 
@@ -491,6 +509,8 @@ class ScanBlock:
                 s = unpack(state_t)
                 sums = state_t[n_loop:]  # the metrics' (with metrics)
                 view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
+                if view is not None:
+                    view.hand_nest = passthrough and HAND_NEST  # (the replay's iteration)
                 outs = []
                 for j in range(U):
                     s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
@@ -690,7 +710,7 @@ class ScanBlock:
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         try:
             library()
-            key = ("replay",) + self._share_key + (torch.get_num_threads(),)
+            key = ("replay", HAND_NEST) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
                 options={**inductor_options(REPLAY_OPTIONS), "post_grad_custom_post_pass": library_check()}))
@@ -752,7 +772,7 @@ class ScanBlock:
 
         return configuration(self._configured_parts(block_args),
                              [f"replay_tape={TAPE_FORMAT}", f"replay_check={library_check_id()}",
-                              *self._settings()])
+                              f"hand_nest={HAND_NEST}", *self._settings()])
 
     def _load_replay(self, conf, block_args: tuple):
         """Replay the first block from the tape stored under ``conf.key``, after checking each

@@ -1,0 +1,149 @@
+"""The sensitivity recursion's costliest loop nest, written by hand, for the replay's compiled
+iteration (``sim.scan_nest``; issue 18, docs/speed.md).
+
+What: Q(k) = A1 P(k-1) + A2 P(k-2), P(k) = Q(k) + delta h, S = sum_i Q[:, i, :] and the three
+terms of the conic rate (||Q||^2, s, ||S||^2; Eq. 20-23), as rnnctl.control.compensator's
+``_sensitivity_fused`` traces them, computed by ``nest.cpp`` instead of inductor's loops.
+
+Why: that nest was most of the replayed step's time (the Q loop alone 55-58 % of the kernel's
+samples in float64), and inductor computes one output vector at a time, loading the same 2Y
+vectors of P(k-1) and P(k-2) again for each of Q's Y rows. The hand-written loop loads them
+once for all rows, which stay in registers, with fused multiply-adds
+(benchmarks/q_nest_probe.cpp sized the gain on the loop alone).
+
+How: a custom op, ``rnnctl::sensitivity_nest``, that writes into buffers its caller allocates,
+so that inductor's Python wrapper calls it between its own kernels with buffers of the step
+(``torch.ops.rnnctl.sensitivity_nest.default(buf..., ...)``). Its CPU implementation calls
+``kernel`` of a library built from nest.cpp for the dtype and sizes (:func:`library`; a second
+or so, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration, each call
+is noted (:func:`recording`), and the replay calls the same ``kernel`` from its loop, exactly as
+it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
+compiled scan and the eager loop trace inductor's form), so the replay still equals its own
+compiled iteration bit for bit, and the eager loop to the tests' tolerances (the sums are
+taken in another order: ulps).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("nest.cpp")
+OP = "rnnctl::sensitivity_nest"  # (rnnctl.sim.replay.HAND_WRITTEN names it as the wrapper calls it)
+# The kernel's arguments (A, P1, P2, h read; P, terms, S written), as the replay's tape notes
+# inductor's kernels' types: only "const" matters (a written buffer must be the step's own).
+ARG_TYPES = ["const T*"] * 4 + ["T*"] * 3
+DTYPES = {torch.float64: "double", torch.float32: "float"}
+
+_build_lock = threading.Lock()
+_libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
+_hook = None  # (thread id, fn(path, args)) while a tape records
+
+
+def supported(dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether the op can run on tensors of this dtype and device (the CPU, float32 or 64)."""
+    return device.type == "cpu" and dtype in DTYPES
+
+
+def _flags() -> tuple[str, ...]:
+    """The build's optimisation flags: the vector ISA inductor picked for this machine (its own
+    kernels are built for it), -O3, and fused multiply-adds."""
+    from torch._inductor import cpu_vec_isa
+
+    isa = cpu_vec_isa.pick_vec_isa()
+    arch = isa.build_arch_flags().split() if isa else []
+    return ("-O3", "-ffp-contract=fast", *arch)
+
+
+def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int) -> tuple[str, ctypes.CDLL]:
+    """(path, library) of nest.cpp built for ``dtype`` and the sizes (once per source, torch
+    version, ISA and configuration; a second or so of the C++ compiler)."""
+    key = (dtype, batch, n_y, n_hidden)
+    with _build_lock:
+        if key not in _libs:
+            from .pool import build_library, cache_dir
+
+            flags = _flags()
+            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}")
+            digest = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() +
+                                    " ".join(flags + defines).encode()).hexdigest()[:16]
+            target = cache_dir() / f"rnnctl_nest_{digest}.so"
+            if not target.exists():
+                build_library(SOURCE, target, with_torch=False, defines=defines, flags=flags)
+            lib = ctypes.CDLL(str(target))
+            lib.kernel.restype = None
+            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
+            _libs[key] = (str(target), lib)
+        return _libs[key]
+
+
+class recording:
+    """While open, every call of the op on this thread is passed to ``note(path, args)``: the
+    library it called and its tensors in the kernel's order (rnnctl.sim.replay.Tape)."""
+
+    def __init__(self, note):
+        self.note = note
+
+    def __enter__(self):
+        global _hook
+        if _hook is not None:
+            raise RuntimeError("rnnctl.sim.nest: a recording is open already")
+        _hook = (threading.get_ident(), self.note)
+        return self
+
+    def __exit__(self, *exc):
+        global _hook
+        _hook = None
+
+
+def _check(A: Tensor, P1: Tensor, P2: Tensor, h: Tensor, P: Tensor, terms: Tensor, S: Tensor) -> tuple[int, int, int]:
+    """(B, Y, H) of the op's arguments; ValueError naming what is off."""
+    if A.dim() != 3 or P1.dim() != 3:
+        raise ValueError(f"{OP}: A and P1 must be 3-d (B, Y, 2Y) and (B, Y, Y H), not {tuple(A.shape)} and "
+                         f"{tuple(P1.shape)}")
+    B, Y, _ = A.shape
+    H = max(1, P1.shape[-1] // Y)  # (P(k-1) sets the width; a wrong one is named below)
+    want = {"A": (A, (B, Y, 2 * Y)), "P1": (P1, (B, Y, Y * H)), "P2": (P2, (B, Y, Y * H)), "h": (h, (B, H)),
+            "P": (P, (B, Y, Y * H)), "terms": (terms, (B, 3)), "S": (S, (B, Y, H))}
+    for name, (t, shape) in want.items():
+        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != A.dtype or not supported(t.dtype, t.device):
+            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
+                             f"and A's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    return B, Y, H
+
+
+@torch.library.custom_op(OP, mutates_args=("P", "terms", "S"))
+def sensitivity_nest(A: Tensor, P1: Tensor, P2: Tensor, h: Tensor, P: Tensor, terms: Tensor, S: Tensor) -> None:
+    """Writes P(k) (B, Y, Y H), terms (B, 3) = (||Q||^2, s, ||S||^2) and S (B, Y, H) from
+    A = [A1 | A2] (B, Y, 2Y), P(k-1) and P(k-2) (B, Y, Y H) and h (B, H): nest.cpp's kernel."""
+    B, Y, H = _check(A, P1, P2, h, P, terms, S)
+    path, lib = library(A.dtype, B, Y, H)
+    args = (A, P1, P2, h, P, terms, S)
+    hook = _hook
+    if hook is not None and hook[0] == threading.get_ident():
+        hook[1](path, args)
+    lib.kernel(*(t.data_ptr() for t in args))
+
+
+@sensitivity_nest.register_fake
+def _(A, P1, P2, h, P, terms, S) -> None:
+    return None
+
+
+def sensitivity(view, h: Tensor) -> Tensor:
+    """``_sensitivity_fused`` of rnnctl.control.compensator (P(k); q_terms and S_hist set on
+    ``view``) through the op. For the scan's view of the network (rnnctl.sim.scan), traced."""
+    B, Y, H = view.batch, view.n_y, view.n_hidden
+    A_r = view._recurrent_columns(h).contiguous()
+    P = torch.empty((B, Y, Y * H), dtype=h.dtype, device=h.device)
+    terms = torch.empty((B, 3), dtype=h.dtype, device=h.device)
+    S = torch.empty((B, Y, H), dtype=h.dtype, device=h.device)
+    torch.ops.rnnctl.sensitivity_nest(A_r, view.dy_dV.reshape(B, Y, Y * H).contiguous(),
+                                      view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), h.contiguous(), P, terms, S)
+    view.q_terms = terms
+    view.S_hist = torch.cat((S + h.unsqueeze(1), view.S_hist[:, :Y]), dim=1)
+    return P.view(B, Y, Y, H)
