@@ -47,9 +47,10 @@ inline T sum(vec v) {
   return s;
 }
 
-// Q's columns [x, x + W L) of one rollout into p, their squares added into sq.
+// Q's columns [x, x + W L) of one rollout into p: each of the 2Y rows' W vectors loaded once
+// for all Y rows of Q, which stay in Y W registers.
 template <int W>
-inline void block(const T* a, const T* p1, const T* p2, T* p, int x, vec& sq) {
+inline void block(const T* a, const T* p1, const T* p2, T* p, int x) {
   vec acc[Y][W] = {};
 #pragma GCC unroll 16
   for (int m = 0; m < M; ++m) {
@@ -67,38 +68,39 @@ inline void block(const T* a, const T* p1, const T* p2, T* p, int x, vec& sq) {
 #pragma GCC unroll 16
   for (int n = 0; n < Y; ++n) {
 #pragma GCC unroll 4
-    for (int k = 0; k < W; ++k) {
-      store(p + n * X + x + k * L, acc[n][k]);
-      sq += acc[n][k] * acc[n][k];
-    }
+    for (int k = 0; k < W; ++k) store(p + n * X + x + k * L, acc[n][k]);
   }
 }
 
 void rollout(const T* a, const T* p1, const T* p2, const T* h, T* p, T* terms, T* S) {
-  vec sq = {};
   int x = 0;
-  for (; x + NV * L <= X; x += NV * L) block<NV>(a, p1, p2, p, x, sq);
-  for (; x + L <= X; x += L) block<1>(a, p1, p2, p, x, sq);
-  T q2 = sum(sq);
+  for (; x + NV * L <= X; x += NV * L) block<NV>(a, p1, p2, p, x);
+  for (; x + L <= X; x += L) block<1>(a, p1, p2, p, x);
   for (; x < X; ++x) {  // the last columns, one number at a time
     for (int n = 0; n < Y; ++n) {
       T v = 0;
       for (int m = 0; m < Y; ++m) v += a[n * M + m] * p1[m * X + x] + a[n * M + Y + m] * p2[m * X + x];
       p[n * X + x] = v;
-      q2 += v * v;
     }
   }
-  // S, s and ||S||^2 from Q (in p, still in L1), then the delta: P = Q + delta_ni h_j.
-  vec s2v = {}, sv = {};
-  T s2 = 0, s = 0;
+  // One pass over Q (in p, still in L1) for ||Q||^2, S, s and ||S||^2, adding the delta on the
+  // way: P = Q + delta_ni h_j. (The squares are summed here, not in block, where their
+  // accumulator would take a register the multiply-adds need.)
+  vec q2v = {}, s2v = {}, sv = {};
+  T q2 = 0, s2 = 0, s = 0;
   for (int n = 0; n < Y; ++n) {
     T* row = p + n * X;
     T* d = row + n * H;  // Q[n, n, :]
     int j = 0;
     for (; j + L <= H; j += L) {
       vec q = load(row + j);
+      q2v += q * q;
 #pragma GCC unroll 16
-      for (int i = 1; i < Y; ++i) q += load(row + i * H + j);
+      for (int i = 1; i < Y; ++i) {
+        vec v = load(row + i * H + j);
+        q2v += v * v;
+        q += v;
+      }
       store(S + n * H + j, q);
       s2v += q * q;
       vec dv = load(d + j), hv = load(h + j);
@@ -106,15 +108,19 @@ void rollout(const T* a, const T* p1, const T* p2, const T* h, T* p, T* terms, T
       store(d + j, dv + hv);
     }
     for (; j < H; ++j) {
-      T q = row[j];
-      for (int i = 1; i < Y; ++i) q += row[i * H + j];
+      T q = 0;
+      for (int i = 0; i < Y; ++i) {
+        T v = row[i * H + j];
+        q2 += v * v;
+        q += v;
+      }
       S[n * H + j] = q;
       s2 += q * q;
       s += d[j] * h[j];
       d[j] += h[j];
     }
   }
-  terms[0] = q2;
+  terms[0] = sum(q2v) + q2;
   terms[1] = sum(sv) + s;
   terms[2] = sum(s2v) + s2;
 }
