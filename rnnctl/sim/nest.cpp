@@ -1,31 +1,38 @@
-// The sensitivity recursion's costliest loop nest (Eq. 20; rnnctl.control.compensator's
-// _sensitivity_fused), written by hand for the replay (rnnctl.sim.nest, issue 18):
+// The sensitivity recursion's costliest loop nests (Eq. 20; rnnctl.control.compensator's
+// _recurrent_columns and _sensitivity_fused), written by hand for the replay (rnnctl.sim.nest,
+// issue 18):
 //
-//   Q(k)    = A1 P(k-1) + A2 P(k-2)            (Y x Y H per rollout; A = [A1 | A2], Y x 2Y)
+//   A       = V diag(lambda h (1 - h)) W[:, 2U:]   (Y x 2Y per rollout: A = [A1 | A2], the
+//                                                    columns of the Jacobian of the network's
+//                                                    output by its recurrent inputs)
+//   Q(k)    = A1 P(k-1) + A2 P(k-2)            (Y x Y H)
 //   P(k)    = Q(k) + delta_ni h_j               (the delta on the diagonal blocks)
 //   S       = sum_i Q[:, i, :]                  (Y x H)
 //   terms   = (||Q||^2, sum_n Q[n, n, :] . h, ||S||^2)
 //
 // Why by hand: inductor's loops compute one output vector at a time, so for each of the Y rows
-// of Q it loads the same 2Y vectors of P(k-1) and P(k-2) again. Here each block of columns of
-// P(k-1) and P(k-2) is loaded once for all Y rows of Q, which stay in Y x NV registers, with
-// fused multiply-adds (benchmarks/q_nest_probe.cpp measured the loop alone).
+// of Q it loads the same 2Y vectors of P(k-1) and P(k-2) again (and for A it computed
+// V_nj h_j (1 - h_j) again for each vector of W's row). Here each block of columns of P(k-1) and
+// P(k-2) is loaded once for all Y rows of Q, which stay in Y x NV registers, with fused
+// multiply-adds (benchmarks/q_nest_probe.cpp measured the Q loop alone).
 //
-// Built per configuration (rnnctl.sim.nest.library) with the element type and the sizes as
-// definitions, so that every loop bound is a constant and every argument a pointer: the
+// Built per configuration (rnnctl.sim.nest.library) with the element type, the sizes and lambda
+// as definitions, so that every loop bound is a constant and every argument a pointer: the
 // replay's loop (replay.cpp) calls this `kernel` exactly as it calls inductor's. Arrays are
-// contiguous: A (B, Y, 2Y), P1 = P(k-1) and P2 = P(k-2) (B, Y, Y H), h (B, H); out P (B, Y, Y H),
-// terms (B, 3), S (B, Y, H).
+// contiguous: V (B, Y, H), W (B, H, 2U + 2Y), h (B, H), P1 = P(k-1) and P2 = P(k-2)
+// (B, Y, Y H); out P (B, Y, Y H), terms (B, 3), S (B, Y, H).
 #include <cstring>
 
 #ifndef RNNCTL_T
-#error "build with -DRNNCTL_T=double (or float) -DRNNCTL_B=... -DRNNCTL_Y=... -DRNNCTL_H=..."
+#error "build with -DRNNCTL_T=double (or float) -DRNNCTL_B=... -DRNNCTL_Y=... -DRNNCTL_H=... -DRNNCTL_U=... -DRNNCTL_LAM=..."
 #endif
 
 namespace {
 
 using T = RNNCTL_T;
 constexpr int B = RNNCTL_B, Y = RNNCTL_Y, H = RNNCTL_H, X = Y * H, M = 2 * Y;
+constexpr int NX = 2 * RNNCTL_U + 2 * Y, FIRST = 2 * RNNCTL_U;  // W's columns; A's first among them
+constexpr T LAM = static_cast<T>(RNNCTL_LAM);  // lambda, the sigmoid's slope (a hex literal: exact)
 constexpr int VB = 32;  // bytes a vector (AVX2; GCC splits or widens it for other ISAs)
 constexpr int L = VB / static_cast<int>(sizeof(T));  // lanes a vector
 // Vectors of columns a block: Y NV accumulators, NV loaded vectors and one broadcast in 16
@@ -72,15 +79,53 @@ inline void block(const T* a, const T* p1, const T* p2, T* p, int x) {
   }
 }
 
-void rollout(const T* a, const T* p1, const T* p2, const T* h, T* p, T* terms, T* S) {
+// A = V diag(lambda h (1 - h)) W[:, FIRST:] (Y x M) of one rollout into a: for each row of A,
+// its M columns in NA vectors (the last one ending at column M, overlapping the one before
+// where L does not divide M: the overlapped columns are computed alike twice).
+constexpr int NA = (M + L - 1) / L;
+constexpr int at(int k) { return k * L + L <= M ? k * L : M - L; }
+
+inline void recurrent_columns(const T* V, const T* W, const T* h, T* a) {
+  T g[H];
+  for (int j = 0; j < H; ++j) g[j] = LAM * h[j] * (1 - h[j]);  // H'(W x)
+  if constexpr (M >= L) {
+    for (int n = 0; n < Y; ++n) {
+      vec acc[NA] = {};
+      for (int j = 0; j < H; ++j) {
+        const T c = V[n * H + j] * g[j];
+        const T* w = W + j * NX + FIRST;
+#pragma GCC unroll 8
+        for (int k = 0; k < NA; ++k) acc[k] += c * load(w + at(k));
+      }
+#pragma GCC unroll 8
+      for (int k = 0; k < NA; ++k) store(a + n * M + at(k), acc[k]);
+    }
+  } else {  // (fewer columns than a vector's lanes)
+    for (int n = 0; n < Y; ++n)
+      for (int m = 0; m < M; ++m) {
+        T v = 0;
+        for (int j = 0; j < H; ++j) v += V[n * H + j] * g[j] * W[j * NX + FIRST + m];
+        a[n * M + m] = v;
+      }
+  }
+}
+
+void rollout(const T* V, const T* W, const T* h, const T* p1, const T* p2, T* p, T* terms, T* S) {
+  T a[Y * M];
+  recurrent_columns(V, W, h, a);
   int x = 0;
   for (; x + NV * L <= X; x += NV * L) block<NV>(a, p1, p2, p, x);
   for (; x + L <= X; x += L) block<1>(a, p1, p2, p, x);
-  for (; x < X; ++x) {  // the last columns, one number at a time
-    for (int n = 0; n < Y; ++n) {
-      T v = 0;
-      for (int m = 0; m < Y; ++m) v += a[n * M + m] * p1[m * X + x] + a[n * M + Y + m] * p2[m * X + x];
-      p[n * X + x] = v;
+  if (x < X) {  // the last columns: one more vector ending at column X (overlapping: the same values)
+    if constexpr (X >= L) {
+      block<1>(a, p1, p2, p, X - L);
+    } else {
+      for (; x < X; ++x)
+        for (int n = 0; n < Y; ++n) {
+          T v = 0;
+          for (int m = 0; m < Y; ++m) v += a[n * M + m] * p1[m * X + x] + a[n * M + Y + m] * p2[m * X + x];
+          p[n * X + x] = v;
+        }
     }
   }
   // One pass over Q (in p, still in L1) for ||Q||^2, S, s and ||S||^2, adding the delta on the
@@ -127,7 +172,8 @@ void rollout(const T* a, const T* p1, const T* p2, const T* h, T* p, T* terms, T
 
 }  // namespace
 
-extern "C" void kernel(const T* A, const T* P1, const T* P2, const T* h, T* P, T* terms, T* S) {
+extern "C" void kernel(const T* V, const T* W, const T* h, const T* P1, const T* P2, T* P, T* terms, T* S) {
   for (int b = 0; b < B; ++b)
-    rollout(A + b * Y * M, P1 + b * Y * X, P2 + b * Y * X, h + b * H, P + b * Y * X, terms + b * 3, S + b * Y * H);
+    rollout(V + b * Y * H, W + b * H * NX, h + b * H, P1 + b * Y * X, P2 + b * Y * X, P + b * Y * X, terms + b * 3,
+            S + b * Y * H);
 }

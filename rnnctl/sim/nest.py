@@ -1,9 +1,10 @@
 """The sensitivity recursion's costliest loop nest, written by hand, for the replay's compiled
 iteration (``sim.scan_nest``; issue 18, docs/speed.md).
 
-What: Q(k) = A1 P(k-1) + A2 P(k-2), P(k) = Q(k) + delta h, S = sum_i Q[:, i, :] and the three
-terms of the conic rate (||Q||^2, s, ||S||^2; Eq. 20-23), as rnnctl.control.compensator's
-``_sensitivity_fused`` traces them, computed by ``nest.cpp`` instead of inductor's loops.
+What: the recurrent columns A = [A1 | A2] = V diag(H'(W x)) W[:, 2U:], Q(k) = A1 P(k-1) +
+A2 P(k-2), P(k) = Q(k) + delta h, S = sum_i Q[:, i, :] and the three terms of the conic rate
+(||Q||^2, s, ||S||^2; Eq. 20-23), as rnnctl.control.compensator's ``_recurrent_columns`` and
+``_sensitivity_fused`` trace them, computed by ``nest.cpp`` instead of inductor's loops.
 
 Why: that nest was most of the replayed step's time (the Q loop alone 55-58 % of the kernel's
 samples in float64), and inductor computes one output vector at a time, loading the same 2Y
@@ -34,9 +35,9 @@ from torch import Tensor
 
 SOURCE = Path(__file__).with_name("nest.cpp")
 OP = "rnnctl::sensitivity_nest"  # (rnnctl.sim.replay.HAND_WRITTEN names it as the wrapper calls it)
-# The kernel's arguments (A, P1, P2, h read; P, terms, S written), as the replay's tape notes
+# The kernel's arguments (V, W, h, P1, P2 read; P, terms, S written), as the replay's tape notes
 # inductor's kernels' types: only "const" matters (a written buffer must be the step's own).
-ARG_TYPES = ["const T*"] * 4 + ["T*"] * 3
+ARG_TYPES = ["const T*"] * 5 + ["T*"] * 3
 DTYPES = {torch.float64: "double", torch.float32: "float"}
 
 _build_lock = threading.Lock()
@@ -59,16 +60,18 @@ def _flags() -> tuple[str, ...]:
     return ("-O3", "-ffp-contract=fast", *arch)
 
 
-def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int) -> tuple[str, ctypes.CDLL]:
-    """(path, library) of nest.cpp built for ``dtype`` and the sizes (once per source, torch
-    version, ISA and configuration; a second or so of the C++ compiler)."""
-    key = (dtype, batch, n_y, n_hidden)
+def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> tuple[str, ctypes.CDLL]:
+    """(path, library) of nest.cpp built for ``dtype``, the sizes and the sigmoid's slope
+    ``lam`` (once per source, torch version, ISA and configuration; a second or so of the C++
+    compiler)."""
+    key = (dtype, batch, n_y, n_hidden, n_u, float(lam))
     with _build_lock:
         if key not in _libs:
             from .pool import build_library, cache_dir
 
             flags = _flags()
-            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}")
+            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}",
+                       f"RNNCTL_U={n_u}", f"RNNCTL_LAM={float(lam).hex()}")
             digest = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() +
                                     " ".join(flags + defines).encode()).hexdigest()[:16]
             target = cache_dir() / f"rnnctl_nest_{digest}.so"
@@ -100,29 +103,34 @@ class recording:
         _hook = None
 
 
-def _check(A: Tensor, P1: Tensor, P2: Tensor, h: Tensor, P: Tensor, terms: Tensor, S: Tensor) -> tuple[int, int, int]:
-    """(B, Y, H) of the op's arguments; ValueError naming what is off."""
-    if A.dim() != 3 or P1.dim() != 3:
-        raise ValueError(f"{OP}: A and P1 must be 3-d (B, Y, 2Y) and (B, Y, Y H), not {tuple(A.shape)} and "
-                         f"{tuple(P1.shape)}")
-    B, Y, _ = A.shape
-    H = max(1, P1.shape[-1] // Y)  # (P(k-1) sets the width; a wrong one is named below)
-    want = {"A": (A, (B, Y, 2 * Y)), "P1": (P1, (B, Y, Y * H)), "P2": (P2, (B, Y, Y * H)), "h": (h, (B, H)),
-            "P": (P, (B, Y, Y * H)), "terms": (terms, (B, 3)), "S": (S, (B, Y, H))}
+def _check(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, terms: Tensor,
+           S: Tensor) -> tuple[int, int, int, int]:
+    """(B, Y, H, U) of the op's arguments; ValueError naming what is off."""
+    if V.dim() != 3 or W.dim() != 3:
+        raise ValueError(f"{OP}: V and W must be 3-d (B, Y, H) and (B, H, 2U + 2Y), not {tuple(V.shape)} and "
+                         f"{tuple(W.shape)}")
+    B, Y, H = V.shape
+    U = max(0, (W.shape[-1] - 2 * Y) // 2)  # (W's width sets n_u; a wrong one is named below)
+    want = {"V": (V, (B, Y, H)), "W": (W, (B, H, 2 * U + 2 * Y)), "h": (h, (B, H)), "P1": (P1, (B, Y, Y * H)),
+            "P2": (P2, (B, Y, Y * H)), "P": (P, (B, Y, Y * H)), "terms": (terms, (B, 3)), "S": (S, (B, Y, H))}
     for name, (t, shape) in want.items():
-        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != A.dtype or not supported(t.dtype, t.device):
+        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != V.dtype or not supported(t.dtype, t.device):
             raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
-                             f"and A's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
-    return B, Y, H
+                             f"and V's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    return B, Y, H, U
 
 
 @torch.library.custom_op(OP, mutates_args=("P", "terms", "S"))
-def sensitivity_nest(A: Tensor, P1: Tensor, P2: Tensor, h: Tensor, P: Tensor, terms: Tensor, S: Tensor) -> None:
-    """Writes P(k) (B, Y, Y H), terms (B, 3) = (||Q||^2, s, ||S||^2) and S (B, Y, H) from
-    A = [A1 | A2] (B, Y, 2Y), P(k-1) and P(k-2) (B, Y, Y H) and h (B, H): nest.cpp's kernel."""
-    B, Y, H = _check(A, P1, P2, h, P, terms, S)
-    path, lib = library(A.dtype, B, Y, H)
-    args = (A, P1, P2, h, P, terms, S)
+def sensitivity_nest(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, terms: Tensor, S: Tensor,
+                     lam: float) -> None:
+    """Writes P(k) (B, Y, Y H), terms (B, 3) = (||Q||^2, s, ||S||^2) and S (B, Y, H) from V
+    (B, Y, H), W (B, H, 2U + 2Y), h (B, H), P(k-1) and P(k-2) (B, Y, Y H) and the sigmoid's
+    slope lam: nest.cpp's kernel (built with lam: a tape records the tensors alone)."""
+    B, Y, H, U = _check(V, W, h, P1, P2, P, terms, S)
+    if not lam > 0:
+        raise ValueError(f"{OP}: lam (the sigmoid's slope) must be > 0, got {lam!r}")
+    path, lib = library(V.dtype, B, Y, H, U, lam)
+    args = (V, W, h, P1, P2, P, terms, S)
     hook = _hook
     if hook is not None and hook[0] == threading.get_ident():
         hook[1](path, args)
@@ -130,7 +138,7 @@ def sensitivity_nest(A: Tensor, P1: Tensor, P2: Tensor, h: Tensor, P: Tensor, te
 
 
 @sensitivity_nest.register_fake
-def _(A, P1, P2, h, P, terms, S) -> None:
+def _(V, W, h, P1, P2, P, terms, S, lam) -> None:
     return None
 
 
@@ -138,12 +146,12 @@ def sensitivity(view, h: Tensor) -> Tensor:
     """``_sensitivity_fused`` of rnnctl.control.compensator (P(k); q_terms and S_hist set on
     ``view``) through the op. For the scan's view of the network (rnnctl.sim.scan), traced."""
     B, Y, H = view.batch, view.n_y, view.n_hidden
-    A_r = view._recurrent_columns(h).contiguous()
     P = torch.empty((B, Y, Y * H), dtype=h.dtype, device=h.device)
     terms = torch.empty((B, 3), dtype=h.dtype, device=h.device)
     S = torch.empty((B, Y, H), dtype=h.dtype, device=h.device)
-    torch.ops.rnnctl.sensitivity_nest(A_r, view.dy_dV.reshape(B, Y, Y * H).contiguous(),
-                                      view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), h.contiguous(), P, terms, S)
+    torch.ops.rnnctl.sensitivity_nest(view.V.contiguous(), view.W.contiguous(), h.contiguous(),
+                                      view.dy_dV.reshape(B, Y, Y * H).contiguous(),
+                                      view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), P, terms, S, view.lam)
     view.q_terms = terms
     view.S_hist = torch.cat((S + h.unsqueeze(1), view.S_hist[:, :Y]), dim=1)
     return P.view(B, Y, Y, H)

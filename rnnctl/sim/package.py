@@ -72,7 +72,8 @@ _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
 # rnnctl modules whose module-level values are run-time state, not read by a trace
 _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.strides")
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
-_STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS")
+_STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS", "rnnctl.sim.nest._libs",
+                   "rnnctl.sim.nest._hook")
 # rnnctl's layers above the loop, which no step reads (the app, its reports): whether a process
 # has imported them must not change a key (a script's run finds the app's package or tape)
 _ABOVE_THE_LOOP = ("rnnctl.experiments", "rnnctl.report")
