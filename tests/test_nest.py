@@ -42,12 +42,13 @@ def _outputs(B, Y, H, dtype):
 
 
 @needs_compiler
-@pytest.mark.parametrize("B,Y,H,U,lam", [(3, 6, 50, 6, 1.0), (2, 7, 50, 7, 0.7), (1, 2, 5, 2, 1.3), (5, 3, 13, 1, 2.0)])
+@pytest.mark.parametrize("B,Y,H,U,lam", [(3, 6, 50, 6, 1.0), (2, 7, 50, 7, 0.7), (1, 2, 5, 2, 1.3), (5, 3, 13, 1, 2.0),
+                                       (2, 1, 3, 1, 1.0)])
 def test_the_kernel_equals_the_matrix_products(B, Y, H, U, lam):
-    """The biped's and the Panda's sizes and two whose columns leave remainders (Y H not a
-    multiple of a block, H not of a vector, 2Y fewer than a vector's lanes in float32): the
-    same numbers to rounding (1e-14 of the largest, float64; the sums are taken in another
-    order), and float32 to 1e-6."""
+    """The biped's and the Panda's sizes, and three whose columns leave remainders (Y H not a
+    multiple of a block, H not of a vector, 2Y fewer than a vector's lanes, Y H fewer than
+    them): the same numbers to rounding (1e-14 of the largest, float64; the sums are taken in
+    another order), and float32 to 1e-6."""
     for dtype, tol in ((torch.float64, 1e-14), (torch.float32, 1e-6)):
         args = _random(B, Y, H, U, dtype)
         out = _outputs(B, Y, H, dtype)

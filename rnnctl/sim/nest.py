@@ -1,22 +1,21 @@
-"""The sensitivity recursion's costliest loop nest, written by hand, for the replay's compiled
-iteration (``sim.scan_nest``; issue 18, docs/speed.md).
+"""The sensitivity recursion's costliest loop nests, written by hand, for the replay's compiled
+iteration (rnnctl.sim.scan.HAND_NEST, on by default; issue 18, docs/speed.md).
 
 What: the recurrent columns A = [A1 | A2] = V diag(H'(W x)) W[:, 2U:], Q(k) = A1 P(k-1) +
 A2 P(k-2), P(k) = Q(k) + delta h, S = sum_i Q[:, i, :] and the three terms of the conic rate
 (||Q||^2, s, ||S||^2; Eq. 20-23), as rnnctl.control.compensator's ``_recurrent_columns`` and
 ``_sensitivity_fused`` trace them, computed by ``nest.cpp`` instead of inductor's loops.
 
-Why: that nest was most of the replayed step's time (the Q loop alone 55-58 % of the kernel's
-samples in float64), and inductor computes one output vector at a time, loading the same 2Y
-vectors of P(k-1) and P(k-2) again for each of Q's Y rows. The hand-written loop loads them
-once for all rows, which stay in registers, with fused multiply-adds
-(benchmarks/q_nest_probe.cpp sized the gain on the loop alone).
+Why: that nest was most of the replayed step's time (docs/speed.md), and inductor computes one
+output vector at a time, loading the same 2Y vectors of P(k-1) and P(k-2) again for each of Q's
+Y rows. The hand-written loop loads them once for all rows, which stay in registers, with fused
+multiply-adds (benchmarks/q_nest_probe.cpp sized the gain on the loop alone).
 
 How: a custom op, ``rnnctl::sensitivity_nest``, that writes into buffers its caller allocates,
 so that inductor's Python wrapper calls it between its own kernels with buffers of the step
 (``torch.ops.rnnctl.sensitivity_nest.default(buf..., ...)``). Its CPU implementation calls
-``kernel`` of a library built from nest.cpp for the dtype and sizes (:func:`library`; a second
-or so, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration, each call
+``kernel`` of a library built from nest.cpp for the dtype, sizes and slope (:func:`library`;
+under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration, each call
 is noted (:func:`recording`), and the replay calls the same ``kernel`` from its loop, exactly as
 it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
 compiled scan and the eager loop trace inductor's form), so the replay still equals its own
@@ -62,7 +61,7 @@ def _flags() -> tuple[str, ...]:
 
 def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> tuple[str, ctypes.CDLL]:
     """(path, library) of nest.cpp built for ``dtype``, the sizes and the sigmoid's slope
-    ``lam`` (once per source, torch version, ISA and configuration; a second or so of the C++
+    ``lam`` (once per source, torch version, ISA and configuration; under a second of the C++
     compiler)."""
     key = (dtype, batch, n_y, n_hidden, n_u, float(lam))
     with _build_lock:

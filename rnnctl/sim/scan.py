@@ -171,10 +171,11 @@ def _hidden_input(self, x: Tensor) -> Tensor:
 
 _CompensatorView._hidden_input = _hidden_input
 
-# The replay's iteration computes the sensitivity recursion's costliest nest (Q, P, S and the
-# rate's terms) by rnnctl's hand-written kernel (rnnctl.sim.nest), not inductor's loops; the
-# compiled scan and the eager loop keep inductor's form. A switch for A/B measurements (the
-# replay's kept tapes are keyed by it).
+# The replay's iteration computes the sensitivity recursion's costliest nests (the recurrent
+# columns A, Q, P(k), S and the rate's terms; Eq. 20) by rnnctl's hand-written kernel
+# (rnnctl.sim.nest), not inductor's loops (the A/B pairs: docs/speed.md, tenth session). The
+# compiled scan, the packages and the eager loop keep inductor's form. A switch for A/B
+# measurements (the replay's kept tapes are keyed by it).
 HAND_NEST = True
 
 
