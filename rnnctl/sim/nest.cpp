@@ -79,27 +79,45 @@ inline void block(const T* a, const T* p1, const T* p2, T* p, int x) {
   }
 }
 
-// A = V diag(lambda h (1 - h)) W[:, FIRST:] (Y x M) of one rollout into a: for each row of A,
-// its M columns in NA vectors (the last one ending at column M, overlapping the one before
-// where L does not divide M: the overlapped columns are computed alike twice).
+// A = V diag(lambda h (1 - h)) W[:, FIRST:] (Y x M) of one rollout into a: each row of A's M
+// columns in NA vectors (the last one ending at column M, overlapping the one before where L
+// does not divide M: the overlapped columns are computed alike twice), RA rows at a time, so
+// that each vector of W's row is loaded once for RA rows and their RA NA sums (at most 12
+// registers) advance side by side: one row at a time, the H dependent multiply-adds of each
+// sum were the loop's bound, not their number.
 constexpr int NA = (M + L - 1) / L;
+constexpr int RA = (12 / NA) < 1 ? 1 : ((12 / NA) > Y ? Y : 12 / NA);
 constexpr int at(int k) { return k * L + L <= M ? k * L : M - L; }
+
+template <int R>
+inline void rows_of_a(const T* V, const T* W, const T* g, T* a, int n0) {
+  vec acc[R][NA] = {};
+  for (int j = 0; j < H; ++j) {
+    const T* w = W + j * NX + FIRST;
+    vec wv[NA];
+#pragma GCC unroll 8
+    for (int k = 0; k < NA; ++k) wv[k] = load(w + at(k));
+#pragma GCC unroll 16
+    for (int r = 0; r < R; ++r) {
+      const T c = V[(n0 + r) * H + j] * g[j];
+#pragma GCC unroll 8
+      for (int k = 0; k < NA; ++k) acc[r][k] += c * wv[k];
+    }
+  }
+#pragma GCC unroll 16
+  for (int r = 0; r < R; ++r) {
+#pragma GCC unroll 8
+    for (int k = 0; k < NA; ++k) store(a + (n0 + r) * M + at(k), acc[r][k]);
+  }
+}
 
 inline void recurrent_columns(const T* V, const T* W, const T* h, T* a) {
   T g[H];
   for (int j = 0; j < H; ++j) g[j] = LAM * h[j] * (1 - h[j]);  // H'(W x)
   if constexpr (M >= L) {
-    for (int n = 0; n < Y; ++n) {
-      vec acc[NA] = {};
-      for (int j = 0; j < H; ++j) {
-        const T c = V[n * H + j] * g[j];
-        const T* w = W + j * NX + FIRST;
-#pragma GCC unroll 8
-        for (int k = 0; k < NA; ++k) acc[k] += c * load(w + at(k));
-      }
-#pragma GCC unroll 8
-      for (int k = 0; k < NA; ++k) store(a + n * M + at(k), acc[k]);
-    }
+    int n = 0;
+    for (; n + RA <= Y; n += RA) rows_of_a<RA>(V, W, g, a, n);
+    if constexpr (Y % RA != 0) rows_of_a<Y % RA>(V, W, g, a, n);
   } else {  // (fewer columns than a vector's lanes)
     for (int n = 0; n < Y; ++n)
       for (int m = 0; m < M; ++m) {
@@ -130,8 +148,9 @@ void rollout(const T* V, const T* W, const T* h, const T* p1, const T* p2, T* p,
   }
   // One pass over Q (in p, still in L1) for ||Q||^2, S, s and ||S||^2, adding the delta on the
   // way: P = Q + delta_ni h_j. (The squares are summed here, not in block, where their
-  // accumulator would take a register the multiply-adds need.)
-  vec q2v = {}, s2v = {}, sv = {};
+  // accumulator would take a register the multiply-adds need; in Y sums side by side, one per
+  // block of Q's row, since one sum's chain of dependent multiply-adds bound this pass.)
+  vec q2v[Y] = {}, s2v = {}, sv = {};
   T q2 = 0, s2 = 0, s = 0;
   for (int n = 0; n < Y; ++n) {
     T* row = p + n * X;
@@ -139,11 +158,11 @@ void rollout(const T* V, const T* W, const T* h, const T* p1, const T* p2, T* p,
     int j = 0;
     for (; j + L <= H; j += L) {
       vec q = load(row + j);
-      q2v += q * q;
+      q2v[0] += q * q;
 #pragma GCC unroll 16
       for (int i = 1; i < Y; ++i) {
         vec v = load(row + i * H + j);
-        q2v += v * v;
+        q2v[i] += v * v;
         q += v;
       }
       store(S + n * H + j, q);
@@ -165,7 +184,9 @@ void rollout(const T* V, const T* W, const T* h, const T* p1, const T* p2, T* p,
       d[j] += h[j];
     }
   }
-  terms[0] = sum(q2v) + q2;
+#pragma GCC unroll 16
+  for (int i = 1; i < Y; ++i) q2v[0] += q2v[i];
+  terms[0] = sum(q2v[0]) + q2;
   terms[1] = sum(sv) + s;
   terms[2] = sum(s2v) + s2;
 }
