@@ -398,6 +398,14 @@ def panda_runs(path: str) -> None:
     from rnnctl.sim import replay as replay_module
 
     torch.set_default_dtype(torch.float64)
+    called = set()  # what the replays' tapes call, compiled or loaded from disk (Tape.names)
+    init = replay_module.Replay.__init__
+
+    def noted(self, tape, *a, **kw):
+        called.update(tape.names)
+        init(self, tape, *a, **kw)
+
+    replay_module.Replay.__init__ = noted  # (this process's own: a background run)
     model = make_robot("panda")
     ctl = ComputedTorquePD(model, DT, *gains_from_frequency(20.0, 1.0, DT))
     traj = GaitTrajectory(tuple(model.home().tolist()), (0.3,) * model.n)
@@ -411,7 +419,7 @@ def panda_runs(path: str) -> None:
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
                              "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
                              "widest": max(replay_module._wide, default=0),
-                             "nest_sizes": sorted({k[2] for k in nest._libs}),  # (n_y of each nest kernel built)
+                             "nest_called": nest.OP in called,
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
                              "recovery_time": [m["recovery_time"] for m in r.metrics]}
     torch.save(out, path)
@@ -427,9 +435,9 @@ def test_the_panda_scans_as_it_steps_eagerly(background_result):
     # products (rnnctl.ops), so its scan is replayed, through a kernel of more arguments than
     # the replay's own table holds (a library of that arity: rnnctl.sim.replay.trampoline)
     assert scanned["replayed"] and scanned["refused"] is None and scanned["widest"] > 192
-    # its compiled iteration called the hand-written sensitivity nest for the Panda's 7 joints
-    # (rnnctl.sim.nest, whose kernel the replay then calls as inductor's)
-    assert scanned["nest_sizes"] == [7]
+    # its iteration calls the hand-written sensitivity nest (rnnctl.sim.nest, here for 7
+    # joints), whose kernel the replay calls as inductor's
+    assert scanned["nest_called"]
     assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
     ref = eager["tauc"]
     assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m

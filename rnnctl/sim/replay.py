@@ -411,6 +411,7 @@ class Tape:
         self.consts: list[Tensor] = []
         self.slots: list[Slot] = []
         self.fns, self.arity = [], []
+        self.names = [name for name, _, _, _ in calls]  # what each call is (inductor's kernel names, nest.OP)
         self.files: list[str] = []  # each call's kernel library (what store copies)
         for name, types, so, a in calls:
             if len(a) != len(types):
@@ -461,6 +462,7 @@ class Tape:
             slots.append(Slot(kind, index, offset))
         tape.consts = [tensors[g] for g in used]
         tape.slots, tape.fns, tape.arity, tape.files = slots, list(fns), list(data["arity"]), []
+        tape.names = list(data["names"])
         tape.out_slots = [Slot(*s) for s in data["out_slots"]]
         tape.sig_slots = [Slot(*s) for s in data["sig_slots"]]
         tape.out_like = [(torch.Size(sz), tuple(st), _dtype(dt)) for sz, st, dt in data["out_like"]]
@@ -472,8 +474,8 @@ class Tape:
 
 
 # What a stored tape holds (bump when that changes): tape.json, the kernels' libraries k<i>.so.
-# 2: a carried output may be a carried input (Slot kind "input").
-TAPE_FORMAT = 2
+# 2: a carried output may be a carried input (Slot kind "input"). 3: the calls' names.
+TAPE_FORMAT = 3
 
 
 def tape_dir(key: str) -> Path:
@@ -499,7 +501,7 @@ def store(tape: Tape, tensors: list[Tensor], key: str, lines: list[str]) -> Path
             raise ReplayError("a kernel reads a tensor that is not the loop's (it cannot be stored)")
         consts.append((g, c.data_ptr() - tensors[g].data_ptr()))
     files = list(dict.fromkeys(tape.files))
-    data = {"format": TAPE_FORMAT, "consts": consts, "arity": tape.arity, "n_state": tape.n_state,
+    data = {"format": TAPE_FORMAT, "consts": consts, "arity": tape.arity, "names": tape.names, "n_state": tape.n_state,
             "slots": [(x.kind, x.index, x.offset) for x in tape.slots],
             "file_of": [files.index(f) for f in tape.files], "files": len(files),
             "out_slots": [(x.kind, x.index, x.offset) for x in tape.out_slots],
