@@ -53,8 +53,8 @@ SOURCE = Path(__file__).with_name("replay.cpp")
 WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride", "assert_alignment"}
 # Library calls the replay makes itself: rnnctl's hand-written kernels (rnnctl.sim.nest), by the
 # op's name in the wrapper and in inductor's graph.
-HAND_WRITTEN = {"torch.ops.rnnctl.sensitivity_nest.default"}
 HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default"}
+HAND_WRITTEN = {f"torch.ops.{op}" for op in HAND_WRITTEN_OPS}
 _build_lock = threading.Lock()
 _record_lock = threading.Lock()  # (recording patches the wrapper module's globals)
 _lib: ctypes.CDLL | None = None
