@@ -175,7 +175,8 @@ _CompensatorView._hidden_input = _hidden_input
 # columns A, Q, P(k), S and the rate's terms; Eq. 20) by rnnctl's hand-written kernel
 # (rnnctl.sim.nest), not inductor's loops (the A/B pairs: docs/speed.md, tenth session). The
 # compiled scan, the packages and the eager loop keep inductor's form. A switch for A/B
-# measurements (the replay's kept tapes are keyed by it).
+# measurements (the replay's kept tapes are keyed by it, as by every plain module value:
+# rnnctl.sim.package.module_values).
 HAND_NEST = True
 
 
@@ -773,7 +774,7 @@ class ScanBlock:
 
         return configuration(self._configured_parts(block_args),
                              [f"replay_tape={TAPE_FORMAT}", f"replay_check={library_check_id()}",
-                              f"hand_nest={HAND_NEST}", *self._settings()])
+                              *self._settings()])
 
     def _load_replay(self, conf, block_args: tuple):
         """Replay the first block from the tape stored under ``conf.key``, after checking each
