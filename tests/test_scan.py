@@ -394,7 +394,7 @@ def panda_runs(path: str) -> None:
     angles by about 8e-5 rad in 200 steps, far above the 1e-12 rad tolerance."""
     from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
     from rnnctl.robots import make_robot
-    from rnnctl.sim import nest
+    from rnnctl.sim import nest, rigid
     from rnnctl.sim import replay as replay_module
 
     torch.set_default_dtype(torch.float64)
@@ -418,8 +418,7 @@ def panda_runs(path: str) -> None:
                      record_dtype=torch.float64)
         out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
                              "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
-                             "widest": max(replay_module._wide, default=0),
-                             "nest_called": nest.OP in called,
+                             "nest_called": nest.OP in called, "rigid_called": rigid.OP in called,
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
                              "recovery_time": [m["recovery_time"] for m in r.metrics]}
     torch.save(out, path)
@@ -432,12 +431,14 @@ def test_the_panda_scans_as_it_steps_eagerly(background_result):
     eager, scanned = background_result["False"], background_result["scan"]
     assert scanned["compiled"] and not eager["compiled"]
     # sim.scan_replay=auto (the default): the rigid-body model's traced step has no library
-    # products (rnnctl.ops), so its scan is replayed, through a kernel of more arguments than
-    # the replay's own table holds (a library of that arity: rnnctl.sim.replay.trampoline)
-    assert scanned["replayed"] and scanned["refused"] is None and scanned["widest"] > 192
+    # products (rnnctl.ops), so its scan is replayed. (Its traced rigid-body terms made one
+    # kernel of 475 arguments, more than the replay's own table holds; with them written by
+    # hand, below, the widest has 65: test_replay checks a kernel wider than the table.)
+    assert scanned["replayed"] and scanned["refused"] is None
     # its iteration calls the hand-written sensitivity nest (rnnctl.sim.nest, here for 7
-    # joints), whose kernel the replay calls as inductor's
-    assert scanned["nest_called"]
+    # joints) and the hand-written M and bias (rnnctl.sim.rigid: the controller's nominal
+    # Panda and the true one, heavier from 0.3 s), whose kernels the replay calls as inductor's
+    assert scanned["nest_called"] and scanned["rigid_called"]
     assert (eager["theta"] - scanned["theta"]).abs().max() < 1e-12  # rad
     ref = eager["tauc"]
     assert (ref - scanned["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())  # N m

@@ -16,7 +16,7 @@ so that inductor's Python wrapper calls it between its own kernels with buffers 
 (``torch.ops.rnnctl.sensitivity_nest.default(buf..., ...)``). Its CPU implementation calls
 ``kernel`` of a library built from nest.cpp for the dtype, sizes and slope (:func:`library`;
 under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration, each call
-is noted (:func:`recording`), and the replay calls the same ``kernel`` from its loop, exactly as
+is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel`` from its loop, exactly as
 it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
 compiled scan and the eager loop trace inductor's form), so the replay still equals its own
 compiled iteration bit for bit, and the eager loop to the tests' tolerances (the sums are
@@ -25,38 +25,23 @@ taken in another order: ulps).
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import threading
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from . import handwritten
+from .handwritten import DTYPES, supported
+
 SOURCE = Path(__file__).with_name("nest.cpp")
 OP = "rnnctl::sensitivity_nest"  # (rnnctl.sim.replay.HAND_WRITTEN names it as the wrapper calls it)
 # The kernel's arguments (V, W, h, P1, P2 read; P, terms, S written), as the replay's tape notes
 # inductor's kernels' types: only "const" matters (a written buffer must be the step's own).
 ARG_TYPES = ["const T*"] * 5 + ["T*"] * 3
-DTYPES = {torch.float64: "double", torch.float32: "float"}
 
 _build_lock = threading.Lock()
 _libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
-_hook = None  # (thread id, fn(path, args)) while a tape records
-
-
-def supported(dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether the op can run on tensors of this dtype and device (the CPU, float32 or 64)."""
-    return device.type == "cpu" and dtype in DTYPES
-
-
-def _flags() -> tuple[str, ...]:
-    """The build's optimisation flags: the vector ISA inductor picked for this machine (its own
-    kernels are built for it), -O3, and fused multiply-adds."""
-    from torch._inductor import cpu_vec_isa
-
-    isa = cpu_vec_isa.pick_vec_isa()
-    arch = isa.build_arch_flags().split() if isa else []
-    return ("-O3", "-ffp-contract=fast", *arch)
 
 
 def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> tuple[str, ctypes.CDLL]:
@@ -66,40 +51,24 @@ def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, l
     key = (dtype, batch, n_y, n_hidden, n_u, float(lam))
     with _build_lock:
         if key not in _libs:
-            from .pool import build_library, cache_dir
-
-            flags = _flags()
             defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}",
                        f"RNNCTL_U={n_u}", f"RNNCTL_LAM={float(lam).hex()}")
-            digest = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode() +
-                                    " ".join(flags + defines).encode()).hexdigest()[:16]
-            target = cache_dir() / f"rnnctl_nest_{digest}.so"
-            if not target.exists():
-                build_library(SOURCE, target, with_torch=False, defines=defines, flags=flags)
-            lib = ctypes.CDLL(str(target))
+            path, lib = handwritten.build("nest", SOURCE.read_bytes(), defines)
             lib.kernel.restype = None
             lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
-            _libs[key] = (str(target), lib)
+            _libs[key] = (path, lib)
         return _libs[key]
 
 
-class recording:
-    """While open, every call of the op on this thread is passed to ``note(path, args)``: the
-    library it called and its tensors in the kernel's order (rnnctl.sim.replay.Tape)."""
+def prefetch(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> None:
+    """Build :func:`library` on a background thread (while dynamo traces the step that calls it)."""
+    def build():
+        try:
+            library(dtype, batch, n_y, n_hidden, n_u, lam)
+        except Exception:  # (the op's first call meets the same failure and raises it)
+            pass
 
-    def __init__(self, note):
-        self.note = note
-
-    def __enter__(self):
-        global _hook
-        if _hook is not None:
-            raise RuntimeError("rnnctl.sim.nest: a recording is open already")
-        _hook = (threading.get_ident(), self.note)
-        return self
-
-    def __exit__(self, *exc):
-        global _hook
-        _hook = None
+    threading.Thread(target=build, name="rnnctl-nest-build", daemon=True).start()
 
 
 def _check(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, terms: Tensor,
@@ -130,9 +99,7 @@ def sensitivity_nest(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P:
         raise ValueError(f"{OP}: lam (the sigmoid's slope) must be > 0, got {lam!r}")
     path, lib = library(V.dtype, B, Y, H, U, lam)
     args = (V, W, h, P1, P2, P, terms, S)
-    hook = _hook
-    if hook is not None and hook[0] == threading.get_ident():
-        hook[1](path, args)
+    handwritten.noted(OP, ARG_TYPES, path, args)
     lib.kernel(*(t.data_ptr() for t in args))
 
 

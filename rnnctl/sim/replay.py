@@ -53,7 +53,7 @@ SOURCE = Path(__file__).with_name("replay.cpp")
 WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride", "assert_alignment"}
 # Library calls the replay makes itself: rnnctl's hand-written kernels (rnnctl.sim.nest), by the
 # op's name in the wrapper and in inductor's graph.
-HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default"}
+HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default", "rnnctl.rigid_terms.default"}
 HAND_WRITTEN = {f"torch.ops.{op}" for op in HAND_WRITTEN_OPS}
 _build_lock = threading.Lock()
 _record_lock = threading.Lock()  # (recording patches the wrapper module's globals)
@@ -377,12 +377,12 @@ class Tape:
 
             return call
 
-        def hand_written(so, a):  # a call of rnnctl's own kernel (rnnctl.sim.nest), from this thread
-            calls.append((nest.OP, nest.ARG_TYPES, so, a))
+        def hand_written(op, types, so, a):  # a call of rnnctl's own kernel (rnnctl.sim.handwritten), from this thread
+            calls.append((op, types, so, a))
 
-        from . import nest
+        from . import handwritten
 
-        with _record_lock, nest.recording(hand_written):
+        with _record_lock, handwritten.recording(hand_written):
             wrapper["empty_strided_cpu"] = allocate
             for n in kernels:
                 wrapper[n] = recorder(n)
@@ -411,7 +411,7 @@ class Tape:
         self.consts: list[Tensor] = []
         self.slots: list[Slot] = []
         self.fns, self.arity = [], []
-        self.names = [name for name, _, _, _ in calls]  # what each call is (inductor's kernel names, nest.OP)
+        self.names = [name for name, _, _, _ in calls]  # what each call is (inductor's kernel names, a hand-written op's)
         self.files: list[str] = []  # each call's kernel library (what store copies)
         for name, types, so, a in calls:
             if len(a) != len(types):

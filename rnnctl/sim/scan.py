@@ -70,7 +70,7 @@ from torch import Tensor
 
 from .. import ops
 from ..control.compensator import RNNCompensator
-from . import nest, strides
+from . import nest, rigid, strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .loop import ClosedLoop, LoopState, StepSignals
@@ -178,6 +178,11 @@ _CompensatorView._hidden_input = _hidden_input
 # measurements (the replay's kept tapes are keyed by it, as by every plain module value:
 # rnnctl.sim.package.module_values).
 HAND_NEST = True
+# And the rigid-body model's M and bias (the Panda's, any MJCF robot's: RigidBodyModel) by
+# rnnctl.sim.rigid's kernel, not its broadcasts and sums, which were half of the Panda's step's
+# graph and so of its cold compile (docs/speed.md, eleventh session). The replay's iteration
+# alone, as HAND_NEST; a switch for A/B measurements.
+HAND_RIGID = True
 
 
 def _sensitivity_fused(self, h: Tensor) -> Tensor:
@@ -678,7 +683,7 @@ class ScanBlock:
             if not quiet:
                 warn(f"sim.scan_replay: {self.replay_refused}; running the compiled scan instead")
             return None
-        _, sub, _, consts = self._parts[0]
+        consts = self._parts[0][3]
         args = self._chunk_args(0, block_args)
         state_t = args[0]
         one = self._first_iteration(block_args)
@@ -710,27 +715,36 @@ class ScanBlock:
                      f"removing it and compiling the iteration again")
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
+        # the chunks' loops as the iteration traces them: with rnnctl.sim.rigid's terms
+        # (rnnctl.sim.rigid's libraries start building here, on another thread, as the
+        # replay's loop library and the nest's do: their compilers then run while dynamo traces)
+        loops = [rigid.hand_written_loop(p[1]) if HAND_RIGID else p[1] for p in self._parts]
+        robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
+        one = (loops[0],) + one[1:]
+        comp = self.loop.compensator
+        if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
+            nest.prefetch(comp.V.dtype, loops[0].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam)
         try:
-            library()
-            key = ("replay", HAND_NEST) + self._share_key + (torch.get_num_threads(),)
+            key = ("replay", HAND_NEST, HAND_RIGID, robots) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
                 options={**inductor_options(REPLAY_OPTIONS), "post_grad_custom_post_pass": library_check()}))
             with parallel_cpp_build():
                 program(*one)  # (compiles, or takes the shared program)
+            library()  # (the replay's loop, built meanwhile: rnnctl.sim.replay.prefetch)
             wrapper = wrapper_of(program, one)
             # A tape per chunk: its kernels read that chunk's own loop tensors (a chunk is its own
             # ClosedLoop.select). Each chunk's first iteration replayed against the program's
             # (the recording call's), and chunk 0's whole block against the program's run of it.
             replays, buffers = [], None
             for i in range(len(self._parts)):
-                one_i = self._first_iteration(block_args, i)
+                one_i = (loops[i],) + self._first_iteration(block_args, i)[1:]
                 tape = Tape(wrapper, program, one_i, len(state_t))
                 replays.append(Replay(tape, buffers))
                 buffers = replays[0].buffers  # (the chunks share the rings of buffers: Buffers)
                 if not all(_same(a, b) for a, b in zip(_flat(replays[i](one_i[2:])), _flat(tape.recorded))):
                     raise ReplayError(f"chunk {i}'s replayed first step differs from the compiled iteration's")
-            want = self._iterate(program, sub, consts, args)
+            want = self._iterate(program, loops[0], consts, args)
             got = replays[0](args)
             if not all(_same(a, b) for a, b in zip(_flat(got), _flat(want))):
                 raise ReplayError("the replayed block differs from the compiled iteration's run of it")

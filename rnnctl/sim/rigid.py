@@ -1,0 +1,219 @@
+"""The rigid-body model's M(q) and bias written by hand, for the replay's compiled iteration
+(rnnctl.sim.scan.HAND_RIGID, on by default; issue 18, docs/speed.md).
+
+What: rnnctl.robots.rigid_body.RigidBodyModel's ``loop_terms`` (CRBA's M, RNEA's bias), computed
+by ``rigid.cpp`` with the robot's tree and parameters built in as constants.
+
+Why: traced as broadcasts and sums (so that inductor fuses them and the replay takes the step),
+the Panda's two calls of these terms per step (the controller's nominal robot, the plant's true
+one) were about half of the step's graph, and its cold compile was twice the 30 s target.
+
+How: as rnnctl.sim.nest, a custom op, ``rnnctl::rigid_terms``, that writes M and the bias into
+buffers the traced step allocates, and whose CPU implementation calls ``kernel`` of a library
+built for the robot, dtype and batch (:func:`library`; built on a background thread while the
+step is traced, :func:`prefetch`), noted
+while a tape records (rnnctl.sim.handwritten). The loop reaches it through
+:class:`HandWrittenTerms`, which :func:`hand_written_loop` puts in place of a loop's rigid-body
+models for the replay's iteration alone (rnnctl.sim.scan): eagerly, and in every other compiled
+path, the model computes its own terms. The sums are taken in another order than the model's
+own (ulps): tests/test_rigid.py checks the kernel against the model to 1e-13.
+"""
+from __future__ import annotations
+
+import copy
+import ctypes
+import hashlib
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .. import ops
+from ..robots.base import RobotModel
+from ..robots.rigid_body import HINGE, RigidBodyModel
+from . import handwritten
+from .handwritten import DTYPES, supported
+
+SOURCE = Path(__file__).with_name("rigid.cpp")
+OP = "rnnctl::rigid_terms"  # (rnnctl.sim.replay.HAND_WRITTEN_OPS names it as the graph does)
+
+_build_lock = threading.Lock()
+_libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
+_sources: dict[str, tuple[str, int, int]] = {}  # a robot's key -> (its constants as C++, n, L) (robot_key)
+
+
+def _array(name: str, ctype: str, values, dims: tuple[int, ...]) -> str:
+    """A C++ constant array of ``values`` (nested lists) with exact literals."""
+    def lit(v) -> str:
+        return float(v).hex() if ctype == "T" else str(int(v))
+
+    def flat(v):
+        return [x for y in v for x in flat(y)] if isinstance(v, (list, tuple)) else [v]
+
+    body = ", ".join(lit(v) for v in flat(values))
+    shape = "".join(f"[{d}]" for d in dims)
+    return f"constexpr {ctype} {name}{shape} = {{{body}}};"
+
+
+def robot_source(model: RigidBodyModel) -> str:
+    """The robot's tree and parameters as C++ constants, in the model's dtype (the values the
+    model computes with: its rotations R_rel, its axes' [a]x and their squares)."""
+    tree, L, n = model._tree, model.n_links, model.n
+    c = lambda t: t.detach().cpu().tolist()  # noqa: E731
+    damping = c(model.damping) if model.include_damping else [0.0] * n
+    lines = [
+        f"constexpr int NL = {L}, NJ = {n};",
+        "#define RNNCTL_DAMPED " + ("1" if model.include_damping else "0"),
+        _array("PARENT", "int", list(model.parent), (L,)),
+        _array("JOINT", "int", list(model.joint), (L,)),
+        _array("OWNER", "int", tree["owner"], (n,)),
+        _array("HINGE", "int", [t == HINGE for t in model.joint_type], (n,)),
+        _array("DOF_ANC", "int", c(tree["dof_anc"]), (n, n)),
+        _array("RREL", "T", c(tree["R_rel"]), (L, 9)),
+        _array("POS", "T", c(model.pos), (L, 3)),
+        _array("AXIS", "T", c(model.axis), (n, 3)),
+        _array("ANCHOR", "T", c(model.anchor), (n, 3)),
+        _array("K", "T", c(tree["axis_K"]), (n, 9)),
+        _array("KK", "T", c(tree["axis_KK"]), (n, 9)),
+        _array("QPOS0", "T", c(model.qpos0), (n,)),
+        _array("MASS", "T", c(model.mass), (L,)),
+        _array("COM", "T", c(model.com), (L, 3)),
+        _array("INERTIA", "T", c(model.inertia), (L, 9)),
+        _array("ARMATURE", "T", c(model.armature), (n,)),
+        _array("DAMPING", "T", damping, (n,)),
+        _array("GRAVITY", "T", c(model.gravity_vec), (3,)),
+    ]
+    return f"// {model.name}, {model.dtype}\n" + "\n".join(lines) + "\n"
+
+
+def robot_key(model: RigidBodyModel) -> str:
+    """The robot's key (a digest of :func:`robot_source`), registered for the op."""
+    src = robot_source(model)
+    key = f"{model.name}-{hashlib.sha256(src.encode()).hexdigest()[:16]}"
+    with _build_lock:
+        _sources[key] = (src, model.n, model.n_links)
+    return key
+
+
+def library(key: str, dtype: torch.dtype, batch: int) -> tuple[str, ctypes.CDLL]:
+    """(path, library) of rigid.cpp built for the robot ``key`` (:func:`robot_key`), the dtype
+    and the batch (a second or two of the C++ compiler; kept in rnnctl's cache)."""
+    lib_key = (key, dtype, batch)
+    with _build_lock:
+        if lib_key not in _libs:
+            if key not in _sources:
+                raise ValueError(f"{OP}: no robot {key!r} (rnnctl.sim.rigid.robot_key registers one)")
+            head = (f"#define RNNCTL_T {DTYPES[dtype]}\n#define RNNCTL_B {batch}\n"
+                    f"namespace {{\nusing T = RNNCTL_T;\n{_sources[key][0]}}}\n")
+            path, lib = handwritten.build("rigid", head.encode() + SOURCE.read_bytes())
+            lib.kernel.restype = None
+            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
+            _libs[lib_key] = (path, lib)
+        return _libs[lib_key]
+
+
+def prefetch(keys, dtype: torch.dtype, batch: int) -> None:
+    """Build the robots' libraries on a background thread (while dynamo traces the step that
+    calls them: the build then costs a cold compile nothing on a second core)."""
+    def build():
+        for key in dict.fromkeys(keys):
+            try:
+                library(key, dtype, batch)
+            except Exception:  # (the op's first call meets the same failure and raises it)
+                pass
+
+    threading.Thread(target=build, name="rnnctl-rigid-build", daemon=True).start()
+
+
+# The kernel's arguments (q, qd, scale read; M, bias written), as the replay's tape notes
+# inductor's kernels' types: only "const" matters (a written buffer must be the step's own).
+ARG_TYPES = ["const T*"] * 3 + ["T*"] * 2
+
+
+@torch.library.custom_op(OP, mutates_args=("M", "bias"))
+def rigid_terms(q: Tensor, qd: Tensor, scale: Tensor, M: Tensor, bias: Tensor, robot: str) -> None:
+    """Writes M (B, n, n) and the bias (B, n) of the robot ``robot`` (:func:`robot_key`) at q,
+    qd (B, n), with link scales (B, L) (ones: the robot as it is): rigid.cpp's kernel."""
+    if robot not in _sources:
+        raise ValueError(f"{OP}: no robot {robot!r} (rnnctl.sim.rigid.robot_key registers one)")
+    _, n, links = _sources[robot]
+    B = q.shape[0] if q.dim() == 2 else -1
+    want = {"q": (q, (B, n)), "qd": (qd, (B, n)), "scale": (scale, (B, links)), "M": (M, (B, n, n)),
+            "bias": (bias, (B, n))}
+    for name, (t, shape) in want.items():
+        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != q.dtype or not supported(t.dtype, t.device):
+            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
+                             f"and q's dtype for {robot} ({n} joints, {links} links), not {t.dtype} "
+                             f"{tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    path, lib = library(robot, q.dtype, B)
+    args = (q, qd, scale, M, bias)
+    handwritten.noted(OP, ARG_TYPES, path, args)
+    lib.kernel(*(t.data_ptr() for t in args))
+
+
+@rigid_terms.register_fake
+def _(q, qd, scale, M, bias, robot) -> None:
+    return None
+
+
+class HandWrittenTerms(RobotModel):
+    """A RigidBodyModel whose ``loop_terms``, while traced, are the op's (the kernel's); eagerly,
+    and for everything else, the model's own. Only the replay's iteration gets one
+    (:func:`hand_written_loop`)."""
+
+    def __init__(self, model: RigidBodyModel):
+        self.model = model
+        self.n, self.joint_names, self.link_names, self.name = model.n, model.joint_names, model.link_names, model.name
+        self.key = robot_key(model)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.model.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.device
+
+    def to(self, dtype=None, device=None) -> "HandWrittenTerms":
+        return HandWrittenTerms(self.model.to(dtype, device))
+
+    def terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        return self.model.terms(q, qd, link_scale)
+
+    def loop_terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, tuple[Tensor, ...]]:
+        if not (ops.tracing() and supported(q.dtype, q.device) and q.dim() == 2):
+            return self.model.loop_terms(q, qd, link_scale)
+        B, n = q.shape
+        if link_scale is None:  # (times 1 is exact: the robot as it is)
+            scale = torch.ones((B, self.n_links), dtype=q.dtype, device=q.device)
+        else:
+            scale = link_scale.to(q.dtype).expand(B, self.n_links).contiguous()
+        M = torch.empty((B, n, n), dtype=q.dtype, device=q.device)
+        bias = torch.empty((B, n), dtype=q.dtype, device=q.device)
+        torch.ops.rnnctl.rigid_terms(q.contiguous(), qd.expand(B, n).contiguous(), scale, M, bias, self.key)
+        return M, (bias,)
+
+
+def hand_written_loop(loop):
+    """A shallow copy of the ClosedLoop whose rigid-body models (the true robot, the controller's
+    nominal one) are :class:`HandWrittenTerms`; the loop itself where it has none."""
+    made: dict[int, HandWrittenTerms] = {}
+
+    def hand(model):
+        if not isinstance(model, RigidBodyModel) or not supported(model.dtype, model.device):
+            return model
+        if id(model) not in made:
+            made[id(model)] = HandWrittenTerms(model)
+        return made[id(model)]
+
+    base, nominal = hand(loop.base), hand(loop.controller.model)
+    if base is loop.base and nominal is loop.controller.model:
+        return loop
+    prefetch([m.key for m in made.values()], loop.model.dtype, loop.batch)
+    out = copy.copy(loop)
+    out.base = base
+    if nominal is not loop.controller.model:
+        out.controller = copy.copy(loop.controller)
+        out.controller.model = nominal
+    return out
