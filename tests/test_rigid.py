@@ -52,10 +52,10 @@ def test_the_kernel_equals_the_model(name, B, damping):
 
 @needs_compiler
 def test_hand_written_terms_call_the_kernel_only_where_traced():
-    """HandWrittenTerms: its loop_terms are the model's own eagerly (bit for bit, the same
-    call), and the kernel's in the traced forms (what the replay's iteration compiles)."""
+    """HandWritten: its loop_terms are the model's own eagerly (bit for bit, the same call),
+    and the kernel's in the traced forms (what the replay's iteration compiles)."""
     model = make_robot("panda")
-    hand = rigid.HandWrittenTerms(model)
+    hand = rigid.HandWritten(model)
     q, qd, scale = _state(model, 4, torch.float64)
     M0, (b0,) = model.loop_terms(q, qd, scale)
     M1, (b1,) = hand.loop_terms(q, qd, scale)
@@ -68,23 +68,34 @@ def test_hand_written_terms_call_the_kernel_only_where_traced():
     assert hand.n == model.n and hand.link_names == model.link_names and hand.dtype == model.dtype
 
 
-def test_the_replays_loop_gets_hand_written_rigid_models_alone():
-    """hand_written_loop swaps the loop's rigid-body models (the true one, the controller's),
-    one wrapper for one model, and leaves the biped's closed form and the loop it came from."""
+def test_the_replays_loop_gets_hand_written_robots():
+    """hand_written_loop wraps the loop's robots (the true one, the controller's), one wrapper
+    for one model, in a copy of the loop: the rigid-body model's terms and every robot's
+    solve, the biped's closed form keeping its own terms; with both off, the loop itself."""
     from rnnctl import ComputedTorquePD, gains_from_frequency
     from rnnctl.sim.loop import ClosedLoop
 
     for model in (make_robot("panda"), BipedModel.paper()):
         ctl = ComputedTorquePD(model, 0.005, *gains_from_frequency(20.0, 1.0, 0.005))
-        ref = torch.zeros(12, model.n)
-        loop = ClosedLoop(model, ctl, ref, batch=2)
+        loop = ClosedLoop(model, ctl, torch.zeros(12, model.n), batch=2)
+        assert rigid.hand_written_loop(loop, terms=False, solve=False) is loop
         hand = rigid.hand_written_loop(loop)
-        if isinstance(model, BipedModel):
-            assert hand is loop
-            continue
         assert hand is not loop and loop.base is model and loop.controller.model is model
-        assert isinstance(hand.base, rigid.HandWrittenTerms) and hand.controller.model is hand.base
-        assert hand.base.model is model and hand.controller is not loop.controller
+        assert isinstance(hand.base, rigid.HandWritten) and hand.controller.model is hand.base
+        assert hand.base.model is model and hand.controller is not loop.controller and hand.base.hand_solve
+        assert (hand.base.key is not None) == (not isinstance(model, BipedModel))
+        assert rigid.hand_written_loop(loop, terms=False).base.key is None
+    _join_builds()
+
+
+def _join_builds():
+    """Wait for the libraries hand_written_loop started building (prefetch threads), so that
+    no build of this test lands in another's count."""
+    import threading
+
+    for t in threading.enumerate():
+        if t.name in ("rnnctl-rigid-build", "rnnctl-solve-build"):
+            t.join()
 
 
 @needs_compiler

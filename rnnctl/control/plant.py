@@ -66,15 +66,16 @@ def plant_step(
         rhs = rhs - part
     if tau_ext is not None:
         rhs = rhs - tau_ext
-    return advance(theta, theta_prev, M, rhs, dt)
+    return advance(theta, theta_prev, M, rhs, dt, solve=model.solve)
 
 
-def advance(theta: Tensor, theta_prev: Tensor, M: Tensor, rhs: Tensor, dt: float) -> Tensor:
+def advance(theta: Tensor, theta_prev: Tensor, M: Tensor, rhs: Tensor, dt: float, solve=solve_spd) -> Tensor:
     """theta(k+1) = 2 theta(k) - theta(k-1) + Ts^2 M^-1 rhs, the update of Eq. 11.
 
-    rhs: (B, n) the net generalized torque tau - C thd - G - D - F, N m.
+    rhs: (B, n) the net generalized torque tau - C thd - G - D - F, N m; solve: how M^-1 rhs
+    is computed (plant_step passes the robot's ``RobotModel.solve``).
     """
-    return 2.0 * theta - theta_prev + (dt * dt) * solve_spd(M, rhs)
+    return 2.0 * theta - theta_prev + (dt * dt) * solve(M, rhs)
 
 
 class Plant:

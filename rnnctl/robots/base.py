@@ -26,6 +26,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from .. import ops
+
 
 class RobotModel(ABC):
     """The protocol every robot implements (an abstract base class; subclass it).
@@ -84,6 +86,12 @@ class RobotModel(ABC):
         ``.item()``): they cost a host sync per step and stop torch.compile."""
         M, bias = self.terms(q, qd, link_scale)
         return M, (bias,)
+
+    def solve(self, M: Tensor, rhs: Tensor) -> Tensor:
+        """x = M^-1 rhs for this robot's M (B, n, n) and rhs (B, n): how the plant of Eq. 11
+        inverts it. Default: Cholesky (rnnctl.ops.solve_spd; NaN in a rollout's row where its
+        M is not positive definite). A model with a structured M may do better."""
+        return ops.solve_spd(M, rhs)
 
     def home(self) -> Tensor | None:
         """A rest posture (n,) for default trajectories, or None."""

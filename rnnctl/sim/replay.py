@@ -51,9 +51,9 @@ SOURCE = Path(__file__).with_name("replay.cpp")
 # What the recorded wrapper may do besides calling its kernels: allocate buffers, view them,
 # check its inputs' layout (torch 2.13's inductor Python wrapper).
 WRAPPER_CALLS = {"empty_strided_cpu", "reinterpret_tensor", "assert_size_stride", "assert_alignment"}
-# Library calls the replay makes itself: rnnctl's hand-written kernels (rnnctl.sim.nest), by the
-# op's name in the wrapper and in inductor's graph.
-HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default", "rnnctl.rigid_terms.default"}
+# Library calls the replay makes itself: rnnctl's hand-written kernels (rnnctl.sim.nest, .rigid,
+# .solve), by the op's name in the wrapper and in inductor's graph.
+HAND_WRITTEN_OPS = {"rnnctl.sensitivity_nest.default", "rnnctl.rigid_terms.default", "rnnctl.spd_solve.default"}
 HAND_WRITTEN = {f"torch.ops.{op}" for op in HAND_WRITTEN_OPS}
 _build_lock = threading.Lock()
 _record_lock = threading.Lock()  # (recording patches the wrapper module's globals)

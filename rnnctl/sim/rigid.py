@@ -13,8 +13,8 @@ buffers the traced step allocates, and whose CPU implementation calls ``kernel``
 built for the robot, dtype and batch (:func:`library`; built on a background thread while the
 step is traced, :func:`prefetch`), noted
 while a tape records (rnnctl.sim.handwritten). The loop reaches it through
-:class:`HandWrittenTerms`, which :func:`hand_written_loop` puts in place of a loop's rigid-body
-models for the replay's iteration alone (rnnctl.sim.scan): eagerly, and in every other compiled
+:class:`HandWritten`, which :func:`hand_written_loop` puts in place of a loop's robots for the
+replay's iteration alone (rnnctl.sim.scan; it also gives the plant rnnctl.sim.solve's solve): eagerly, and in every other compiled
 path, the model computes its own terms. The sums are taken in another order than the model's
 own (ulps): tests/test_rigid.py checks the kernel against the model to 1e-13.
 """
@@ -33,6 +33,7 @@ from .. import ops
 from ..robots.base import RobotModel
 from ..robots.rigid_body import HINGE, RigidBodyModel
 from . import handwritten
+from . import solve as spd
 from .handwritten import DTYPES, supported
 
 SOURCE = Path(__file__).with_name("rigid.cpp")
@@ -157,15 +158,17 @@ def _(q, qd, scale, M, bias, robot) -> None:
     return None
 
 
-class HandWrittenTerms(RobotModel):
-    """A RigidBodyModel whose ``loop_terms``, while traced, are the op's (the kernel's); eagerly,
-    and for everything else, the model's own. Only the replay's iteration gets one
-    (:func:`hand_written_loop`)."""
+class HandWritten(RobotModel):
+    """The robot as the replay's iteration computes it: while traced, its ``loop_terms`` are
+    the rigid-body kernel's (``terms``, a RigidBodyModel only) and its ``solve`` the Cholesky
+    kernel's (``solve``, rnnctl.sim.solve); eagerly, and for everything else, the model's own.
+    Only the replay's iteration gets one (:func:`hand_written_loop`)."""
 
-    def __init__(self, model: RigidBodyModel):
+    def __init__(self, model: RobotModel, terms: bool = True, solve: bool = True):
         self.model = model
         self.n, self.joint_names, self.link_names, self.name = model.n, model.joint_names, model.link_names, model.name
-        self.key = robot_key(model)
+        self.key = robot_key(model) if terms and isinstance(model, RigidBodyModel) else None
+        self.hand_solve = bool(solve) and type(model).solve is RobotModel.solve  # (a model's own solve is its own)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -175,14 +178,17 @@ class HandWrittenTerms(RobotModel):
     def device(self) -> torch.device:
         return self.model.device
 
-    def to(self, dtype=None, device=None) -> "HandWrittenTerms":
-        return HandWrittenTerms(self.model.to(dtype, device))
+    def to(self, dtype=None, device=None) -> "HandWritten":
+        return HandWritten(self.model.to(dtype, device), self.key is not None, self.hand_solve)
 
     def terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
         return self.model.terms(q, qd, link_scale)
 
+    def _traced(self, x: Tensor) -> bool:
+        return ops.tracing() and supported(x.dtype, x.device) and x.dim() == 2
+
     def loop_terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, tuple[Tensor, ...]]:
-        if not (ops.tracing() and supported(q.dtype, q.device) and q.dim() == 2):
+        if self.key is None or not self._traced(q):
             return self.model.loop_terms(q, qd, link_scale)
         B, n = q.shape
         if link_scale is None:  # (times 1 is exact: the robot as it is)
@@ -194,26 +200,33 @@ class HandWrittenTerms(RobotModel):
         torch.ops.rnnctl.rigid_terms(q.contiguous(), qd.expand(B, n).contiguous(), scale, M, bias, self.key)
         return M, (bias,)
 
+    def solve(self, M: Tensor, rhs: Tensor) -> Tensor:
+        if not (self.hand_solve and self._traced(rhs)):
+            return self.model.solve(M, rhs)
+        return spd.solve(M, rhs)
 
-def hand_written_loop(loop):
-    """A shallow copy of the ClosedLoop whose rigid-body models (the true robot, the controller's
-    nominal one) are :class:`HandWrittenTerms`; the loop itself where it has none."""
-    made: dict[int, HandWrittenTerms] = {}
+
+def hand_written_loop(loop, terms: bool = True, solve: bool = True):
+    """A shallow copy of the ClosedLoop whose robots (the true one, the controller's nominal
+    one) are :class:`HandWritten` (``terms``: a rigid-body model's M and bias; ``solve``: the
+    plant's solve), with their libraries building on a background thread; the loop itself
+    where neither applies (no CPU float dtype, or both off)."""
+    if not (terms or solve) or not supported(loop.model.dtype, loop.model.device):
+        return loop
+    made: dict[int, HandWritten] = {}
 
     def hand(model):
-        if not isinstance(model, RigidBodyModel) or not supported(model.dtype, model.device):
-            return model
         if id(model) not in made:
-            made[id(model)] = HandWrittenTerms(model)
+            made[id(model)] = HandWritten(model, terms, solve)
         return made[id(model)]
 
-    base, nominal = hand(loop.base), hand(loop.controller.model)
-    if base is loop.base and nominal is loop.controller.model:
-        return loop
-    prefetch([m.key for m in made.values()], loop.model.dtype, loop.batch)
     out = copy.copy(loop)
-    out.base = base
-    if nominal is not loop.controller.model:
-        out.controller = copy.copy(loop.controller)
-        out.controller.model = nominal
+    out.base = hand(loop.base)
+    out.controller = copy.copy(loop.controller)
+    out.controller.model = hand(loop.controller.model)
+    keys = [m.key for m in made.values() if m.key is not None]
+    if keys:
+        prefetch(keys, loop.model.dtype, loop.batch)
+    if solve:
+        spd.prefetch(loop.model.dtype, loop.batch, loop.n)
     return out

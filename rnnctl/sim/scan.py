@@ -183,6 +183,10 @@ HAND_NEST = True
 # graph and so of its cold compile (docs/speed.md, eleventh session). The replay's iteration
 # alone, as HAND_NEST; a switch for A/B measurements.
 HAND_RIGID = True
+# And the plant's solve M^-1 rhs (Eq. 11; any robot) by rnnctl.sim.solve's kernel, not the
+# unrolled Cholesky factorization and solves (two fifths of the biped's traced step). The
+# replay's iteration alone, as HAND_NEST; a switch for A/B measurements.
+HAND_SOLVE = True
 
 
 def _sensitivity_fused(self, h: Tensor) -> Tensor:
@@ -716,16 +720,16 @@ class ScanBlock:
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         # the chunks' loops as the iteration traces them: with rnnctl.sim.rigid's terms
-        # (rnnctl.sim.rigid's libraries start building here, on another thread, as the
-        # replay's loop library and the nest's do: their compilers then run while dynamo traces)
-        loops = [rigid.hand_written_loop(p[1]) if HAND_RIGID else p[1] for p in self._parts]
+        # (rnnctl.sim.rigid's and .solve's libraries start building here, on another thread, as
+        # the replay's loop library and the nest's do: their compilers then run while dynamo traces)
+        loops = [rigid.hand_written_loop(p[1], HAND_RIGID, HAND_SOLVE) for p in self._parts]
         robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
         one = (loops[0],) + one[1:]
         comp = self.loop.compensator
         if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
             nest.prefetch(comp.V.dtype, loops[0].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam)
         try:
-            key = ("replay", HAND_NEST, HAND_RIGID, robots) + self._share_key + (torch.get_num_threads(),)
+            key = ("replay", HAND_NEST, HAND_RIGID, HAND_SOLVE, robots) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
                 options={**inductor_options(REPLAY_OPTIONS), "post_grad_custom_post_pass": library_check()}))

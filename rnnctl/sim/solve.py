@@ -1,0 +1,90 @@
+"""The plant's solve x = M^-1 rhs (Eq. 11) written by hand, for the replay's compiled iteration
+(rnnctl.sim.scan.HAND_SOLVE, on by default; issue 18, docs/speed.md).
+
+What: rnnctl.ops.solve_spd's traced form (the Cholesky factorization and the two triangular
+solves, unrolled), computed by ``solve.cpp`` in the same order of operations, a vector's lanes
+of rollouts at a time.
+
+Why: unrolled, the solves were about two fifths of the biped's traced step (212 of 551 ops;
+the Panda's 302 of 1,050), and so of its cold compile, and inductor ran them one rollout at a
+time.
+
+How: as rnnctl.sim.nest, a custom op, ``rnnctl::spd_solve``, that writes x into a buffer the
+traced step allocates; its CPU implementation calls ``kernel`` of a library built per dtype,
+batch and size (:func:`library`, :func:`prefetch`), noted while a tape records
+(rnnctl.sim.handwritten). The plant reaches it through ``RobotModel.solve`` of the replay's
+robot (rnnctl.sim.rigid.HandWritten); eagerly, and in every other compiled path, the solve is
+rnnctl.ops.solve_spd. tests/test_solve.py checks the kernel against LAPACK.
+"""
+from __future__ import annotations
+
+import ctypes
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from . import handwritten
+from .handwritten import DTYPES, supported
+
+SOURCE = Path(__file__).with_name("solve.cpp")
+OP = "rnnctl::spd_solve"  # (rnnctl.sim.replay.HAND_WRITTEN_OPS names it as the graph does)
+# The kernel's arguments (M, rhs read; x written), as the replay's tape notes inductor's
+# kernels' types: only "const" matters (a written buffer must be the step's own).
+ARG_TYPES = ["const T*"] * 2 + ["T*"]
+
+_build_lock = threading.Lock()
+_libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
+
+
+def library(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ctypes.CDLL]:
+    """(path, library) of solve.cpp built for the dtype, the batch and the size n (under a
+    second of the C++ compiler; kept in rnnctl's cache)."""
+    key = (dtype, batch, n)
+    with _build_lock:
+        if key not in _libs:
+            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_N={n}")
+            path, lib = handwritten.build("solve", SOURCE.read_bytes(), defines)
+            lib.kernel.restype = None
+            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
+            _libs[key] = (path, lib)
+        return _libs[key]
+
+
+def prefetch(dtype: torch.dtype, batch: int, n: int) -> None:
+    """Build :func:`library` on a background thread (while dynamo traces the step that calls it)."""
+    def build():
+        try:
+            library(dtype, batch, n)
+        except Exception:  # (the op's first call meets the same failure and raises it)
+            pass
+
+    threading.Thread(target=build, name="rnnctl-solve-build", daemon=True).start()
+
+
+@torch.library.custom_op(OP, mutates_args=("x",))
+def spd_solve(M: Tensor, rhs: Tensor, x: Tensor) -> None:
+    """Writes x (B, n) = M^-1 rhs for M (B, n, n) (its lower triangle) and rhs (B, n):
+    solve.cpp's kernel (NaN or inf in a rollout's row where its M is not positive definite)."""
+    B, n = (rhs.shape[0], rhs.shape[1]) if rhs.dim() == 2 else (-1, -1)
+    for name, t, shape in (("M", M, (B, n, n)), ("rhs", rhs, (B, n)), ("x", x, (B, n))):
+        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != rhs.dtype or not supported(t.dtype, t.device):
+            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
+                             f"and rhs's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    path, lib = library(rhs.dtype, B, n)
+    args = (M, rhs, x)
+    handwritten.noted(OP, ARG_TYPES, path, args)
+    lib.kernel(*(t.data_ptr() for t in args))
+
+
+@spd_solve.register_fake
+def _(M, rhs, x) -> None:
+    return None
+
+
+def solve(M: Tensor, rhs: Tensor) -> Tensor:
+    """x = M^-1 rhs through the op (traced: a buffer of the step, written by the kernel)."""
+    x = torch.empty(rhs.shape, dtype=rhs.dtype, device=rhs.device)
+    torch.ops.rnnctl.spd_solve(M.contiguous(), rhs.contiguous(), x)
+    return x
