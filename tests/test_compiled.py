@@ -210,7 +210,7 @@ def test_auto_takes_the_path_that_ends_soonest_among_those_that_pay(monkeypatch)
                     runs = {"scan": steps * estimate_step_s("replay" if replay else "scan", B, threads)}
                     if threads == 1:
                         runs["step"] = steps * estimate_step_s("step", B)
-                    cold = {m: cold_compile_s(m) for m in runs}
+                    cold = {m: cold_compile_s(m, replay=replay) for m in runs}
                     paying = {m: r + cold[m] for m, r in runs.items() if eager - r >= AUTO_MARGIN * cold[m]}
                     want = min(paying, key=paying.get) if paying else "eager"
                     got = choose_mode("auto", B, steps, threads=threads, replay=replay)[0]
@@ -218,22 +218,28 @@ def test_auto_takes_the_path_that_ends_soonest_among_those_that_pay(monkeypatch)
                     seen.add(got)
         return seen
 
-    # As measured, the scan runs faster than the compiled step at every B and compiles only a
-    # few s longer: the step never ends first. With a scan that compiled for 10 minutes it would.
-    assert grid() == {"eager", "scan"} and grid(replay=True) == {"eager", "scan"}
-    monkeypatch.setattr(compiled, "SCAN_COLD_COMPILE_S", 600.0)
-    assert grid() == {"eager", "step", "scan"}
+    # As measured, the replayed scan runs faster than the compiled step at every B and compiles
+    # about as long: the step never ends first. The compiled scan not replayed compiles half as
+    # long again as the step (on the Zen 1 VM, 2026-12-22), so for one rollout the step pays
+    # first over a range of lengths (100,000 steps of the grid). With a replay that compiled for
+    # 10 minutes the step would end first there too.
+    assert grid(replay=True) == {"eager", "scan"} and grid() == {"eager", "step", "scan"}
+    assert choose_mode("auto", 1, 100_000)[0] == "step" and choose_mode("auto", 1, 100_000, replay=True)[0] == "scan"
+    monkeypatch.setattr(compiled, "REPLAY_COLD_COMPILE_S", 600.0)
+    assert grid(replay=True) == {"eager", "step", "scan"}
     monkeypatch.undo()
-    # The replayed scan (the biped's, under sim.scan_replay=auto) pays a few thousand steps
-    # sooner than the compiled scan: 42,500 steps of one rollout compile only with it.
-    assert choose_mode("auto", 1, 42_500, replay=True)[0] == "scan" and choose_mode("auto", 1, 42_500)[0] == "eager"
+    # The replayed scan (the biped's, under sim.scan_replay=auto) pays tens of thousands of
+    # steps sooner than the compiled scan: 75,000 steps of one rollout compile only replayed
+    # (without the replay the compiled step would be taken, from about 82,000 steps).
+    assert choose_mode("auto", 1, 75_000, replay=True)[0] == "scan" and choose_mode("auto", 1, 75_000)[0] == "eager"
     assert all(estimate_step_s("replay", B, n) < estimate_step_s("scan", B, n) for B in (1, 16, 1024) for n in (1, 2))
     assert choose_mode("auto", 1, 10**6)[0] == "scan" and choose_mode("auto", 1, 10**6, threads=2)[0] == "scan"
     assert estimate_step_s("scan", 33) < estimate_step_s("scan", 64)  # 33: two chunks of 17, not 32 + 32
     panda, big = SimpleNamespace(n=7), SimpleNamespace(n=14)
     assert cold_compile_s("scan", panda) > cold_compile_s("scan") and cold_compile_s("scan", big) == 4 * cold_compile_s(
         "scan", panda)
-    assert choose_mode("auto", 1, 60_000)[0] == "scan" and choose_mode("auto", 1, 60_000, robot=panda)[0] == "eager"
+    # (not replayed: the Panda's compiled scan and step compile longer than the biped's)
+    assert choose_mode("auto", 1, 130_000)[0] != "eager" and choose_mode("auto", 1, 130_000, robot=panda)[0] == "eager"
     with pytest.raises(ValueError, match="mode"):
         estimate_step_s("jit", 1)
     with pytest.raises(ValueError, match="auto"):
@@ -263,8 +269,8 @@ def test_plan_run_gives_the_threads_of_the_mode_it_chose():
     assert replay_expected("auto", biped) and replay_expected(True, biped) and not replay_expected(False, biped)
     assert replay_expected("auto", SimpleNamespace(n=7)) and replay_expected("auto", None)
     assert not replay_expected(False, SimpleNamespace(n=7))
-    assert plan_run("auto", 1, 1, 42_500, robot=biped, replay="auto").mode == "scan"
-    assert plan_run("auto", 1, 1, 42_500, robot=biped, replay=False).mode == "eager"
+    assert plan_run("auto", 1, 1, 75_000, robot=biped, replay="auto").mode == "scan"
+    assert plan_run("auto", 1, 1, 75_000, robot=biped, replay=False).mode == "eager"
 
 
 def test_config_key():

@@ -62,27 +62,41 @@ L2_BATCH, EAGER_STEP_S_PAST_L2, COMPILED_STEP_S_PAST_L2 = 256, 2.0e-5, 1.65e-5
 SCAN_STEP_S = (2.9e-5, 9.7e-6)
 SCAN_STEP_S_PAST_L2 = 2.2e-5
 # The scan replayed (sim.scan_replay, rnnctl.sim.replay; the biped's step has no matrix
-# products, so auto replays it): a + c b per chunk as the scan's, fitted on the AVX2 VM of
-# 2026-12-21 (outputs/reference/auto_costs.md; the constants above are from 2026-12-15's VM).
-REPLAY_STEP_S = (1.1e-6, 7.9e-6)
+# products, so auto replays it): a + c b per chunk as the scan's, fitted to five runs on the
+# Zen 1 VM of 2026-12-22, three before and two after the hand-written solve, those two in a
+# slower hour (outputs/reference/auto_costs_zen1_vm_2026-12-22.md). The eager, compiled-step and
+# scan step costs above stay those of 2026-12-15's VM, whose eager step was the fastest
+# measured (on the Zen 1 VM it ran 3-4 times as slow): so auto's savings are the smallest any
+# measured VM gave.
+REPLAY_STEP_S = (2.8e-6, 8.8e-6)
 # n threads run the eager step (from 256 rollouts: rnnctl/sim/threads.py) or the scan's chunks
 # (from two chunks) 1 + THREAD_GAIN (n - 1) times as fast: fitted to 2 threads on the 2-core VM;
 # more threads are extrapolated (unmeasured). The replay's chunks: REPLAY_THREAD_GAIN.
 THREAD_GAIN = 0.65
-REPLAY_THREAD_GAIN = 0.65
-# Cold compiles (s), the largest measured, rounded up: the scan's in compile_times.md, the
-# compiled step's in the README's speed section. The biped's closed form; any other robot as the
-# rigid-body model, measured with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2
-# (unmeasured: its code grows with the joint pairs).
-COLD_COMPILE_S = 22.0
-SCAN_COLD_COMPILE_S = 23.0  # one step an iteration (sim.scan_unroll's default)
+REPLAY_THREAD_GAIN = 0.45
+# Cold compiles (s). The biped's closed form; any other robot as the rigid-body model, measured
+# with the Panda (7 joints) and, past 7 joints, scaled by (n / 7)^2 (unmeasured: its code grows
+# with the joint pairs).
+# Measured on the Zen 1 VM of 2026-12-21/22 (the three modes in turns at B = 1 and 16, and
+# compile_times.py's configurations; docs/speed.md, eleventh session), the largest rounded up:
+# the compiled step 30-36 s; the compiled scan (torch.compile's, not replayed) 43-53 s, 63.5 s
+# at B = 1024; the replay (one iteration compiled, its tape recorded and checked per chunk)
+# 25-39 s, and once 44.5 s at B = 1024 (where the saving is so large that AUTO_MARGIN covers
+# it: 40 s, so that for one rollout the replay pays before the compiled step, as it runs
+# faster from its first block). One step an iteration (sim.scan_unroll's default).
+COLD_COMPILE_S = 36.0
+SCAN_COLD_COMPILE_S = 64.0
+REPLAY_COLD_COMPILE_S = 40.0
 # Each further step an iteration of the scan's body adds this share of its cold compile (two:
 # 1.28 times measured, four: 2.5 times, docs/speed.md; fitted to four, so it overestimates two).
 UNROLL_COMPILE_GROWTH = 0.5
 # The rigid-body model's traced products are broadcasts and sums (so that its scan replays), a
-# larger graph than its library products were: on the AVX2 VM the Panda's scan replayed
-# compiled in 45-72 s cold and its compiled step in 67 s (docs/speed.md, sixth session).
+# larger graph than its library products were: on the AVX2 VM its compiled step took 67 s cold
+# and its compiled scan up to 72 s (docs/speed.md, sixth session). Its replay computes M, the
+# bias and the solve by hand (rnnctl.sim.rigid, .solve): RIGID_REPLAY_COLD_COMPILE_S, the
+# Panda's largest at B = 16 on the Zen 1 VM of 2026-12-22 (28.8-33.0 s), rounded up.
 RIGID_COLD_COMPILE_S, RIGID_SCAN_COLD_COMPILE_S = 70.0, 75.0
+RIGID_REPLAY_COLD_COMPILE_S = 35.0
 # auto compiles where the estimated time saved is at least this many cold compiles: the margin
 # for the estimate's error (the fit's residuals, this VM's 10-20 % run-to-run noise). A warm
 # inductor cache makes a compile a few seconds, so a run that compiles gains more than estimated.
@@ -313,15 +327,18 @@ def estimate_step_s(mode: str, batch: int, threads: int = 1, chunk: int | None =
     raise ValueError(f"mode must be eager, step, scan or replay, got {mode!r}")
 
 
-def cold_compile_s(mode: str, robot=None, unroll: int = 1) -> float:
+def cold_compile_s(mode: str, robot=None, unroll: int = 1, replay: bool = False) -> float:
     """The estimated cold compile (s) of the compiled ``mode`` ("step" or "scan") for ``robot``
-    (a RobotModel; None: the biped); unroll: the scan's steps an iteration."""
+    (a RobotModel; None: the biped); unroll: the scan's steps an iteration; replay: the scan
+    replayed (:func:`replay_expected`)."""
     from ..robots.biped import BipedModel
 
     grow = 1.0 + UNROLL_COMPILE_GROWTH * (unroll - 1) if mode == "scan" else 1.0
+    replayed = replay and mode == "scan"
     if robot is None or isinstance(robot, BipedModel):
-        return grow * (SCAN_COLD_COMPILE_S if mode == "scan" else COLD_COMPILE_S)
-    base = RIGID_SCAN_COLD_COMPILE_S if mode == "scan" else RIGID_COLD_COMPILE_S
+        return grow * (REPLAY_COLD_COMPILE_S if replayed else SCAN_COLD_COMPILE_S if mode == "scan" else COLD_COMPILE_S)
+    base = RIGID_REPLAY_COLD_COMPILE_S if replayed else RIGID_SCAN_COLD_COMPILE_S if mode == "scan" else \
+        RIGID_COLD_COMPILE_S
     return grow * base * max(1.0, (int(getattr(robot, "n", 7)) / 7) ** 2)
 
 
@@ -349,7 +366,7 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
     scan's sim.scan_chunk (None: SCAN_CHUNK); unroll: its sim.scan_unroll (a longer compile;
     the run is estimated as with one step an iteration, which is at most slower); replay: the
     scan would run replayed (:func:`replay_expected`; its costs, "replay" in estimate_step_s,
-    and the scan's cold compile, which the replay's has not exceeded: docs/speed.md). The step
+    and its own cold compile, REPLAY_COLD_COMPILE_S). The step
     costs are the biped's: for a heavier robot both eager and compiled steps cost more, so its
     saving is underestimated (auto is then only more careful).
     """
@@ -364,7 +381,7 @@ def choose_mode(setting: str | bool, batch: int, steps: int, device: str = "cpu"
                "step": steps * estimate_step_s("step", batch)}
     if threads > 1:  # the compiled step is measured on one thread (on two it was slower: docs/speed.md)
         del options["step"]
-    cold = {m: cold_compile_s(m, robot, unroll) for m in options}
+    cold = {m: cold_compile_s(m, robot, unroll, replay) for m in options}
     paying = {m: run + cold[m] for m, run in options.items() if eager - run >= AUTO_MARGIN * cold[m]}
     if paying:
         mode = min(paying, key=paying.get)
