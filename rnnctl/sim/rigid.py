@@ -206,11 +206,11 @@ class HandWritten(RobotModel):
         return spd.solve(M, rhs)
 
 
-def hand_written_loop(loop, terms: bool = True, solve: bool = True):
+def hand_written_loop(loop, terms: bool = True, solve: bool = True, start_builds: bool = True):
     """A shallow copy of the ClosedLoop whose robots (the true one, the controller's nominal
     one) are :class:`HandWritten` (``terms``: a rigid-body model's M and bias; ``solve``: the
-    plant's solve), with their libraries building on a background thread; the loop itself
-    where neither applies (no CPU float dtype, or both off)."""
+    plant's solve), with their libraries building on a background thread (``start_builds``); the
+    loop itself where neither applies (no CPU float dtype, or both off)."""
     if not (terms or solve) or not supported(loop.model.dtype, loop.model.device):
         return loop
     made: dict[int, HandWritten] = {}
@@ -225,8 +225,8 @@ def hand_written_loop(loop, terms: bool = True, solve: bool = True):
     out.controller = copy.copy(loop.controller)
     out.controller.model = hand(loop.controller.model)
     keys = [m.key for m in made.values() if m.key is not None]
-    if keys:
+    if start_builds and keys:
         prefetch(keys, loop.model.dtype, loop.batch)
-    if solve:
+    if start_builds and solve:
         spd.prefetch(loop.model.dtype, loop.batch, loop.n)
     return out

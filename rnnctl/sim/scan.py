@@ -719,16 +719,18 @@ class ScanBlock:
                      f"removing it and compiling the iteration again")
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
-        # the chunks' loops as the iteration traces them: with rnnctl.sim.rigid's terms
-        # (rnnctl.sim.rigid's and .solve's libraries start building here, on another thread, as
-        # the replay's loop library and the nest's do: their compilers then run while dynamo traces)
-        loops = [rigid.hand_written_loop(p[1], HAND_RIGID, HAND_SOLVE) for p in self._parts]
-        robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
-        one = (loops[0],) + one[1:]
-        comp = self.loop.compensator
-        if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
-            nest.prefetch(comp.V.dtype, loops[0].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam)
         try:
+            # The chunks' loops as the iteration traces them, their robots computed by
+            # rnnctl.sim.rigid's and .solve's kernels. Those kernels' libraries (chunk 0's: the
+            # chunks share sizes) and the nest's start building here on other threads, as the
+            # replay's loop library does: their compilers run while dynamo traces.
+            loops = [rigid.hand_written_loop(p[1], HAND_RIGID, HAND_SOLVE, start_builds=i == 0)
+                     for i, p in enumerate(self._parts)]
+            robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
+            one = (loops[0],) + one[1:]
+            comp = self.loop.compensator
+            if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
+                nest.prefetch(comp.V.dtype, loops[0].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam)
             key = ("replay", HAND_NEST, HAND_RIGID, HAND_SOLVE, robots) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
