@@ -10,13 +10,13 @@ one) were about half of the step's graph, and its cold compile was twice the 30 
 
 How: as rnnctl.sim.nest, a custom op, ``rnnctl::rigid_terms``, that writes M and the bias into
 buffers the traced step allocates, and whose CPU implementation calls ``kernel`` of a library
-built for the robot, dtype and batch (:func:`library`; built on a background thread while the
-step is traced, :func:`prefetch`), noted
-while a tape records (rnnctl.sim.handwritten). The loop reaches it through
-:class:`HandWritten`, which :func:`hand_written_loop` puts in place of a loop's robots for the
-replay's iteration alone (rnnctl.sim.scan; it also gives the plant rnnctl.sim.solve's solve): eagerly, and in every other compiled
-path, the model computes its own terms. The sums are taken in another order than the model's
-own (ulps): tests/test_rigid.py checks the kernel against the model to 1e-13.
+built for the robot, dtype and batch (:func:`library`; on a background thread while the step
+is traced, :func:`prefetch`), noted while a tape records (rnnctl.sim.handwritten). The loop
+reaches it through :class:`HandWritten`, which :func:`hand_written_loop` puts in place of a
+loop's robots for the replay's iteration alone (rnnctl.sim.scan; it also gives the plant
+rnnctl.sim.solve's solve); eagerly, and in every other compiled path, the model computes its
+own terms. The sums are taken in another order than the model's own (ulps): tests/test_rigid.py
+checks the kernel against the model to 1e-13.
 """
 from __future__ import annotations
 
