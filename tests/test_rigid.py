@@ -85,6 +85,8 @@ def test_the_replays_loop_gets_hand_written_robots():
         assert hand.base.model is model and hand.controller is not loop.controller and hand.base.hand_solve
         assert (hand.base.key is not None) == (not isinstance(model, BipedModel))
         assert rigid.hand_written_loop(loop, terms=False).base.key is None
+        chunks = rigid.hand_written_loops([loop.select([0]), loop.select([1])])  # (a batch's chunks)
+        assert chunks[0].base is chunks[1].base and chunks[0].base.model is model
     _join_builds()
 
 

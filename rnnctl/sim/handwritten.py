@@ -35,10 +35,11 @@ def flags() -> tuple[str, ...]:
     return ("-O3", "-ffp-contract=fast", *arch)
 
 
-def build(name: str, source: bytes, defines: tuple[str, ...] = ()) -> tuple[str, ctypes.CDLL]:
+def build(name: str, source: bytes, defines: tuple[str, ...] = (), n_args: int = 0) -> tuple[str, ctypes.CDLL]:
     """(path, library) of the C++ ``source`` built with ``defines`` and :func:`flags` as
     ``rnnctl_<name>_<digest>.so`` in rnnctl's cache (once per source, torch version, flags and
-    definitions; a later process loads the kept file). The caller sets ``kernel``'s types."""
+    definitions; a later process loads the kept file), its ``kernel`` declared as taking
+    ``n_args`` pointers and returning nothing."""
     from .pool import build_library, cache_dir
 
     fl = flags()
@@ -51,7 +52,35 @@ def build(name: str, source: bytes, defines: tuple[str, ...] = ()) -> tuple[str,
         tmp.write_bytes(source)
         tmp.replace(src)  # (whole, for another process building the same file)
         build_library(src, target, with_torch=False, defines=defines, flags=fl)
-    return str(target), ctypes.CDLL(str(target))
+    lib = ctypes.CDLL(str(target))
+    lib.kernel.restype = None
+    lib.kernel.argtypes = [ctypes.c_void_p] * n_args
+    return str(target), lib
+
+
+def in_background(name: str, build, *args) -> None:
+    """Call ``build(*args)`` (a kernel's ``library``) on a daemon thread named ``name``, so that
+    its compiler runs while dynamo traces the step that calls the kernel. A failure is dropped:
+    the op's first call meets it again and raises it."""
+    def run():
+        try:
+            build(*args)
+        except Exception:
+            pass
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+
+
+def check_buffers(op: str, want: dict, like: str, about: str = "") -> None:
+    """ValueError naming the first of ``want`` (name -> (tensor, shape)) that is not a
+    contiguous CPU float32 or float64 tensor of its shape and the dtype of ``want[like]``;
+    ``about``: what the shapes are of, for the message."""
+    dtype = want[like][0].dtype
+    for name, (t, shape) in want.items():
+        if tuple(t.shape) != tuple(shape) or not t.is_contiguous() or t.dtype != dtype or not supported(t.dtype, t.device):
+            raise ValueError(f"{op}: {name} must be a contiguous CPU float32 or float64 tensor of shape {tuple(shape)} "
+                             f"and {like}'s dtype{about}, not {t.dtype} {tuple(t.shape)} "
+                             f"(contiguous: {t.is_contiguous()})")
 
 
 class recording:

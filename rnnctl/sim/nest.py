@@ -15,9 +15,9 @@ How: a custom op, ``rnnctl::sensitivity_nest``, that writes into buffers its cal
 so that inductor's Python wrapper calls it between its own kernels with buffers of the step
 (``torch.ops.rnnctl.sensitivity_nest.default(buf..., ...)``). Its CPU implementation calls
 ``kernel`` of a library built from nest.cpp for the dtype, sizes and slope (:func:`library`;
-under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration, each call
-is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel`` from its loop, exactly as
-it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
+under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration,
+each call is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel``
+from its loop, exactly as it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
 compiled scan and the eager loop trace inductor's form), so the replay still equals its own
 compiled iteration bit for bit, and the eager loop to the tests' tolerances (the sums are
 taken in another order: ulps).
@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from . import handwritten
-from .handwritten import DTYPES, supported
+from .handwritten import DTYPES, supported  # noqa: F401  (rnnctl.sim.scan asks nest.supported)
 
 SOURCE = Path(__file__).with_name("nest.cpp")
 OP = "rnnctl::sensitivity_nest"  # (rnnctl.sim.replay.HAND_WRITTEN names it as the wrapper calls it)
@@ -53,22 +53,13 @@ def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, l
         if key not in _libs:
             defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}",
                        f"RNNCTL_U={n_u}", f"RNNCTL_LAM={float(lam).hex()}")
-            path, lib = handwritten.build("nest", SOURCE.read_bytes(), defines)
-            lib.kernel.restype = None
-            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
-            _libs[key] = (path, lib)
+            _libs[key] = handwritten.build("nest", SOURCE.read_bytes(), defines, len(ARG_TYPES))
         return _libs[key]
 
 
 def prefetch(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> None:
     """Build :func:`library` on a background thread (while dynamo traces the step that calls it)."""
-    def build():
-        try:
-            library(dtype, batch, n_y, n_hidden, n_u, lam)
-        except Exception:  # (the op's first call meets the same failure and raises it)
-            pass
-
-    threading.Thread(target=build, name="rnnctl-nest-build", daemon=True).start()
+    handwritten.in_background("rnnctl-nest-build", library, dtype, batch, n_y, n_hidden, n_u, lam)
 
 
 def _check(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, terms: Tensor,
@@ -81,10 +72,7 @@ def _check(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, t
     U = max(0, (W.shape[-1] - 2 * Y) // 2)  # (W's width sets n_u; a wrong one is named below)
     want = {"V": (V, (B, Y, H)), "W": (W, (B, H, 2 * U + 2 * Y)), "h": (h, (B, H)), "P1": (P1, (B, Y, Y * H)),
             "P2": (P2, (B, Y, Y * H)), "P": (P, (B, Y, Y * H)), "terms": (terms, (B, 3)), "S": (S, (B, Y, H))}
-    for name, (t, shape) in want.items():
-        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != V.dtype or not supported(t.dtype, t.device):
-            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
-                             f"and V's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    handwritten.check_buffers(OP, want, "V")
     return B, Y, H, U
 
 

@@ -12,7 +12,7 @@ How: as rnnctl.sim.nest, a custom op, ``rnnctl::rigid_terms``, that writes M and
 buffers the traced step allocates, and whose CPU implementation calls ``kernel`` of a library
 built for the robot, dtype and batch (:func:`library`; on a background thread while the step
 is traced, :func:`prefetch`), noted while a tape records (rnnctl.sim.handwritten). The loop
-reaches it through :class:`HandWritten`, which :func:`hand_written_loop` puts in place of a
+reaches it through :class:`HandWritten`, which :func:`hand_written_loops` puts in place of a
 loop's robots for the replay's iteration alone (rnnctl.sim.scan; it also gives the plant
 rnnctl.sim.solve's solve); eagerly, and in every other compiled path, the model computes its
 own terms. The sums are taken in another order than the model's own (ulps): tests/test_rigid.py
@@ -107,24 +107,15 @@ def library(key: str, dtype: torch.dtype, batch: int) -> tuple[str, ctypes.CDLL]
                 raise ValueError(f"{OP}: no robot {key!r} (rnnctl.sim.rigid.robot_key registers one)")
             head = (f"#define RNNCTL_T {DTYPES[dtype]}\n#define RNNCTL_B {batch}\n"
                     f"namespace {{\nusing T = RNNCTL_T;\n{_sources[key][0]}}}\n")
-            path, lib = handwritten.build("rigid", head.encode() + SOURCE.read_bytes())
-            lib.kernel.restype = None
-            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
-            _libs[lib_key] = (path, lib)
+            _libs[lib_key] = handwritten.build("rigid", head.encode() + SOURCE.read_bytes(), n_args=len(ARG_TYPES))
         return _libs[lib_key]
 
 
 def prefetch(keys, dtype: torch.dtype, batch: int) -> None:
     """Build the robots' libraries on a background thread (while dynamo traces the step that
     calls them: the build then costs a cold compile nothing on a second core)."""
-    def build():
-        for key in dict.fromkeys(keys):
-            try:
-                library(key, dtype, batch)
-            except Exception:  # (the op's first call meets the same failure and raises it)
-                pass
-
-    threading.Thread(target=build, name="rnnctl-rigid-build", daemon=True).start()
+    for key in dict.fromkeys(keys):
+        handwritten.in_background("rnnctl-rigid-build", library, key, dtype, batch)
 
 
 # The kernel's arguments (q, qd, scale read; M, bias written), as the replay's tape notes
@@ -142,11 +133,7 @@ def rigid_terms(q: Tensor, qd: Tensor, scale: Tensor, M: Tensor, bias: Tensor, r
     B = q.shape[0] if q.dim() == 2 else -1
     want = {"q": (q, (B, n)), "qd": (qd, (B, n)), "scale": (scale, (B, links)), "M": (M, (B, n, n)),
             "bias": (bias, (B, n))}
-    for name, (t, shape) in want.items():
-        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != q.dtype or not supported(t.dtype, t.device):
-            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
-                             f"and q's dtype for {robot} ({n} joints, {links} links), not {t.dtype} "
-                             f"{tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    handwritten.check_buffers(OP, want, "q", f" for {robot} ({n} joints, {links} links)")
     path, lib = library(robot, q.dtype, B)
     args = (q, qd, scale, M, bias)
     handwritten.noted(OP, ARG_TYPES, path, args)
@@ -162,7 +149,7 @@ class HandWritten(RobotModel):
     """The robot as the replay's iteration computes it: while traced, its ``loop_terms`` are
     the rigid-body kernel's (``terms``, a RigidBodyModel only) and its ``solve`` the Cholesky
     kernel's (``solve``, rnnctl.sim.solve); eagerly, and for everything else, the model's own.
-    Only the replay's iteration gets one (:func:`hand_written_loop`)."""
+    Only the replay's iteration gets one (:func:`hand_written_loops`)."""
 
     def __init__(self, model: RobotModel, terms: bool = True, solve: bool = True):
         self.model = model
@@ -206,13 +193,15 @@ class HandWritten(RobotModel):
         return spd.solve(M, rhs)
 
 
-def hand_written_loop(loop, terms: bool = True, solve: bool = True, start_builds: bool = True):
-    """A shallow copy of the ClosedLoop whose robots (the true one, the controller's nominal
-    one) are :class:`HandWritten` (``terms``: a rigid-body model's M and bias; ``solve``: the
-    plant's solve), with their libraries building on a background thread (``start_builds``); the
-    loop itself where neither applies (no CPU float dtype, or both off)."""
-    if not (terms or solve) or not supported(loop.model.dtype, loop.model.device):
-        return loop
+def hand_written_loops(loops: list, terms: bool = True, solve: bool = True) -> list:
+    """Shallow copies of the ClosedLoops (a batch's chunks: rnnctl.sim.scan) whose robots (the
+    true one, the controller's nominal one) are :class:`HandWritten` (``terms``: a rigid-body
+    model's M and bias; ``solve``: the plant's solve), one wrapper for each model the loops
+    share, their libraries building on a background thread (for the first loop's batch: a
+    batch's chunks are of one size); the loops themselves where neither applies (no CPU float
+    dtype, or both off)."""
+    if not loops or not (terms or solve) or not supported(loops[0].model.dtype, loops[0].model.device):
+        return list(loops)
     made: dict[int, HandWritten] = {}
 
     def hand(model):
@@ -220,13 +209,20 @@ def hand_written_loop(loop, terms: bool = True, solve: bool = True, start_builds
             made[id(model)] = HandWritten(model, terms, solve)
         return made[id(model)]
 
-    out = copy.copy(loop)
-    out.base = hand(loop.base)
-    out.controller = copy.copy(loop.controller)
-    out.controller.model = hand(loop.controller.model)
-    keys = [m.key for m in made.values() if m.key is not None]
-    if start_builds and keys:
-        prefetch(keys, loop.model.dtype, loop.batch)
-    if start_builds and solve:
-        spd.prefetch(loop.model.dtype, loop.batch, loop.n)
+    out = []
+    for loop in loops:
+        copied = copy.copy(loop)
+        copied.base = hand(loop.base)
+        copied.controller = copy.copy(loop.controller)
+        copied.controller.model = hand(loop.controller.model)
+        out.append(copied)
+    first = loops[0]
+    prefetch([m.key for m in made.values() if m.key is not None], first.model.dtype, first.batch)
+    if solve:
+        spd.prefetch(first.model.dtype, first.batch, first.n)
     return out
+
+
+def hand_written_loop(loop, terms: bool = True, solve: bool = True):
+    """:func:`hand_written_loops` of one loop."""
+    return hand_written_loops([loop], terms, solve)[0]

@@ -721,11 +721,10 @@ class ScanBlock:
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         try:
             # The chunks' loops as the iteration traces them, their robots computed by
-            # rnnctl.sim.rigid's and .solve's kernels. Those kernels' libraries (chunk 0's: the
-            # chunks share sizes) and the nest's start building here on other threads, as the
-            # replay's loop library does: their compilers run while dynamo traces.
-            loops = [rigid.hand_written_loop(p[1], HAND_RIGID, HAND_SOLVE, start_builds=i == 0)
-                     for i, p in enumerate(self._parts)]
+            # rnnctl.sim.rigid's and .solve's kernels. Those kernels' libraries and the nest's
+            # start building here on other threads, as the replay's loop library does: their
+            # compilers run while dynamo traces.
+            loops = rigid.hand_written_loops([p[1] for p in self._parts], HAND_RIGID, HAND_SOLVE)
             robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
             one = (loops[0],) + one[1:]
             comp = self.loop.compensator

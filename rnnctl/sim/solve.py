@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from . import handwritten
-from .handwritten import DTYPES, supported
+from .handwritten import DTYPES
 
 SOURCE = Path(__file__).with_name("solve.cpp")
 OP = "rnnctl::spd_solve"  # (rnnctl.sim.replay.HAND_WRITTEN_OPS names it as the graph does)
@@ -45,22 +45,13 @@ def library(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ctypes.CDLL]:
     with _build_lock:
         if key not in _libs:
             defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_N={n}")
-            path, lib = handwritten.build("solve", SOURCE.read_bytes(), defines)
-            lib.kernel.restype = None
-            lib.kernel.argtypes = [ctypes.c_void_p] * len(ARG_TYPES)
-            _libs[key] = (path, lib)
+            _libs[key] = handwritten.build("solve", SOURCE.read_bytes(), defines, len(ARG_TYPES))
         return _libs[key]
 
 
 def prefetch(dtype: torch.dtype, batch: int, n: int) -> None:
     """Build :func:`library` on a background thread (while dynamo traces the step that calls it)."""
-    def build():
-        try:
-            library(dtype, batch, n)
-        except Exception:  # (the op's first call meets the same failure and raises it)
-            pass
-
-    threading.Thread(target=build, name="rnnctl-solve-build", daemon=True).start()
+    handwritten.in_background("rnnctl-solve-build", library, dtype, batch, n)
 
 
 @torch.library.custom_op(OP, mutates_args=("x",))
@@ -68,10 +59,7 @@ def spd_solve(M: Tensor, rhs: Tensor, x: Tensor) -> None:
     """Writes x (B, n) = M^-1 rhs for M (B, n, n) (its lower triangle) and rhs (B, n):
     solve.cpp's kernel (NaN or inf in a rollout's row where its M is not positive definite)."""
     B, n = (rhs.shape[0], rhs.shape[1]) if rhs.dim() == 2 else (-1, -1)
-    for name, t, shape in (("M", M, (B, n, n)), ("rhs", rhs, (B, n)), ("x", x, (B, n))):
-        if tuple(t.shape) != shape or not t.is_contiguous() or t.dtype != rhs.dtype or not supported(t.dtype, t.device):
-            raise ValueError(f"{OP}: {name} must be a contiguous CPU float32 or float64 tensor of shape {shape} "
-                             f"and rhs's dtype, not {t.dtype} {tuple(t.shape)} (contiguous: {t.is_contiguous()})")
+    handwritten.check_buffers(OP, {"M": (M, (B, n, n)), "rhs": (rhs, (B, n)), "x": (x, (B, n))}, "rhs")
     path, lib = library(rhs.dtype, B, n)
     args = (M, rhs, x)
     handwritten.noted(OP, ARG_TYPES, path, args)
