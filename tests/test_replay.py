@@ -284,11 +284,17 @@ def test_once_replaying_a_call_runs_as_many_whole_iterations_as_fit():
     blk = ScanBlock(loop, SCAN_BLOCK)
     assert blk.steps_from(0, 250) == SCAN_BLOCK and blk.steps_from(200, 250) == 0  # the scan: whole blocks only
     blk._replays = [object()]  # (as once the first block has checked the replay)
-    most = scan_module.REPLAY_ROLLOUT_STEPS // 4
+    assert blk.steps_from(0, 10 ** 6) == SCAN_BLOCK  # no call has said what a step stacks: a block
+    blk.step_bytes = 4 * 8  # (one float64 a rollout, as the metrics' emax)
+    most = scan_module.REPLAY_CALL_BYTES // 32
     assert blk.steps_from(0, 250) == 250 and blk.steps_from(200, 250) == 50
     assert blk.steps_from(0, 10 ** 6) == most
+    blk.step_bytes = scan_module.REPLAY_CALL_BYTES // 7  # a call of a block at least, however much a step stacks
+    assert blk.steps_from(0, 10 ** 6) == SCAN_BLOCK
+    blk.step_bytes = 0  # nothing stacked: to the bound
+    assert blk.steps_from(0, 10 ** 6) == 10 ** 6
     two = ScanBlock(loop, SCAN_BLOCK, unroll=2)
-    two._replays = [object()]
+    two._replays, two.step_bytes = [object()], 0
     assert two.steps_from(0, 251) == 250 and two.steps_from(250, 251) == 0  # whole iterations of two steps
     with pytest.raises(ValueError, match="only the replay runs other lengths"):
         ScanBlock(loop, SCAN_BLOCK)(loop.init_state(), 0, 50)

@@ -96,10 +96,14 @@ SCAN_POOL = True
 # checked against the eager body's). False: every run compiles its iteration (inductor's cache
 # helps).
 REPLAY_TAPES = True
-# The replay's longest call (ScanBlock.steps_from), in rollout-steps: its length is free (no
-# compile depends on it), and longer calls spread the per-call Python over more steps; the
-# stacked signals of a call (about 40 numbers a rollout-step) stay a few MB.
-REPLAY_ROLLOUT_STEPS = 32768
+# The replay's longest call (ScanBlock.steps_from), in bytes of the signals it stacks (the
+# whole batch's): its length is free (no compile depends on it), and longer calls spread the
+# per-call cost (the Python, and gathering the batch's state into chunks and joining it back,
+# three sensitivity buffers a rollout) over more steps. A cap on the stacked bytes, not on
+# rollout-steps: a run recording only the metrics' emax (one number a rollout-step) takes its
+# 1000 steps in one call at B = 1024, where a cap of 32,768 rollout-steps held it to calls of
+# a block (docs/speed.md, twelfth session: 1.2 times the rate, float32).
+REPLAY_CALL_BYTES = 16 * 2 ** 20
 SCAN_CHUNK = 16  # float64 rollouts per call of the compiled program: the best measured (module docstring)
 # A batch of fewer chunks than free cores is cut further, down to chunks of this many rollouts,
 # so that every core takes one (docs/speed.md: on two threads, 16 to 32 rollouts ran 1.1 to 1.7
@@ -470,6 +474,8 @@ class ScanBlock:
         self.replay_refused: str | None = None
         # the replay's tape from disk (rnnctl.sim.replay.load: no trace, no compile), or kept there
         self.replay_loaded = self.replay_stored = False
+        # bytes of the signals one step stacks, the whole batch's (steps_from; known after a call)
+        self.step_bytes: int | None = None
         comp = loop.compensator
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
@@ -883,12 +889,15 @@ class ScanBlock:
     def steps_from(self, k: int, bound: int) -> int:
         """How many steps the next call from step k runs without passing ``bound`` (a
         checkpoint or the end): a block, or 0 where none fits; once replaying, as many whole
-        iterations as fit, up to REPLAY_ROLLOUT_STEPS rollout-steps (at least a block's)."""
+        iterations as fit, their stacked signals up to REPLAY_CALL_BYTES (at least a block's)."""
         if not self._replays:
             return self.block if k + self.block <= bound else 0
-        U = self.unroll
-        most = max(self.block, REPLAY_ROLLOUT_STEPS // self.loop.batch // U * U)
-        return min(most, (bound - k) // U * U)
+        U, left = self.unroll, (bound - k) // self.unroll * self.unroll
+        if self.step_bytes is None:  # (no call has run yet)
+            return min(self.block, left)
+        if self.step_bytes == 0:  # nothing stacked: one call to the bound
+            return left
+        return min(max(self.block, REPLAY_CALL_BYTES // self.step_bytes // U * U), left)
 
     def __call__(self, s: LoopState, k0: int, steps: int | None = None) -> tuple[LoopState, dict[str, Tensor]]:
         """Steps k0 .. k0 + steps - 1 (steps: default ``block``; other lengths, multiples of
@@ -959,6 +968,7 @@ class ScanBlock:
         new = self._unpack(state_out)
         new.k = k0 + K
         ys = dict(zip(self._sig, ys))
+        self.step_bytes = sum(y[0].numel() * y.element_size() for y in ys.values())
         if self._metrics is not None:
             self._metrics.take_block(state_out[len(self._names):], ys["emax"],
                                      [(k0 + i + 1) * loop.dt for i in range(K)])
