@@ -5,6 +5,7 @@
     python benchmarks/vs_anchor.py --batch 16 --dtype float64 --rounds 3 --json
     python benchmarks/vs_anchor.py --replay             # also the scan replayed from fixed buffers (sim.scan_replay)
     python benchmarks/vs_anchor.py --json > m.jsonl; python benchmarks/vs_anchor.py --from-json m.jsonl --paste
+    python benchmarks/vs_anchor.py --from-json m1.jsonl m2.jsonl --paste   # two runs' rounds, medians over both
 
 The anchor (``../shared/anchor/jax/``, an independent JAX program of exactly the loop that
 bench_rollout.py times as ``closed_loop``; not part of rnnctl, never imported) runs through its
@@ -100,6 +101,20 @@ def measure(cases, a, py) -> list[dict]:
     return records
 
 
+def read_runs(paths: list[Path]) -> list[dict]:
+    """The measurements of --json runs, one file a run (its summary lines left out); each run
+    numbers its rounds from 0, so a later file's rounds follow the earlier files' (a round's
+    number is what summarize counts)."""
+    records, first = [], 0
+    for path in paths:
+        run = [json.loads(ln) for ln in path.read_text().splitlines() if ln.startswith("{") and '"summary"' not in ln]
+        for r in run:
+            r["round"] = first + r.get("round", 0)
+        first = max([first - 1] + [r["round"] for r in run]) + 1
+        records += run
+    return records
+
+
 def summarize(records: list[dict]) -> list[dict]:
     """Per (dtype, B): medians over rounds of the anchor and of each rnnctl row, and the ratios
     of rnnctl's best row without the scan ("before") and with it ("now") to the anchor."""
@@ -185,7 +200,9 @@ def main(argv=None) -> int:
                     help="also the scan replayed from fixed buffers (bench_rollout.py --scan-replay) on 1 and 2 threads")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
     ap.add_argument("--json", action="store_true", help="one JSON object per measurement and per summary line")
-    ap.add_argument("--from-json", type=Path, help="summarize the measurements of an earlier --json run instead")
+    ap.add_argument("--from-json", type=Path, nargs="+",
+                    help="summarize the measurements of earlier --json runs instead (several files: their rounds "
+                         "counted apart, the medians over all)")
     ap.add_argument("--paste", action="store_true", help="write outputs/reference/vs_anchor.md and paste it into "
                     "README.md between the anchor markers")
     a = ap.parse_args(argv)
@@ -193,8 +210,7 @@ def main(argv=None) -> int:
         ap.error("--repeats must be a positive integer")
     bench_rollout.REPEATS = a.repeats  # passed on to each rnnctl worker
     if a.from_json:
-        records = [json.loads(ln) for ln in a.from_json.read_text().splitlines()
-                   if ln.startswith("{") and '"summary"' not in ln]
+        records = read_runs(a.from_json)
     else:
         if not (a.anchor_dir / "bench.py").is_file():
             raise SystemExit(f"no anchor at {a.anchor_dir} (its bench.py); pass --anchor-dir")
