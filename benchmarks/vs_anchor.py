@@ -208,6 +208,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.repeats < 1:
         ap.error("--repeats must be a positive integer")
+    missing = [str(f) for f in a.from_json or () if not f.is_file()]
+    if missing:
+        ap.error(f"--from-json: no such file {', '.join(missing)} (the output of an earlier run with --json)")
     bench_rollout.REPEATS = a.repeats  # passed on to each rnnctl worker
     if a.from_json:
         records = read_runs(a.from_json)

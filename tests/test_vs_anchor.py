@@ -51,3 +51,9 @@ def test_a_later_file_follows_an_earlier_file_of_several_rounds(vs_anchor, tmp_p
     assert sorted({r["round"] for r in records}) == [0, 1, 2, 3, 4]
     assert vs_anchor.summarize(records)[0]["rounds"] == 5
     assert all("summary" not in r for r in records)
+
+
+def test_a_missing_file_is_named_before_anything_runs(vs_anchor, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        vs_anchor.main(["--from-json", str(tmp_path / "nowhere.jsonl")])
+    assert exc.value.code == 2 and "no such file" in capsys.readouterr().err
