@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_rollout  # noqa: E402
 from bench_rollout import _run_isolated  # noqa: E402
-from speed_table import _torch_version, paste  # noqa: E402
+from speed_table import _torch_version, paste, read_measurements  # noqa: E402
 
 import torch  # noqa: E402
 
@@ -107,10 +107,10 @@ def read_runs(paths: list[Path]) -> list[dict]:
     number is what summarize counts)."""
     records, first = [], 0
     for path in paths:
-        run = [json.loads(ln) for ln in path.read_text().splitlines() if ln.startswith("{") and '"summary"' not in ln]
+        run = [r for r in read_measurements(path) if "summary" not in r]
         for r in run:
             r["round"] = first + r.get("round", 0)
-        first = max([first - 1] + [r["round"] for r in run]) + 1
+        first = 1 + max((r["round"] for r in run), default=first - 1)
         records += run
     return records
 
