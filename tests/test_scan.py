@@ -59,6 +59,9 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     from rnnctl.sim import scan as scan_module
 
     monkeypatch.setattr(scan_module, "ThreadPoolExecutor", _RecordingPool)
+    # torch.compile's own program (its sharing, inductor's cache); the one kept on disk, the
+    # default: tests/test_kept.py
+    monkeypatch.setattr(scan_module, "KEEP_PROGRAMS", False)
     unrolls, init = [], ScanBlock.__init__
 
     def noting_init(self, *args, **kw):

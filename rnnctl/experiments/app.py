@@ -114,6 +114,8 @@ def _run(cfg: AppConfig, out: Path, job: str | None, concurrent_jobs: int, overr
                                      # the scan's blocks replayed (sim.scan_replay), from a kept tape, or why not
                                      "scan_replayed": res.scan_replayed, "scan_replay_loaded": res.scan_replay_loaded,
                                      "scan_replay_refused": res.scan_replay_refused,
+                                     # the compiled scan (not replayed): loaded from disk, compiled, ...
+                                     "scan_kept": res.scan_kept,
                                      "rollout_steps_per_s": batch.size * steps / res.wall_time if res.wall_time > 0 else None,
                                      # the same without the compile time and the steps run while compiling
                                      # (= the above when eager)

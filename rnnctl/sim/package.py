@@ -69,8 +69,9 @@ CHECK_STEPS = 10
 # at B = 1: docs/speed.md. Stack allocation does not build inside the scan's loop, torch 2.13.)
 AOTI_OPTIONS: dict = {}
 _SIMPLE = (type(None), bool, int, float, complex, str, bytes)
-# rnnctl modules whose module-level values are run-time state, not read by a trace
-_STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.strides")
+# rnnctl modules whose module-level values are run-time state, not read by a trace (rnnctl.sim.kept:
+# its format goes into its own keys, and a replay's key must not depend on whether it is imported)
+_STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.strides", "rnnctl.sim.kept")
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
 _STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS", "rnnctl.sim.nest._libs",
                    "rnnctl.sim.handwritten._hook", "rnnctl.sim.rigid._libs", "rnnctl.sim.rigid._sources",
@@ -328,13 +329,16 @@ def agree(got, want) -> float | None:
 def check_excess(got, want, steps: int | None = None) -> float | None:
     """How far a block's outputs ``((state, carried), signals)`` miss the eager body's
     (:func:`agree` of the signals of the first ``steps`` steps, default CHECK_STEPS; the
-    signals are stacked by iteration, (K / unroll, unroll, ...)), inf where any output's shape
-    or dtype differs; None where they agree."""
+    signals are stacked by iteration, (K / unroll, unroll, ...)); ``want`` may be a shorter run
+    from the same start, of at least those steps (whose state then differs: only its layout is
+    compared, as for a whole block). inf where any output's layout differs (the signals' but
+    for their number of iterations); None where they agree."""
     steps = CHECK_STEPS if steps is None else steps
-    leaves = [torch.utils._pytree.tree_leaves(out) for out in (got, want)]
-    if [(t.shape, t.dtype) for t in leaves[0]] != [(t.shape, t.dtype) for t in leaves[1]]:
+    (gs, gy), (ws, wy) = ((torch.utils._pytree.tree_leaves(out[0]), list(out[1])) for out in (got, want))
+    if [(t.shape, t.dtype) for t in gs] != [(t.shape, t.dtype) for t in ws] or \
+            [(y.shape[1:], y.dtype) for y in gy] != [(y.shape[1:], y.dtype) for y in wy]:
         return float("inf")
-    return agree(*([y.flatten(0, 1)[:steps] for y in out[1]] for out in (got, want)))
+    return agree(*([y.flatten(0, 1)[:steps] for y in ys] for ys in (gy, wy)))
 
 
 def put(places: list, values) -> None:

@@ -61,6 +61,10 @@ class RolloutResult:
         scan); scan_replay_refused: why not, where the replay was asked for (True or "auto") and
         refused (None otherwise); scan_replay_loaded: the replay came from the tape a run of
         the same configuration kept on disk (rnnctl.sim.replay.load: nothing traced or compiled).
+    scan_kept: where the compiled scan (not replayed) ran, how its program came
+        (rnnctl.sim.kept): "loaded" from the one a run of the same configuration kept on disk
+        (not traced), "held" from this process's, "stored" compiled and kept now, "compiled"
+        compiled but not kept; None where no compiled scan ran or it could not be kept.
     """
 
     times: Tensor
@@ -81,6 +85,7 @@ class RolloutResult:
     scan_replayed: bool = False
     scan_replay_refused: str | None = None
     scan_replay_loaded: bool = False
+    scan_kept: str | None = None
 
 
 class _Recorder:
@@ -236,7 +241,8 @@ def simulate(
             compiled scan. Each configuration's replay is kept on disk (rnnctl.sim.replay.store)
             and a later run replays from it without tracing or compiling
             (``scan_replay_loaded``). Only with the scan (and after scan_package's program,
-            where that loads).
+            where that loads). The compiled scan is kept on disk too (rnnctl.sim.kept), and a
+            later run loads it without dynamo's trace (``scan_kept``).
         concurrent_jobs: runs going on beside this one on the machine (a launcher's jobs), among
             which "auto" threads share the cores.
     """
@@ -396,7 +402,8 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                          scan.chunk if scan is not None else None,
                          int(step.compiled) + (scan.block if scan is not None and scan.warm else 0),
                          scan is not None and scan.replaying, scan.replay_refused if scan is not None else None,
-                         scan is not None and scan.replay_loaded)
+                         scan is not None and scan.replay_loaded,
+                         scan.kept if scan is not None and not scan.replaying else None)
 
 
 def _resume(st: dict, B: int, steps: int, state: LoopState, rec: _Recorder, metrics: TrackingMetrics,

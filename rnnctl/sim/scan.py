@@ -29,7 +29,9 @@ rnnctl.sim.compiled.BUILD_OPTIONS), compiled at once
 (rnnctl.sim.compiled.parallel_cpp_build). Cold and warm compile times:
 benchmarks/compile_times.py, outputs/reference/compile_times.md. Within a process, the blocks of
 one configuration share one program (:data:`SHARED_PROGRAMS`), so a later run does not trace
-the scan again.
+the scan again; across processes, the program compiled ahead of time is kept on disk under the
+configuration's key and a later process loads it without dynamo's trace (:data:`KEEP_PROGRAMS`,
+rnnctl.sim.kept: the warm compile's largest part was that trace).
 
 Not yet done (issue 18): a batch-minor layout inside the compiled body (the batch still leads,
 so the 6-wide joint loops vectorize poorly). Making only the compensator's carried state
@@ -96,6 +98,11 @@ SCAN_POOL = True
 # checked against the eager body's). False: every run compiles its iteration (inductor's cache
 # helps).
 REPLAY_TAPES = True
+# Keep each configuration's compiled scan (torch.compile's, where the replay does not run) on
+# disk, and load a later run of it from there without dynamo's trace (rnnctl.sim.kept; its first
+# block checked against the eager body's). False: every run traces the scan (inductor's cache
+# spares the rest of the compile).
+KEEP_PROGRAMS = True
 # The replay's longest call (ScanBlock.steps_from), in bytes of the signals it stacks (the
 # whole batch's): its length is free (no compile depends on it), and longer calls spread the
 # per-call cost (the Python, and gathering the batch's state into chunks and joining it back,
@@ -474,6 +481,8 @@ class ScanBlock:
         self.replay_refused: str | None = None
         # the replay's tape from disk (rnnctl.sim.replay.load: no trace, no compile), or kept there
         self.replay_loaded = self.replay_stored = False
+        # the compiled scan kept on disk (rnnctl.sim.kept; _open_kept): how it came, or None
+        self.kept: str | None = None
         # bytes of the signals one step stacks, the whole batch's (steps_from; known after a call)
         self.step_bytes: int | None = None
         comp = loop.compensator
@@ -775,6 +784,77 @@ class ScanBlock:
                 warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
         return want
 
+    def _open_kept(self, block_args: tuple):
+        """Load the compiled scan kept on disk for this configuration (rnnctl.sim.kept), check
+        chunk 0's first steps against the eager body's (rnnctl.sim.package.check_excess), or
+        compile it ahead of time and keep it there; it is then ``self._compiled``, and this
+        returns chunk 0's outputs of the block. None where torch.compile's program runs as
+        without it: where this process holds one for the block (SHARED_PROGRAMS), or where it
+        cannot be kept (torch before 2.10, an unkeyable configuration, not the CPU; a failed
+        compile, after one line on stderr). ``kept``: "loaded" (from the disk),
+        "held" (compiled earlier in this process), "stored" (compiled and kept now) or "compiled"
+        (compiled now, not kept: its file failed)."""
+        from . import kept
+        from .compiled import warn
+        from .package import CHECK_STEPS, check_excess, configuration
+
+        if self.loop.model.device.type != "cpu" or not kept.available():
+            return None
+        with _SHARED_LOCK:  # (a program of this process, dynamo's guards and all, serves the block untraced)
+            if self._share_key + (torch.get_num_threads(),) in SHARED_PROGRAMS:
+                return None
+        try:
+            conf = configuration(self._configured_parts(block_args),
+                                 [f"kept_scan={kept.KEPT_FORMAT}", f"options={sorted(self._options.items(), key=repr)!r}",
+                                  *self._settings()])
+        except Exception:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+            return None
+        if conf.key is None:
+            return None
+        self._before_compiling()  # (loading may build inductor's C++ where its cache lacks it)
+        _, sub, _, consts = self._parts[0]
+        args = self._chunk_args(0, block_args)
+        program, path = kept.recall(conf.key), kept.path_of(conf.key)
+        how = "held" if program is not None else None
+        if program is None and path.exists():
+            try:
+                program = kept.load(path, self._options)
+                out = program(sub, consts, *args)
+                # the eager body over the steps the check compares, not the block (the Panda's
+                # eager step costs milliseconds)
+                n = -(-CHECK_STEPS // self.unroll)
+                with torch.no_grad(), ops.traced_forms():
+                    want = self._run_eager(sub, consts, *args[:3], args[3][:n].clone(), args[4][:n].clone())
+                excess = check_excess(out, want)
+                if excess is not None:
+                    raise RuntimeError(f"missed the eager scan by {excess:.3g} past its tolerance")
+            except Exception as exc:  # another torch's file, a broken one, one of a configuration the key missed
+                warn(f"sim.scan: the kept program {path.name} failed ({type(exc).__name__}: {first_line(exc)}); "
+                     f"removing it and compiling the scan again")
+                path.unlink(missing_ok=True)
+                program = None
+            else:
+                kept.remember(conf.key, program)
+                self._compiled, self.kept = program, "loaded"
+                return out
+        if program is None:
+            try:
+                with parallel_cpp_build():
+                    program = kept.compile(self._run, self._options, (sub, consts, *args))
+            except Exception as exc:  # (torch.compile below meets the same failure, and is handled there)
+                warn(f"sim.scan: the compiled scan cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
+                     f"compiling it with torch.compile")
+                return None
+            try:
+                kept.store(program, path, conf.lines)
+                how = "stored"
+            except Exception as exc:  # (the run goes on with the program; the next one compiles again)
+                warn(f"sim.scan: the compiled scan is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
+                how = "compiled"
+            kept.remember(conf.key, program)
+        self._compiled, self.kept = program, how
+        return program(sub, consts, *args)
+
     def _before_compiling(self) -> None:
         """What a compile needs, where a kept tape might have spared it (``_lazy``): a C++
         compiler (NoCompiler, with compiled.compiler_problem's reason, where there is none) and
@@ -930,6 +1010,8 @@ class ScanBlock:
             elif self._want_package and (out0 := self._open_package(block_args)) is not None:
                 first = [out0]
             elif self._want_replay and (out0 := self._open_replay(block_args)) is not None:
+                first = [out0]
+            elif KEEP_PROGRAMS and (out0 := self._open_kept(block_args)) is not None:
                 first = [out0]
             else:  # alone: the first call compiles, which must not race
                 self._before_compiling()

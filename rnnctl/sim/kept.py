@@ -1,0 +1,120 @@
+"""torch.compile's program of the scan kept on disk, so that a later process loads it untraced.
+
+The compiled scan (rnnctl.sim.scan, where the replay does not run: ``sim.scan_replay=false``,
+or a step the replay refuses) spends a warm compile mostly in dynamo tracing the scan's body
+again: inductor's cache spares the compile of the graph, not the trace that finds the graph
+(docs/speed.md, "The warm compile's floor"). torch's ahead-of-time path of ``torch.compile``
+(``torch.compile(fn).aot_compile(example)``, torch 2.10 and later) keeps both: the traced
+function's bytecode and inductor's program, which :func:`store` writes and :func:`load` reads
+back without a trace. ScanBlock keys the file by its configuration
+(rnnctl.sim.package.configuration, as the replay's tapes and the packages are keyed) and checks
+a loaded program's first block against the eager body before it trusts it.
+
+Dynamo's guards on the objects a trace met (ID_MATCH, CLOSURE_MATCH, the values of Python
+constants, ...) cannot be written to a file; :func:`compile` keeps only the guards that can
+(the tensors' shapes, strides and dtypes), so the configuration's key has to stand in for the
+rest. Such a program is therefore never shared by key-less means (scan.SHARED_PROGRAMS): only
+under its configuration's key (:data:`PROGRAMS`, in this process).
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+from collections import OrderedDict
+from pathlib import Path
+
+import torch
+
+KEPT_FORMAT = 1  # bump when what a kept program takes or returns changes
+# Programs of this process by configuration key (the loaded or compiled ones), at most
+# PROGRAMS_MAX, the least recently taken dropped first.
+PROGRAMS: OrderedDict = OrderedDict()
+PROGRAMS_MAX = 8
+_LOCK = threading.Lock()
+
+
+def available() -> bool:
+    """Whether this torch compiles ahead of time and loads such programs (torch 2.10 and later)."""
+    if not hasattr(torch.compiler, "load_compiled_function"):
+        return False
+    try:
+        from torch._dynamo import aot_compile  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def path_of(key: str) -> Path:
+    """Where the program of the configuration ``key`` is kept: scan-programs/ in rnnctl's cache
+    (rnnctl.sim.pool.cache_dir, inside inductor's: an empty inductor cache has none)."""
+    from .pool import cache_dir
+
+    return cache_dir() / "scan-programs" / f"scan-{key}.bin"
+
+
+def _serializable_guards(entries) -> list[bool]:
+    """The guards a kept program keeps: those dynamo can write to a file (neither on globals nor
+    of a kind it cannot serialize, itself or through the guards it derives from)."""
+    from torch._dynamo.guards import CheckFunctionManager
+
+    bad = set(CheckFunctionManager.UNSUPPORTED_SERIALIZATION_GUARD_TYPES)
+    return [not (g.is_global or g.guard_type in bad or bad & set(g.derived_guard_types or ())) for g in entries]
+
+
+def compile(fn, options: dict, args: tuple):
+    """``fn`` compiled ahead of time for ``args`` (torch.compile with inductor's ``options``,
+    fullgraph, static shapes): a program called as ``fn`` is, which checks only its tensors'
+    layouts (:func:`_serializable_guards`)."""
+    compiled = torch.compile(fn, fullgraph=True, dynamic=False,
+                             options={**options, "guard_filter_fn": _serializable_guards})
+    return compiled.aot_compile((args, {}))
+
+
+def store(program, path: Path, lines: list[str]) -> None:
+    """Write ``program`` (:func:`compile`'s) to ``path``, with ``path``.txt, the lines it was
+    keyed by (for a person). Written aside and renamed: a process never reads half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".new-")
+    os.close(fd)
+    try:
+        program.save_compiled_function(tmp)
+        path.with_suffix(".txt").write_text("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def load(path: Path, options: dict):
+    """The program kept at ``path`` (:func:`store`), under inductor's ``options`` of its compile:
+    loading builds inductor's C++ from the sources the file holds where inductor's cache lacks
+    the library, and under other options (the wrapper's optimization level) the build command,
+    hence the cache's key, differs, so that each first load would build it again."""
+    import torch._inductor.config as inductor_config
+    from torch._guards import TracingContext, tracing
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    # (torch 2.13: reading the guards back makes the sources of modules the body imports, and
+    # making one installs a guard into the current trace's context, of which there is none
+    # outside a trace; a context of a throwaway fake mode takes those guards, which go unused)
+    with open(path, "rb") as f, tracing(TracingContext(FakeTensorMode())), inductor_config.patch(options):
+        return torch.compiler.load_compiled_function(f)
+
+
+def remember(key: str, program) -> None:
+    """Hold ``program`` in :data:`PROGRAMS` under ``key``."""
+    with _LOCK:
+        PROGRAMS[key] = program
+        PROGRAMS.move_to_end(key)
+        while len(PROGRAMS) > PROGRAMS_MAX:
+            PROGRAMS.popitem(last=False)
+
+
+def recall(key: str):
+    """The program of ``key`` this process holds, or None."""
+    with _LOCK:
+        program = PROGRAMS.get(key)
+        if program is not None:
+            PROGRAMS.move_to_end(key)
+        return program
