@@ -42,6 +42,7 @@ def measure(a) -> list[dict]:
             # passed on to the worker processes
             bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL, bench_rollout.SCAN_POOL = robot, a.scan_unroll, not a.no_scan_pool
             bench_rollout.SCAN_PACKAGE, bench_rollout.SCAN_REPLAY = a.scan_package, a.scan_replay
+            bench_rollout.KEEP_PROGRAMS = not a.no_keep_programs
             with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
@@ -60,9 +61,14 @@ def _line(r: dict) -> str:
 
 
 def _program(r: dict) -> str:
-    """Which compiled program a run had: torch.compile's scan, an AOTInductor package's, or the
-    replayed iteration's (torch.compile of one iteration, rnnctl.sim.replay)."""
-    return "package" if r.get("scan_package") else "replay" if r.get("scan_replay") else "torch.compile"
+    """Which compiled program a run had: torch.compile's scan (kept on disk, rnnctl.sim.kept, or
+    traced in every process), an AOTInductor package's, or the replayed iteration's
+    (torch.compile of one iteration, rnnctl.sim.replay)."""
+    if r.get("scan_package"):
+        return "package"
+    if r.get("scan_replay"):
+        return "replay"
+    return "torch.compile, kept" if r.get("scan_kept") in ("stored", "loaded") else "torch.compile"
 
 
 def markdown(records: list[dict]) -> str:
@@ -72,7 +78,9 @@ def markdown(records: list[dict]) -> str:
             "PD+RNN, one thread, each run in its own process. `compile_s` is a run's first block (importing "
             "inductor, tracing, compiling or loading from inductor's cache, and 100 steps). Cold: an empty "
             "inductor cache; warm: a run of another length on the cache the cold run left. Program: the scan "
-            "compiled by torch.compile, or taken from an AOTInductor package (`--scan-package`, "
+            "compiled by torch.compile (kept: its ahead-of-time program stored on disk by the cold run and "
+            "loaded, untraced, by the warm one, rnnctl.sim.kept, the default; not kept: `--no-keep-programs`, "
+            "traced again by each process), or taken from an AOTInductor package (`--scan-package`, "
             "rnnctl.sim.package: cold, built and stored; warm, loaded), or one iteration compiled by torch.compile and "
             "replayed (`--scan-replay`, rnnctl.sim.replay: its first block includes the recording and the check). "
             "Median [min, max] over the repeats.\n\n")
@@ -104,6 +112,8 @@ def main(argv=None) -> int:
                     help="the scan's program from an AOTInductor package (rnnctl.sim.package): cold builds it, warm loads it")
     ap.add_argument("--scan-replay", action="store_true",
                     help="the scan replayed from fixed buffers (rnnctl.sim.replay): one iteration compiled")
+    ap.add_argument("--no-keep-programs", action="store_true",
+                    help="torch.compile's scan not kept on disk (rnnctl.sim.kept): each run traces it again")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",
