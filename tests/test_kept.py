@@ -188,3 +188,52 @@ def _keys_differ(kept_dir: Path) -> str:
         return f"{len(about)} program(s) kept"
     return "\n".join(difflib.unified_diff(about[0].read_text().splitlines(), about[-1].read_text().splitlines(),
                                           lineterm="", n=0))
+
+
+def test_a_kept_program_whose_guards_refuse_a_call_hands_it_to_torch_compiles_program(capsys):
+    """kept.Guarded with stand-ins: a call refused by the kept program's guards, and the calls
+    after it, run by the fallback (made once, after one line); any other failure is raised."""
+    calls, made = [], []
+
+    def program(x):
+        calls.append(x)
+        if x < 0:
+            raise RuntimeError("GuardManager check failed, reason: stand-in")
+        return x + 1
+
+    def make():
+        made.append(1)
+        return lambda x: x + 2
+
+    guarded = kept.Guarded(program, make)
+    assert guarded(1) == 2 and not made
+    assert guarded(-1) == 1 and made == [1]
+    assert "sim.scan: the kept program's guards refused a block (GuardManager check failed, reason: stand-in); " \
+           "compiling it with torch.compile" in capsys.readouterr().err
+    assert guarded(1) == 3 and made == [1] and calls == [1, -1]
+
+    def broken(x):
+        raise RuntimeError("another failure")
+
+    with pytest.raises(RuntimeError, match="another failure"):
+        kept.Guarded(broken, make)(1)
+    assert made == [1]
+
+
+def _doubled(x):
+    return x * 2
+
+
+@pytest.mark.slow  # compiles a one-kernel function twice (a few seconds)
+@needs_kept
+@needs_compiler
+def test_torchs_ahead_of_time_program_refuses_another_layout_in_the_words_guarded_catches(capsys):
+    """The real thing: an ahead-of-time program of this torch refuses a tensor of another shape
+    with the RuntimeError kept.Guarded hands to torch.compile's program."""
+    program = kept.compile(_doubled, {}, (torch.ones(3),))
+    with pytest.raises(RuntimeError, match="GuardManager check failed"):
+        program(torch.ones(4))
+    guarded = kept.Guarded(program, lambda: torch.compile(_doubled, fullgraph=True, dynamic=False))
+    assert torch.equal(guarded(torch.ones(3)), torch.full((3,), 2.0))
+    assert torch.equal(guarded(torch.ones(4)), torch.full((4,), 2.0))
+    assert "the kept program's guards refused a block" in capsys.readouterr().err

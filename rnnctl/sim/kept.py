@@ -8,13 +8,14 @@ again: inductor's cache spares the compile of the graph, not the trace that find
 function's bytecode and inductor's program, which :func:`store` writes and :func:`load` reads
 back without a trace. ScanBlock keys the file by its configuration
 (rnnctl.sim.package.configuration, as the replay's tapes and the packages are keyed) and checks
-a loaded program's first block against the eager body before it trusts it.
+a loaded program's first steps against the eager body's before it trusts it.
 
 Dynamo's guards on the objects a trace met (ID_MATCH, CLOSURE_MATCH, the values of Python
 constants, ...) cannot be written to a file; :func:`compile` keeps only the guards that can
 (the tensors' shapes, strides and dtypes), so the configuration's key has to stand in for the
 rest. Such a program is therefore never shared by key-less means (scan.SHARED_PROGRAMS): only
-under its configuration's key (:data:`PROGRAMS`, in this process).
+under its configuration's key (:data:`PROGRAMS`, in this process). Where a call's tensors fail
+the guards it kept, :class:`Guarded` hands the call to torch.compile's program instead.
 """
 from __future__ import annotations
 
@@ -100,6 +101,34 @@ def load(path: Path, options: dict):
     # outside a trace; a context of a throwaway fake mode takes those guards, which go unused)
     with open(path, "rb") as f, tracing(TracingContext(FakeTensorMode())), inductor_config.patch(options):
         return torch.compiler.load_compiled_function(f)
+
+
+class Guarded:
+    """``Guarded(program, make)(*args)``: a kept ``program`` (:func:`compile`'s or :func:`load`'s)
+    that, where a call's tensors fail the guards it kept (a layout it was not compiled for), runs
+    that call and the later ones by ``make()``'s program instead (torch.compile's of the same
+    function, made at the first such call, after one line on stderr), as the unkept scan would
+    have compiled again. Other failures are raised as they are."""
+
+    def __init__(self, program, make):
+        self.program, self._make, self.fallback = program, make, None
+        self._lock = threading.Lock()
+
+    def __call__(self, *args):
+        if self.fallback is None:
+            try:
+                return self.program(*args)
+            except RuntimeError as exc:  # (torch 2.13's words for a failed guard check)
+                if "GuardManager check failed" not in str(exc):
+                    raise
+                with self._lock:
+                    if self.fallback is None:
+                        from .compiled import warn
+
+                        warn(f"sim.scan: the kept program's guards refused a block ({str(exc).splitlines()[0]}); "
+                             f"compiling it with torch.compile")
+                        self.fallback = self._make()
+        return self.fallback(*args)
 
 
 def remember(key: str, program) -> None:

@@ -438,7 +438,9 @@ class ScanBlock:
     step, as the rigid-body model's: rnnctl.sim.replay.library_products). package: take the
     compiled program from an AOTInductor package kept on disk (rnnctl.sim.package), built there
     the first time; ``package`` is then its ScanPackage (``loaded``: it came from the disk;
-    ``built``: this call made it), and None where torch.compile's program runs.
+    ``built``: this call made it), and None where torch.compile's program runs. Where neither
+    the replay nor a package runs, torch.compile's program is kept on disk (KEEP_PROGRAMS,
+    rnnctl.sim.kept; ``kept`` says how it came: :meth:`_open_kept`).
 
     metrics: the run's TrackingMetrics, whose sums the blocks then accumulate in their carry
     (rnnctl.sim.metrics.accumulate) and take over after each block, with the per-sample
@@ -816,10 +818,15 @@ class ScanBlock:
         args = self._chunk_args(0, block_args)
         program, path = kept.recall(conf.key), kept.path_of(conf.key)
         how = "held" if program is not None else None
+        run, options = self._run, self._options  # (not self: a held program must not hold this block)
+
+        def plain():  # torch.compile's program, where a call fails the kept one's guards (kept.Guarded)
+            return torch.compile(run, fullgraph=True, dynamic=False, options=options)
+
         if program is None and path.exists():
             try:
-                program = kept.load(path, self._options)
-                out = program(sub, consts, *args)
+                loaded = kept.load(path, self._options)
+                out = loaded(sub, consts, *args)  # (its guards refusing this first block: a failed file)
                 # the eager body over the steps the check compares, not the block (the Panda's
                 # eager step costs milliseconds)
                 n = -(-CHECK_STEPS // self.unroll)
@@ -834,19 +841,21 @@ class ScanBlock:
                 path.unlink(missing_ok=True)
                 program = None
             else:
+                program = kept.Guarded(loaded, plain)
                 kept.remember(conf.key, program)
                 self._compiled, self.kept = program, "loaded"
                 return out
         if program is None:
             try:
                 with parallel_cpp_build():
-                    program = kept.compile(self._run, self._options, (sub, consts, *args))
+                    compiled_ahead = kept.compile(self._run, self._options, (sub, consts, *args))
             except Exception as exc:  # (torch.compile below meets the same failure, and is handled there)
                 warn(f"sim.scan: the compiled scan cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
                      f"compiling it with torch.compile")
                 return None
+            program = kept.Guarded(compiled_ahead, plain)
             try:
-                kept.store(program, path, conf.lines)
+                kept.store(compiled_ahead, path, conf.lines)
                 how = "stored"
             except Exception as exc:  # (the run goes on with the program; the next one compiles again)
                 warn(f"sim.scan: the compiled scan is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
