@@ -22,13 +22,14 @@ def _float64_default():
 @pytest.fixture(autouse=True)
 def _no_shared_scan_programs():
     """Each test starts without the scan programs an earlier test of its worker compiled
-    (rnnctl.sim.scan.SHARED_PROGRAMS), so that what a test sees compile does not depend on the
-    tests before it in its process."""
+    (rnnctl.sim.scan.SHARED_PROGRAMS, and the kept ones it holds: rnnctl.sim.kept.PROGRAMS), so
+    that what a test sees compile does not depend on the tests before it in its process."""
     import sys
 
-    scan = sys.modules.get("rnnctl.sim.scan")
-    if scan is not None:
-        scan.SHARED_PROGRAMS.clear()
+    for name, held in (("rnnctl.sim.scan", "SHARED_PROGRAMS"), ("rnnctl.sim.kept", "PROGRAMS")):
+        module = sys.modules.get(name)
+        if module is not None:
+            getattr(module, held).clear()
     yield
 
 

@@ -151,8 +151,9 @@ import torch
 torch.set_default_dtype(torch.float64)
 from tests.test_scan import run
 from tests.common import dynamo_traces
-r = run("scan", checkpoint_every=100, start_state=torch.load(sys.argv[1], weights_only=False))
-print(json.dumps({"kept": r.scan_kept, "traces": dynamo_traces()[0], "theta": r.signals["theta"].sum().item()}))
+r = run("scan", checkpoint_every=100, start_state=torch.load(sys.argv[1], weights_only=False), scan_chunk=3, threads=2)
+print(json.dumps({"kept": r.scan_kept, "traces": dynamo_traces()[0], "theta": r.signals["theta"].sum().item(),
+                  "chunks": [r.scan_chunk, r.threads]}))
 """
 
 
@@ -160,14 +161,17 @@ print(json.dumps({"kept": r.scan_kept, "traces": dynamo_traces()[0], "theta": r.
 @needs_kept
 @needs_compiler
 def test_a_kept_scan_equals_eager_and_a_fresh_process_loads_it_untraced(fresh_programs, tmp_path):
-    """The real compile: the stored run equals eager (within the scan's tolerance); a run
-    resumed at its checkpoint (step 100) in a fresh process loads the kept program without a
-    dynamo trace and gives the uninterrupted run's bits."""
+    """The real compile, in chunks of 3 (the second padded) on two threads: the stored run
+    equals eager (within the scan's tolerance); a run resumed at its checkpoint (step 100) in a
+    fresh process loads the kept program without a dynamo trace and gives the uninterrupted
+    run's bits."""
     saved = {}
     eager = run(False)
     traces = dynamo_traces()[0]
-    stored = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st))
+    stored = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
+                 threads=2)
     assert stored.scan_kept == "stored" and dynamo_traces()[0] == traces + 1
+    assert (stored.scan_chunk, stored.threads) == (3, 2)
     assert_scan_matches_eager(eager, stored)
     torch.save(saved[100], tmp_path / "at100.pt")
     fresh = subprocess.run([sys.executable, "-c", FRESH_RUN, str(tmp_path / "at100.pt")], capture_output=True,
@@ -175,7 +179,7 @@ def test_a_kept_scan_equals_eager_and_a_fresh_process_loads_it_untraced(fresh_pr
                            cwd=Path(__file__).parents[1])
     assert fresh.returncode == 0, fresh.stderr[-2000:]
     got = json.loads(fresh.stdout.strip().splitlines()[-1])
-    assert got == {"kept": "loaded", "traces": 0, "theta": stored.signals["theta"].sum().item()}, \
+    assert got == {"kept": "loaded", "traces": 0, "theta": stored.signals["theta"].sum().item(), "chunks": [3, 2]}, \
         _keys_differ(fresh_programs / "scan-programs")
 
 

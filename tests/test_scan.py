@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from rnnctl import BipedModel, ClosedLoop, ComputedTorquePD, FaultSet, GaitTrajectory, make_fault, simulate
-from rnnctl.sim import compiled
+from rnnctl.sim import compiled, kept
 from rnnctl.sim.metrics import TrackingMetrics
 from rnnctl.sim.scan import SCAN_BLOCK, ScanBlock
 from tests.common import DT, KD, KP, assert_scan_matches_eager, biped_and_pd, dynamo_traces, seeded_net
@@ -113,8 +113,10 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
 
 @pytest.mark.slow
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler for inductor")
-def test_a_pd_only_scan_records_what_eager_records():
-    """No compensator: no alpha (None, as eagerly), guard counts of zero."""
+def test_a_pd_only_scan_records_what_eager_records(monkeypatch, tmp_path):
+    """No compensator: no alpha (None, as eagerly), guard counts of zero. (An empty rnnctl
+    cache, so that the first run compiles whatever earlier runs on this machine kept.)"""
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
     model, ctl = biped_and_pd()
     kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64, scan_replay=False)
     eager = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
@@ -125,10 +127,12 @@ def test_a_pd_only_scan_records_what_eager_records():
     assert torch.equal(eager.signals["guard_count"], scanned.signals["guard_count"])
     assert (eager.signals["d"] - scanned.signals["d"]).abs().max() < 1e-9
     # A later run of the configuration in this process takes the program the first compiled
-    # (scan.SHARED_PROGRAMS): dynamo traces nothing; the run of the same loop is the first one
-    # bit for bit, and a loop of other tensor values (a heavier robot, other initial angles) is
-    # its own eager run's, not the first's.
+    # (the kept one it holds, rnnctl.sim.kept; scan.SHARED_PROGRAMS without it): dynamo traces
+    # nothing; the run of the same loop is the first one bit for bit, and a loop of other tensor
+    # values (a heavier robot, other initial angles) is its own eager run's, not the first's.
     from torch._dynamo.utils import counters
+
+    from rnnctl.sim import scan as scan_module
 
     graphs, traces = counters["stats"]["unique_graphs"], dynamo_traces()
     again = simulate(model, ctl, GaitTrajectory(), 120, 2, FaultSet.paper_case(2, 2), compile="scan", **kw)
@@ -137,6 +141,8 @@ def test_a_pd_only_scan_records_what_eager_records():
     other = simulate(heavy, ComputedTorquePD(heavy, DT, KP, KD), GaitTrajectory(), 120, 2,
                      FaultSet.paper_case(2, 2), compile="scan", **hkw)
     assert again.compiled and other.compiled
+    if kept.available() and scan_module.KEEP_PROGRAMS:
+        assert (scanned.scan_kept, again.scan_kept, other.scan_kept) == ("stored", "held", "held")
     assert counters["stats"]["unique_graphs"] == graphs and dynamo_traces() == traces
     assert max(again.compile_s, other.compile_s) < scanned.compile_s / 10
     for name, v in scanned.signals.items():
