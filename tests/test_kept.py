@@ -57,7 +57,7 @@ def test_the_kept_program_is_stored_then_held_then_loaded_and_a_failing_file_is_
                                                                                        fresh_programs):
     """ScanBlock's use of rnnctl.sim.kept, with a stand-in for the compile (fast): the first
     run stores its program, a second in this process holds it, a third after the process forgot
-    it loads it from the file (its first block checked against the eager body's); a file that
+    it loads it from the file (its first steps checked against the eager body's); a file that
     does not load, and one whose check misses, are said in one line, removed and compiled
     again; a program of this process in SHARED_PROGRAMS comes first."""
     blocks, made, loads = [], [], []
@@ -121,7 +121,8 @@ def test_the_kept_program_is_stored_then_held_then_loaded_and_a_failing_file_is_
 
 
 @needs_kept
-def test_a_configuration_that_cannot_be_keyed_is_compiled_as_without_kept_programs(monkeypatch, fresh_programs):
+def test_a_configuration_that_cannot_be_keyed_is_compiled_as_without_kept_programs(monkeypatch, capsys,
+                                                                                    fresh_programs):
     """An unkeyable configuration (rnnctl.sim.package.configuration says why) and a torch without
     the ahead-of-time path run torch.compile's program, without a word."""
     calls = []
@@ -131,7 +132,7 @@ def test_a_configuration_that_cannot_be_keyed_is_compiled_as_without_kept_progra
     assert block._open_kept(block._block_args(block.loop.init_state(), 0)) is None
     monkeypatch.setattr(kept, "available", lambda: False)
     assert block._open_kept(block._block_args(block.loop.init_state(), 0)) is None
-    assert not calls and not list(fresh_programs.glob("**/*.bin"))
+    assert not calls and not list(fresh_programs.glob("**/*.bin")) and not capsys.readouterr().err
 
 
 def _a_block() -> ScanBlock:
