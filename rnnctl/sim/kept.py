@@ -28,11 +28,36 @@ from pathlib import Path
 import torch
 
 KEPT_FORMAT = 1  # bump when what a kept program takes or returns changes
-# Programs of this process by configuration key (the loaded or compiled ones), at most
-# PROGRAMS_MAX, the least recently taken dropped first.
-PROGRAMS: OrderedDict = OrderedDict()
-PROGRAMS_MAX = 8
-_LOCK = threading.Lock()
+
+
+class HeldPrograms(OrderedDict):
+    """Compiled programs a process holds by key, at most ``limit``, the least recently taken
+    dropped first; ``lock`` (reentrant) for a look-up and what follows it (scan.SHARED_PROGRAMS
+    and :data:`PROGRAMS`)."""
+
+    def __init__(self, limit: int):
+        super().__init__()
+        self.limit, self.lock = limit, threading.RLock()
+
+    def take(self, key):
+        """The program held under ``key`` (now the most recently taken), or None."""
+        with self.lock:
+            program = self.get(key)
+            if program is not None:
+                self.move_to_end(key)
+            return program
+
+    def keep(self, key, program) -> None:
+        """Hold ``program`` under ``key``, dropping the least recently taken past ``limit``."""
+        with self.lock:
+            self[key] = program
+            self.move_to_end(key)
+            while len(self) > self.limit:
+                self.popitem(last=False)
+
+
+# The kept programs of this process by configuration key (the loaded or compiled ones).
+PROGRAMS = HeldPrograms(8)
 
 
 def available() -> bool:
@@ -129,21 +154,3 @@ class Guarded:
                              f"compiling it with torch.compile")
                         self.fallback = self._make()
         return self.fallback(*args)
-
-
-def remember(key: str, program) -> None:
-    """Hold ``program`` in :data:`PROGRAMS` under ``key``."""
-    with _LOCK:
-        PROGRAMS[key] = program
-        PROGRAMS.move_to_end(key)
-        while len(PROGRAMS) > PROGRAMS_MAX:
-            PROGRAMS.popitem(last=False)
-
-
-def recall(key: str):
-    """The program of ``key`` this process holds, or None."""
-    with _LOCK:
-        program = PROGRAMS.get(key)
-        if program is not None:
-            PROGRAMS.move_to_end(key)
-        return program

@@ -60,10 +60,8 @@ from __future__ import annotations
 
 import copy
 import functools
-import threading
 import time
 import warnings
-from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
@@ -75,6 +73,7 @@ from ..control.compensator import RNNCompensator
 from . import nest, rigid, strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
+from .kept import HeldPrograms
 from .loop import ClosedLoop, LoopState, StepSignals
 from .metrics import TrackingMetrics, accumulate
 from .pool import pooled_buffers, prefetch as prefetch_pool
@@ -150,9 +149,9 @@ CARRIED = ("u_last", "y_last", "y_last2", "dy_dV", "dy_dV_prev", "h_last", "x_la
 # the network's constants and tensors) dynamo guards as it does for the chunks of one block,
 # and a program that had to compile again for a new block is shared no more. At most
 # SHARED_MAX programs, the least recently taken dropped first; SHARED_PROGRAMS.clear() drops all.
-SHARED_PROGRAMS: OrderedDict = OrderedDict()
+# (Its lock: blocks may be set up on several threads of a process.)
 SHARED_MAX = 8
-_SHARED_LOCK = threading.Lock()  # (blocks may be set up on several threads of a process)
+SHARED_PROGRAMS = HeldPrograms(SHARED_MAX)
 # Its settings the methods read (plain Python values).
 SETTINGS = ("n_u", "n_y", "n_hidden", "batch", "n_x", "lam", "law", "init_kind", "lr", "truncate", "train_w", "lr_w",
             "guard_tol", "check_autograd", "rate_scale", "guard", "bracket_max")
@@ -308,17 +307,21 @@ def _unshared(tensors: list, n_state: int) -> tuple[list, list]:
     return tensors[:n_state], tensors[n_state:]
 
 
+def _torch_compiled(run, options: dict):
+    """torch.compile's program of a block's function ``run`` (ScanBlock._run) under inductor's
+    ``options``: whole, with static shapes."""
+    return torch.compile(run, fullgraph=True, dynamic=False, options=options)
+
+
 def _shared_program(key: tuple, make):
     """(program, shared): the program SHARED_PROGRAMS holds for ``key`` (shared: True), else
     ``make()``'s, kept there; past SHARED_MAX, the least recently taken is dropped."""
-    with _SHARED_LOCK:
-        program = SHARED_PROGRAMS.get(key)
+    with SHARED_PROGRAMS.lock:
+        program = SHARED_PROGRAMS.take(key)
         if program is not None:
-            SHARED_PROGRAMS.move_to_end(key)
             return program, True
-        program = SHARED_PROGRAMS[key] = make()
-        while len(SHARED_PROGRAMS) > SHARED_MAX:
-            SHARED_PROGRAMS.popitem(last=False)
+        program = make()
+        SHARED_PROGRAMS.keep(key, program)
         return program, False
 
 
@@ -651,8 +654,7 @@ class ScanBlock:
         which spares importing dynamo's frontend)."""
         if self._compiled is None:
             key = self._share_key + (torch.get_num_threads(),)  # (inductor's kernels are built for it)
-            program, self.shared = _shared_program(key, lambda: torch.compile(
-                self._run, fullgraph=True, dynamic=False, options=self._options))
+            program, self.shared = _shared_program(key, functools.partial(_torch_compiled, self._run, self._options))
             self._compiled, self._key = program, key
         return self._compiled
 
@@ -802,7 +804,7 @@ class ScanBlock:
 
         if self.loop.model.device.type != "cpu" or not kept.available():
             return None
-        with _SHARED_LOCK:  # (a program of this process, dynamo's guards and all, serves the block untraced)
+        with SHARED_PROGRAMS.lock:  # (a program of this process, dynamo's guards and all, serves the block untraced)
             if self._share_key + (torch.get_num_threads(),) in SHARED_PROGRAMS:
                 return None
         try:
@@ -816,13 +818,11 @@ class ScanBlock:
         self._before_compiling()  # (loading may build inductor's C++ where its cache lacks it)
         _, sub, _, consts = self._parts[0]
         args = self._chunk_args(0, block_args)
-        program, path = kept.recall(conf.key), kept.path_of(conf.key)
+        program, path = kept.PROGRAMS.take(conf.key), kept.path_of(conf.key)
         how = "held" if program is not None else None
-        run, options = self._run, self._options  # (not self: a held program must not hold this block)
-
-        def plain():  # torch.compile's program, where a call fails the kept one's guards (kept.Guarded)
-            return torch.compile(run, fullgraph=True, dynamic=False, options=options)
-
+        # torch.compile's program, where a call fails the kept one's guards (kept.Guarded); of
+        # the block's function and options, not of the block: a held program must not hold it
+        plain = functools.partial(_torch_compiled, self._run, self._options)
         if program is None and path.exists():
             try:
                 loaded = kept.load(path, self._options)
@@ -842,7 +842,7 @@ class ScanBlock:
                 program = None
             else:
                 program = kept.Guarded(loaded, plain)
-                kept.remember(conf.key, program)
+                kept.PROGRAMS.keep(conf.key, program)
                 self._compiled, self.kept = program, "loaded"
                 return out
         if program is None:
@@ -860,7 +860,7 @@ class ScanBlock:
             except Exception as exc:  # (the run goes on with the program; the next one compiles again)
                 warn(f"sim.scan: the compiled scan is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
                 how = "compiled"
-            kept.remember(conf.key, program)
+            kept.PROGRAMS.keep(conf.key, program)
         self._compiled, self.kept = program, how
         return program(sub, consts, *args)
 
@@ -1030,7 +1030,7 @@ class ScanBlock:
                 with parallel_cpp_build():
                     first = [part(0)]
                 if self.shared and counters["stats"]["unique_graphs"] != graphs:
-                    with _SHARED_LOCK:  # its guards failed for this block: no gain in sharing it
+                    with SHARED_PROGRAMS.lock:  # its guards failed for this block: no gain in sharing it
                         SHARED_PROGRAMS.pop(self._key, None)
             rest = range(len(first), len(self._parts))
             if self.workers > 1 and len(rest) > 1:
