@@ -63,6 +63,7 @@ SCAN_POOL = True  # --no-scan-pool: the scan's buffers from torch's allocator, n
 SCAN_PACKAGE = False  # --scan-package: the scan's program from an AOTInductor package (rnnctl.sim.package)
 SCAN_REPLAY = False  # --scan-replay: the scan's blocks replayed from fixed buffers (rnnctl.sim.replay)
 KEEP_PROGRAMS = True  # --no-keep-programs: the compiled scan traced in every process, not kept (rnnctl.sim.kept)
+HAND_SCAN = True  # --no-hand-scan: the compiled scan traces the robot's terms, the solve and the nest (scan.HAND_SCAN)
 
 
 def _setup(B, dtype_name, threads):
@@ -122,7 +123,7 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
     from rnnctl.sim import scan
     from rnnctl.sim.scan import SCAN_BLOCK
 
-    scan.SCAN_POOL, scan.KEEP_PROGRAMS = SCAN_POOL, KEEP_PROGRAMS
+    scan.SCAN_POOL, scan.KEEP_PROGRAMS, scan.HAND_SCAN = SCAN_POOL, KEEP_PROGRAMS, HAND_SCAN
     if steps <= SCAN_BLOCK:
         raise RuntimeError(f"closed_loop_scan needs more than one block of steps (--steps > {SCAN_BLOCK})")
     res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile="scan", threads=threads,
@@ -133,7 +134,8 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
     return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
         "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
         "scan_chunk": res.scan_chunk, "scan_unroll": scan.check_unroll(SCAN_UNROLL), "scan_pool": SCAN_POOL,
-        "scan_package": SCAN_PACKAGE, "scan_replay": SCAN_REPLAY, "scan_kept": res.scan_kept}
+        "scan_package": SCAN_PACKAGE, "scan_replay": SCAN_REPLAY, "scan_kept": res.scan_kept,
+        "hand_scan": HAND_SCAN and not res.scan_replayed and not SCAN_PACKAGE}
 
 
 
@@ -307,7 +309,8 @@ def _run_isolated(what, B, steps, dtype, threads, timeout, cold=False, cache_dir
         (["--scan-chunk", str(SCAN_CHUNK)] if SCAN_CHUNK is not None else []) + \
         (["--scan-unroll", str(SCAN_UNROLL)] if SCAN_UNROLL is not None else []) + \
         ([] if SCAN_POOL else ["--no-scan-pool"]) + (["--scan-package"] if SCAN_PACKAGE else []) + \
-        (["--scan-replay"] if SCAN_REPLAY else []) + ([] if KEEP_PROGRAMS else ["--no-keep-programs"])
+        (["--scan-replay"] if SCAN_REPLAY else []) + ([] if KEEP_PROGRAMS else ["--no-keep-programs"]) + \
+        ([] if HAND_SCAN else ["--no-hand-scan"])
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as empty:
         if cold or cache_dir:
@@ -354,18 +357,22 @@ def main(argv=None):
     ap.add_argument("--no-keep-programs", action="store_true",
                     help="closed_loop_scan: its compiled program not kept on disk, so that each process traces it "
                          "again (rnnctl.sim.kept; the replay's and the package's own files are kept either way)")
+    ap.add_argument("--no-hand-scan", action="store_true",
+                    help="closed_loop_scan, not replayed: the robot's terms, the solve and the sensitivity nest "
+                         "traced and compiled by inductor, not rnnctl's hand-written kernels (rnnctl.sim.scan.HAND_SCAN)")
     ap.add_argument("--repeats", type=int, default=None,
                     help="timed runs per measurement after one warm-up run in the same process, the best reported "
                          "(the XLA anchor's bench.py: 3); default: one run without a warm-up")
     ap.add_argument("--_worker", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL, SCAN_PACKAGE, SCAN_REPLAY, REPEATS, KEEP_PROGRAMS
+    global ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL, SCAN_POOL, SCAN_PACKAGE, SCAN_REPLAY, REPEATS, KEEP_PROGRAMS, \
+        HAND_SCAN
     ROBOT, PLANT_THREADS, SCAN_CHUNK, SCAN_UNROLL = a.robot, a.plant_threads, a.scan_chunk, a.scan_unroll
     if a.repeats is not None and a.repeats < 1:
         ap.error("--repeats must be a positive integer")
     REPEATS = a.repeats
     SCAN_POOL, SCAN_PACKAGE, SCAN_REPLAY = not a.no_scan_pool, a.scan_package, a.scan_replay
-    KEEP_PROGRAMS = not a.no_keep_programs
+    KEEP_PROGRAMS, HAND_SCAN = not a.no_keep_programs, not a.no_hand_scan
     if a.scan_unroll is not None:
         from rnnctl.sim.scan import check_unroll
 

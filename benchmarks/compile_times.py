@@ -42,7 +42,7 @@ def measure(a) -> list[dict]:
             # passed on to the worker processes
             bench_rollout.ROBOT, bench_rollout.SCAN_UNROLL, bench_rollout.SCAN_POOL = robot, a.scan_unroll, not a.no_scan_pool
             bench_rollout.SCAN_PACKAGE, bench_rollout.SCAN_REPLAY = a.scan_package, a.scan_replay
-            bench_rollout.KEEP_PROGRAMS = not a.no_keep_programs
+            bench_rollout.KEEP_PROGRAMS, bench_rollout.HAND_SCAN = not a.no_keep_programs, not a.no_hand_scan
             with tempfile.TemporaryDirectory(prefix="rnnctl-inductor-") as cache:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
@@ -68,7 +68,8 @@ def _program(r: dict) -> str:
         return "package"
     if r.get("scan_replay"):
         return "replay"
-    return "torch.compile, kept" if r.get("scan_kept") in ("stored", "loaded") else "torch.compile"
+    name = "torch.compile, kept" if r.get("scan_kept") in ("stored", "loaded") else "torch.compile"
+    return name + ", hand-written kernels" if r.get("hand_scan") else name
 
 
 def markdown(records: list[dict]) -> str:
@@ -80,7 +81,9 @@ def markdown(records: list[dict]) -> str:
             "inductor cache; warm: a run of another length on the cache the cold run left. Program: the scan "
             "compiled by torch.compile (kept: its ahead-of-time program stored on disk by the cold run and "
             "loaded, untraced, by the warm one, rnnctl.sim.kept, the default; not kept: `--no-keep-programs`, "
-            "traced again by each process), or taken from an AOTInductor package (`--scan-package`, "
+            "traced again by each process; hand-written kernels: the robot's terms, the solve and the network's "
+            "sensitivity by rnnctl's kernels through their C++ ops, rnnctl.sim.scan.HAND_SCAN, the default since "
+            "2026-12-25, `--no-hand-scan` without), or taken from an AOTInductor package (`--scan-package`, "
             "rnnctl.sim.package: cold, built and stored; warm, loaded), or one iteration compiled by torch.compile and "
             "replayed (`--scan-replay`, rnnctl.sim.replay: its first block includes the recording and the check). "
             "Median [min, max] over the repeats.\n\n")
@@ -114,6 +117,9 @@ def main(argv=None) -> int:
                     help="the scan replayed from fixed buffers (rnnctl.sim.replay): one iteration compiled")
     ap.add_argument("--no-keep-programs", action="store_true",
                     help="torch.compile's scan not kept on disk (rnnctl.sim.kept): each run traces it again")
+    ap.add_argument("--no-hand-scan", action="store_true",
+                    help="the compiled scan traces the robot's terms, the solve and the nest (rnnctl.sim.scan.HAND_SCAN "
+                         "off; before 2026-12-25, every torch.compile row)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",

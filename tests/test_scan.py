@@ -403,7 +403,7 @@ def panda_runs(path: str) -> None:
     angles by about 8e-5 rad in 200 steps, far above the 1e-12 rad tolerance."""
     from rnnctl import ComputedTorquePD, Friction, MassFault, NonlinearFault, SensorFault, gains_from_frequency
     from rnnctl.robots import make_robot
-    from rnnctl.sim import nest, rigid
+    from rnnctl.sim import handwritten, nest, rigid
     from rnnctl.sim import replay as replay_module
 
     torch.set_default_dtype(torch.float64)
@@ -419,13 +419,16 @@ def panda_runs(path: str) -> None:
     ctl = ComputedTorquePD(model, DT, *gains_from_frequency(20.0, 1.0, DT))
     traj = GaitTrajectory(tuple(model.home().tolist()), (0.3,) * model.n)
     out = {}
-    for compile in (False, "scan"):
+    for compile, replay in ((False, "auto"), ("scan", "auto"), ("scan", False)):
         fs = FaultSet([Friction(), MassFault(links=(-1,), factor=2.0, onset=0.3),
                        NonlinearFault(joints=(4, 6), onset=0.6), SensorFault(noise_std=1e-3)], 2, robot=model)
         net = seeded_net(2, model.n, model.n, 50, init="zero_output", beta=0.3, train_w=True, lr_w=1.0)
+        counts = handwritten.call_counts()
         r = simulate(model, ctl, traj, 200, 2, fs, net, compile=compile, record=("theta", "tauc"),
-                     record_dtype=torch.float64)
-        out[str(compile)] = {"theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled,
+                     record_dtype=torch.float64, scan_replay=replay)
+        calls = {op: n - counts[op] for op, n in handwritten.call_counts().items()}  # (the compiled scan's C++ ops)
+        out[str(compile) + ("" if replay else "_unreplayed")] = {
+            "theta": r.signals["theta"], "tauc": r.signals["tauc"], "compiled": r.compiled, "calls": calls,
                              "replayed": r.scan_replayed, "refused": r.scan_replay_refused,
                              "nest_called": nest.OP in called, "rigid_called": rigid.OP in called,
                              "diverged_step": r.diverged_step, "mse": [m["mse"] for m in r.metrics],
@@ -439,6 +442,7 @@ def panda_runs(path: str) -> None:
 def test_the_panda_scans_as_it_steps_eagerly(background_result):
     eager, scanned = background_result["False"], background_result["scan"]
     assert scanned["compiled"] and not eager["compiled"]
+    assert not any(eager["calls"].values()) and not any(scanned["calls"].values())  # (the replay calls the kernels itself)
     # sim.scan_replay=auto (the default): the rigid-body model's traced step has no library
     # products (rnnctl.ops), so its scan is replayed. (Its traced rigid-body terms made one
     # kernel of 475 arguments, more than the replay's own table holds; with them written by
@@ -454,6 +458,19 @@ def test_the_panda_scans_as_it_steps_eagerly(background_result):
     assert torch.equal(eager["diverged_step"], scanned["diverged_step"]) and bool((eager["diverged_step"] < 0).all())
     assert scanned["mse"] == pytest.approx(eager["mse"], rel=1e-10) and None not in eager["mse"]
     assert scanned["recovery_time"] == eager["recovery_time"]
+    # sim.scan_replay=false: the compiled scan, which calls the same kernels through their C++
+    # ops (rnnctl.sim.handwritten.CALL_OPS, scan.HAND_SCAN) in every step of its C++ loop: two
+    # blocks of 100 steps, one chunk; M and the bias twice a step (the nominal and the true
+    # robot), one solve and one nest
+    unreplayed = background_result["scan_unreplayed"]
+    assert unreplayed["compiled"] and not unreplayed["replayed"]
+    assert unreplayed["calls"] == {"rnnctl::rigid_terms_call": 400, "rnnctl::spd_solve_call": 200,
+                                   "rnnctl::sensitivity_nest_call": 200}
+    assert (eager["theta"] - unreplayed["theta"]).abs().max() < 1e-12  # rad
+    assert (ref - unreplayed["tauc"]).abs().max() <= 1e-9 * max(1.0, ref.abs().max().item())
+    assert torch.equal(eager["diverged_step"], unreplayed["diverged_step"])
+    assert unreplayed["mse"] == pytest.approx(eager["mse"], rel=1e-10)
+    assert unreplayed["recovery_time"] == eager["recovery_time"]
 
 
 def test_the_app_says_how_the_scan_cuts_the_batch(compose_cfg, tmp_path, monkeypatch, capsys):

@@ -1,23 +1,31 @@
-"""What rnnctl's hand-written kernels for the replay share (rnnctl.sim.nest, rnnctl.sim.rigid).
+"""What rnnctl's hand-written kernels share (rnnctl.sim.nest, .rigid, .solve).
 
-Each is a custom op that writes into buffers its caller allocates, so that inductor's Python
-wrapper calls it between its own kernels with buffers of the step; its CPU implementation calls
+Each is an op that writes into buffers its caller allocates, so that inductor's Python wrapper
+calls it between its own kernels with buffers of the step; its CPU implementation calls
 ``kernel`` of a library built for its configuration (:func:`build`, kept in rnnctl's cache),
 and while rnnctl.sim.replay.Tape records an iteration each call is noted (:class:`recording`,
 :func:`noted`), so that the replay calls the same ``kernel`` from its loop, as it calls
-inductor's kernels.
+inductor's kernels. The compiled scan (rnnctl.sim.scan.HAND_SCAN) calls each kernel through a
+twin op implemented in C++ (:data:`CALL_OPS`, calls.cpp), given the library's path
+(:func:`target`): inductor's C++ loop calls it every step, without Python.
 """
 from __future__ import annotations
 
 import ctypes
 import hashlib
 import threading
+from pathlib import Path
 
 import torch
 
 DTYPES = {torch.float64: "double", torch.float32: "float"}
 
 _hook = None  # (thread id, fn(op, types, path, args)) while a tape records
+
+# The ops' library. Not torch.library.custom_op: its Python wrapper (the schema's checks, the
+# autograd and dispatch layers) cost several times a kernel's own call, and the compiled scan
+# calls each op from its C++ loop in every step (docs/speed.md, fourteenth session).
+_LIBRARY = torch.library.Library("rnnctl", "FRAGMENT")
 
 
 def supported(dtype: torch.dtype, device: torch.device) -> bool:
@@ -35,27 +43,37 @@ def flags() -> tuple[str, ...]:
     return ("-O3", "-ffp-contract=fast", *arch)
 
 
-def build(name: str, source: bytes, defines: tuple[str, ...] = (), n_args: int = 0) -> tuple[str, ctypes.CDLL]:
-    """(path, library) of the C++ ``source`` built with ``defines`` and :func:`flags` as
-    ``rnnctl_<name>_<digest>.so`` in rnnctl's cache (once per source, torch version, flags and
-    definitions; a later process loads the kept file), its ``kernel`` declared as taking
-    ``n_args`` pointers and returning nothing."""
-    from .pool import build_library, cache_dir
+def target(name: str, source: bytes, defines: tuple[str, ...] = ()) -> Path:
+    """Where :func:`build` puts the library of ``source`` and ``defines`` (built or not):
+    ``rnnctl_<name>_<digest>.so`` in rnnctl's cache, the digest of the source, torch's version,
+    :func:`flags` and the definitions."""
+    from .pool import cache_dir
 
     fl = flags()
     digest = hashlib.sha256(source + torch.__version__.encode() + " ".join(fl + defines).encode()).hexdigest()[:16]
-    target = cache_dir() / f"rnnctl_{name}_{digest}.so"
-    if not target.exists():
-        src = target.with_suffix(".cpp")
+    return cache_dir() / f"rnnctl_{name}_{digest}.so"
+
+
+def build(name: str, source: bytes, defines: tuple[str, ...] = (), n_args: int = 0) -> tuple[str, ctypes.CDLL]:
+    """(path, library) of the C++ ``source`` built with ``defines`` and :func:`flags` at
+    :func:`target` (once per source, torch version, flags and definitions; a later process
+    loads the kept file), its ``kernel`` declared as taking ``n_args`` pointers and returning
+    nothing."""
+    from .pool import build_library
+
+    fl = flags()
+    so = target(name, source, defines)
+    if not so.exists():
+        src = so.with_suffix(".cpp")
         src.parent.mkdir(parents=True, exist_ok=True)
         tmp = src.with_name(f"{src.name}.{threading.get_ident()}.tmp")
         tmp.write_bytes(source)
         tmp.replace(src)  # (whole, for another process building the same file)
-        build_library(src, target, with_torch=False, defines=defines, flags=fl)
-    lib = ctypes.CDLL(str(target))
+        build_library(src, so, with_torch=False, defines=defines, flags=fl)
+    lib = ctypes.CDLL(str(so))
     lib.kernel.restype = None
     lib.kernel.argtypes = [ctypes.c_void_p] * n_args
-    return str(target), lib
+    return str(so), lib
 
 
 def in_background(name: str, build, *args) -> None:
@@ -71,13 +89,87 @@ def in_background(name: str, build, *args) -> None:
     threading.Thread(target=run, name=name, daemon=True).start()
 
 
+def define(op: str, schema: str, impl) -> None:
+    """Define the op ``op`` ("rnnctl::name") of ``schema`` (its arguments and result, as
+    torch.library writes them: a written buffer ``Tensor(a!)``, the result ``()``), with
+    ``impl`` its CPU implementation and, for tracing, a fake one that does nothing (the op
+    writes into buffers its caller allocates)."""
+    name = op.split("::", 1)[1]
+    _LIBRARY.define(name + schema)
+    _LIBRARY.impl(name, impl, "CPU")
+    torch.library.register_fake(op, _writes_only, lib=_LIBRARY)
+
+
+def _writes_only(*args, **kwargs) -> None:
+    return None
+
+
+# The ops through which the compiled scan calls the kernels (rnnctl.sim.scan.HAND_SCAN): each
+# kernel's tensors, the path of its library and the element count of each tensor, implemented
+# in C++ (calls.cpp, :func:`calls_library`) because inductor's C++ loop calls them every step.
+# Their schemas are defined here, so that dynamo traces them before calls.cpp is built.
+CALL_OPS = {  # (in calls.cpp's order of its counts: rnnctl_calls_count)
+    "rnnctl::rigid_terms_call": "(Tensor q, Tensor qd, Tensor scale, Tensor(a!) M, Tensor(b!) bias, str library, "
+                                "int[] numels) -> ()",
+    "rnnctl::spd_solve_call": "(Tensor M, Tensor rhs, Tensor(a!) x, str library, int[] numels) -> ()",
+    "rnnctl::sensitivity_nest_call": "(Tensor V, Tensor W, Tensor h, Tensor P1, Tensor P2, Tensor(a!) P, "
+                                     "Tensor(b!) terms, Tensor(c!) S, str library, int[] numels) -> ()",
+}
+CALLS_SOURCE = Path(__file__).with_name("calls.cpp")
+for _op, _schema in CALL_OPS.items():
+    _LIBRARY.define(_op.split("::", 1)[1] + _schema)
+    torch.library.register_fake(_op, _writes_only, lib=_LIBRARY)
+
+_calls_lock = threading.Lock()
+_calls_loaded: str | None = None  # the path of calls.cpp's library, once loaded
+
+
+def calls_supported() -> bool:
+    """Whether this torch has the stable ABI calls.cpp is written against (2.10 and later)."""
+    return tuple(int(x) for x in torch.__version__.split("+")[0].split(".")[:2]) >= (2, 10)
+
+
+def calls_library() -> str:
+    """Build (once per source and torch version, a second or two) and load calls.cpp's library,
+    which registers the CPU implementations of :data:`CALL_OPS`; its path. Raises where it
+    cannot be built or loaded (before torch 2.10: :func:`calls_supported`)."""
+    global _calls_loaded
+    with _calls_lock:
+        if _calls_loaded is None:
+            from .pool import build_library, cache_dir
+
+            source = CALLS_SOURCE.read_bytes()
+            digest = hashlib.sha256(source + torch.__version__.encode()).hexdigest()[:16]
+            path = cache_dir() / f"rnnctl_calls_{digest}.so"
+            if not path.exists():
+                if not calls_supported():
+                    raise RuntimeError(f"calls.cpp needs torch 2.10 or later (its stable ABI), not {torch.__version__}")
+                build_library(CALLS_SOURCE, path, libraries=("torch_cpu", "c10"))
+            torch.ops.load_library(str(path))
+            _calls_loaded = str(path)
+        return _calls_loaded
+
+
+def call_counts() -> dict[str, int]:
+    """How many times each of :data:`CALL_OPS` ran in this process (calls.cpp counts them)."""
+    lib = ctypes.CDLL(calls_library())
+    lib.rnnctl_calls_count.restype = ctypes.c_longlong
+    return {op: int(lib.rnnctl_calls_count(i)) for i, op in enumerate(CALL_OPS)}
+
+
+def numels(*tensors) -> list[int]:
+    """The element counts a _call op checks its tensors against."""
+    return [t.numel() for t in tensors]
+
+
 def check_buffers(op: str, want: dict, like: str, about: str = "") -> None:
     """ValueError naming the first of ``want`` (name -> (tensor, shape)) that is not a
     contiguous CPU float32 or float64 tensor of its shape and the dtype of ``want[like]``;
     ``about``: what the shapes are of, for the message."""
     dtype = want[like][0].dtype
-    for name, (t, shape) in want.items():
-        if tuple(t.shape) != tuple(shape) or not t.is_contiguous() or t.dtype != dtype or not supported(t.dtype, t.device):
+    known = dtype in DTYPES
+    for name, (t, shape) in want.items():  # (in every call of an op: the cheapest checks of a tensor first)
+        if not (known and t.dtype == dtype and t.shape == shape and t.is_cpu and t.is_contiguous()):
             raise ValueError(f"{op}: {name} must be a contiguous CPU float32 or float64 tensor of shape {tuple(shape)} "
                              f"and {like}'s dtype{about}, not {t.dtype} {tuple(t.shape)} "
                              f"(contiguous: {t.is_contiguous()})")

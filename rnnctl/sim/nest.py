@@ -1,5 +1,6 @@
 """The sensitivity recursion's costliest loop nests, written by hand, for the replay's compiled
-iteration (rnnctl.sim.scan.HAND_NEST, on by default; issue 18, docs/speed.md).
+iteration and the compiled scan (rnnctl.sim.scan.HAND_NEST, HAND_SCAN, on by default; issue 18,
+docs/speed.md).
 
 What: the recurrent columns A = [A1 | A2] = V diag(H'(W x)) W[:, 2U:], Q(k) = A1 P(k-1) +
 A2 P(k-2), P(k) = Q(k) + delta h, S = sum_i Q[:, i, :] and the three terms of the conic rate
@@ -11,16 +12,17 @@ output vector at a time, loading the same 2Y vectors of P(k-1) and P(k-2) again 
 Y rows. The hand-written loop loads them once for all rows, which stay in registers, with fused
 multiply-adds (benchmarks/q_nest_probe.cpp sized the gain on the loop alone).
 
-How: a custom op, ``rnnctl::sensitivity_nest``, that writes into buffers its caller allocates,
+How: an op, ``rnnctl::sensitivity_nest``, that writes into buffers its caller allocates,
 so that inductor's Python wrapper calls it between its own kernels with buffers of the step
 (``torch.ops.rnnctl.sensitivity_nest.default(buf..., ...)``). Its CPU implementation calls
 ``kernel`` of a library built from nest.cpp for the dtype, sizes and slope (:func:`library`;
 under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an iteration,
 each call is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel``
-from its loop, exactly as it calls inductor's kernels. Only the replay's iteration takes it (rnnctl.sim.scan: the
-compiled scan and the eager loop trace inductor's form), so the replay still equals its own
-compiled iteration bit for bit, and the eager loop to the tests' tolerances (the sums are
-taken in another order: ulps).
+from its loop, exactly as it calls inductor's kernels. The compiled scan calls the same kernel
+through its C++ op ``rnnctl::sensitivity_nest_call`` (rnnctl.sim.handwritten.CALL_OPS), given
+the library's path (:func:`library_path`); the packages and the eager loop trace inductor's
+form. So the replay still equals its own compiled iteration bit for bit, and both equal the
+eager loop to the tests' tolerances (the sums are taken in another order: ulps).
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ from torch import Tensor
 
 from . import handwritten
 from .handwritten import DTYPES, supported  # noqa: F401  (rnnctl.sim.scan asks nest.supported)
+from .pool import cache_dir
 
 SOURCE = Path(__file__).with_name("nest.cpp")
 OP = "rnnctl::sensitivity_nest"  # (rnnctl.sim.replay.HAND_WRITTEN names it as the wrapper calls it)
@@ -48,13 +51,21 @@ def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, l
     """(path, library) of nest.cpp built for ``dtype``, the sizes and the sigmoid's slope
     ``lam`` (once per source, torch version, ISA and configuration; under a second of the C++
     compiler)."""
-    key = (dtype, batch, n_y, n_hidden, n_u, float(lam))
+    key = (dtype, batch, n_y, n_hidden, n_u, float(lam), cache_dir())  # (as rnnctl.sim.rigid.library)
     with _build_lock:
         if key not in _libs:
-            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}",
-                       f"RNNCTL_U={n_u}", f"RNNCTL_LAM={float(lam).hex()}")
-            _libs[key] = handwritten.build("nest", SOURCE.read_bytes(), defines, len(ARG_TYPES))
+            _libs[key] = handwritten.build("nest", SOURCE.read_bytes(), _defines(*key[:6]), len(ARG_TYPES))
         return _libs[key]
+
+
+def library_path(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> str:
+    """Where :func:`library` puts (or has put) that library, without building it."""
+    return str(handwritten.target("nest", SOURCE.read_bytes(), _defines(dtype, batch, n_y, n_hidden, n_u, lam)))
+
+
+def _defines(dtype, batch, n_y, n_hidden, n_u, lam) -> tuple[str, ...]:
+    return (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_Y={n_y}", f"RNNCTL_H={n_hidden}",
+            f"RNNCTL_U={n_u}", f"RNNCTL_LAM={float(lam).hex()}")
 
 
 def prefetch(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> None:
@@ -76,7 +87,6 @@ def _check(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, t
     return B, Y, H, U
 
 
-@torch.library.custom_op(OP, mutates_args=("P", "terms", "S"))
 def sensitivity_nest(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P: Tensor, terms: Tensor, S: Tensor,
                      lam: float) -> None:
     """Writes P(k) (B, Y, Y H), terms (B, 3) = (||Q||^2, s, ||S||^2) and S (B, Y, H) from V
@@ -91,9 +101,8 @@ def sensitivity_nest(V: Tensor, W: Tensor, h: Tensor, P1: Tensor, P2: Tensor, P:
     lib.kernel(*(t.data_ptr() for t in args))
 
 
-@sensitivity_nest.register_fake
-def _(V, W, h, P1, P2, P, terms, S, lam) -> None:
-    return None
+handwritten.define(OP, "(Tensor V, Tensor W, Tensor h, Tensor P1, Tensor P2, Tensor(a!) P, Tensor(b!) terms, "
+                       "Tensor(c!) S, float lam) -> ()", sensitivity_nest)
 
 
 def sensitivity(view, h: Tensor) -> Tensor:
@@ -103,9 +112,12 @@ def sensitivity(view, h: Tensor) -> Tensor:
     P = torch.empty((B, Y, Y * H), dtype=h.dtype, device=h.device)
     terms = torch.empty((B, 3), dtype=h.dtype, device=h.device)
     S = torch.empty((B, Y, H), dtype=h.dtype, device=h.device)
-    torch.ops.rnnctl.sensitivity_nest(view.V.contiguous(), view.W.contiguous(), h.contiguous(),
-                                      view.dy_dV.reshape(B, Y, Y * H).contiguous(),
-                                      view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), P, terms, S, view.lam)
+    args = (view.V.contiguous(), view.W.contiguous(), h.contiguous(), view.dy_dV.reshape(B, Y, Y * H).contiguous(),
+            view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), P, terms, S)
+    if getattr(view, "nest_library", None) is not None:  # (the compiled scan: rnnctl.sim.handwritten.CALL_OPS)
+        torch.ops.rnnctl.sensitivity_nest_call(*args, view.nest_library, handwritten.numels(*args))
+    else:
+        torch.ops.rnnctl.sensitivity_nest(*args, view.lam)
     view.q_terms = terms
     view.S_hist = torch.cat((S + h.unsqueeze(1), view.S_hist[:, :Y]), dim=1)
     return P.view(B, Y, Y, H)

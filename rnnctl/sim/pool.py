@@ -73,11 +73,12 @@ def _cache_dir_utils_from_file():
 
 
 def build_library(source: Path, target: Path, with_torch: bool = True, defines: tuple[str, ...] = (),
-                  flags: tuple[str, ...] = ()) -> None:
+                  flags: tuple[str, ...] = (), libraries: tuple[str, ...] = ("c10",)) -> None:
     """Build the C++ ``source`` into the shared library ``target`` with inductor's compiler;
-    with_torch: against torch's headers and c10 (the pool), else plain C++ (the replay's loop);
-    defines: preprocessor definitions (``NAME=value``); flags: more compiler flags (after -O2,
-    so an -O3 among them wins)."""
+    with_torch: against torch's headers and ``libraries`` (c10: the pool; torch_cpu too: ops
+    registered with torch's dispatcher), else plain C++ (the replay's loop); defines:
+    preprocessor definitions (``NAME=value``); flags: more compiler flags (after -O2, so an -O3
+    among them wins)."""
     from torch._inductor.cpp_builder import get_cpp_compiler
 
     cmd = [get_cpp_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", *flags, *(f"-D{d}" for d in defines)]
@@ -86,7 +87,8 @@ def build_library(source: Path, target: Path, with_torch: bool = True, defines: 
 
         lib_dir = library_paths()[0]
         cmd += [f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}",
-                *(f"-I{p}" for p in include_paths()), str(source), f"-L{lib_dir}", "-lc10", f"-Wl,-rpath,{lib_dir}"]
+                *(f"-I{p}" for p in include_paths()), str(source), f"-L{lib_dir}",
+                *(f"-l{name}" for name in libraries), f"-Wl,-rpath,{lib_dir}"]
     else:
         cmd.append(str(source))
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """The rigid-body model's M(q) and bias written by hand, for the replay's compiled iteration
-(rnnctl.sim.scan.HAND_RIGID, on by default; issue 18, docs/speed.md).
+and the compiled scan (rnnctl.sim.scan.HAND_RIGID, HAND_SCAN, on by default; issue 18,
+docs/speed.md).
 
 What: rnnctl.robots.rigid_body.RigidBodyModel's ``loop_terms`` (CRBA's M, RNEA's bias), computed
 by ``rigid.cpp`` with the robot's tree and parameters built in as constants.
@@ -8,15 +9,17 @@ Why: traced as broadcasts and sums (so that inductor fuses them and the replay t
 the Panda's two calls of these terms per step (the controller's nominal robot, the plant's true
 one) were about half of the step's graph, and its cold compile was twice the 30 s target.
 
-How: as rnnctl.sim.nest, a custom op, ``rnnctl::rigid_terms``, that writes M and the bias into
+How: as rnnctl.sim.nest, an op, ``rnnctl::rigid_terms``, that writes M and the bias into
 buffers the traced step allocates, and whose CPU implementation calls ``kernel`` of a library
 built for the robot, dtype and batch (:func:`library`; on a background thread while the step
-is traced, :func:`prefetch`), noted while a tape records (rnnctl.sim.handwritten). The loop
-reaches it through :class:`HandWritten`, which :func:`hand_written_loops` puts in place of a
-loop's robots for the replay's iteration alone (rnnctl.sim.scan; it also gives the plant
-rnnctl.sim.solve's solve); eagerly, and in every other compiled path, the model computes its
-own terms. The sums are taken in another order than the model's own (ulps): tests/test_rigid.py
-checks the kernel against the model to 1e-13.
+is traced, :func:`prefetch`), noted while a tape records (rnnctl.sim.handwritten). The compiled
+scan calls the same kernel through ``rnnctl::rigid_terms_call`` (C++, calls.cpp: inductor's C++
+loop calls it every step), given the library's path (:func:`library_path`). The loop reaches
+them through :class:`HandWritten`, which :func:`hand_written_loops` puts in place of a loop's
+robots for the replay's iteration and the compiled scan (rnnctl.sim.scan; it also gives the
+plant rnnctl.sim.solve's solve); eagerly, and in the packages and the compiled step, the model
+computes its own terms. The sums are taken in another order than the model's own (ulps):
+tests/test_rigid.py checks the kernel against the model to 1e-13.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ from ..robots.rigid_body import HINGE, RigidBodyModel
 from . import handwritten
 from . import solve as spd
 from .handwritten import DTYPES, supported
+from .pool import cache_dir
 
 SOURCE = Path(__file__).with_name("rigid.cpp")
 OP = "rnnctl::rigid_terms"  # (rnnctl.sim.replay.HAND_WRITTEN_OPS names it as the graph does)
@@ -100,15 +104,25 @@ def robot_key(model: RigidBodyModel) -> str:
 def library(key: str, dtype: torch.dtype, batch: int) -> tuple[str, ctypes.CDLL]:
     """(path, library) of rigid.cpp built for the robot ``key`` (:func:`robot_key`), the dtype
     and the batch (a second or two of the C++ compiler; kept in rnnctl's cache)."""
-    lib_key = (key, dtype, batch)
+    lib_key = (key, dtype, batch, cache_dir())  # (a library of another cache is not where library_path names)
     with _build_lock:
         if lib_key not in _libs:
-            if key not in _sources:
-                raise ValueError(f"{OP}: no robot {key!r} (rnnctl.sim.rigid.robot_key registers one)")
-            head = (f"#define RNNCTL_T {DTYPES[dtype]}\n#define RNNCTL_B {batch}\n"
-                    f"namespace {{\nusing T = RNNCTL_T;\n{_sources[key][0]}}}\n")
-            _libs[lib_key] = handwritten.build("rigid", head.encode() + SOURCE.read_bytes(), n_args=len(ARG_TYPES))
+            _libs[lib_key] = handwritten.build("rigid", _source(key, dtype, batch), n_args=len(ARG_TYPES))
         return _libs[lib_key]
+
+
+def library_path(key: str, dtype: torch.dtype, batch: int) -> str:
+    """Where :func:`library` puts (or has put) that library, without building it."""
+    return str(handwritten.target("rigid", _source(key, dtype, batch)))
+
+
+def _source(key: str, dtype: torch.dtype, batch: int) -> bytes:
+    """rigid.cpp for the robot ``key``, the dtype and the batch: its constants ahead of its text."""
+    if key not in _sources:
+        raise ValueError(f"{OP}: no robot {key!r} (rnnctl.sim.rigid.robot_key registers one)")
+    head = (f"#define RNNCTL_T {DTYPES[dtype]}\n#define RNNCTL_B {batch}\n"
+            f"namespace {{\nusing T = RNNCTL_T;\n{_sources[key][0]}}}\n")
+    return head.encode() + SOURCE.read_bytes()
 
 
 def prefetch(keys, dtype: torch.dtype, batch: int) -> None:
@@ -123,7 +137,6 @@ def prefetch(keys, dtype: torch.dtype, batch: int) -> None:
 ARG_TYPES = ["const T*"] * 3 + ["T*"] * 2
 
 
-@torch.library.custom_op(OP, mutates_args=("M", "bias"))
 def rigid_terms(q: Tensor, qd: Tensor, scale: Tensor, M: Tensor, bias: Tensor, robot: str) -> None:
     """Writes M (B, n, n) and the bias (B, n) of the robot ``robot`` (:func:`robot_key`) at q,
     qd (B, n), with link scales (B, L) (ones: the robot as it is): rigid.cpp's kernel."""
@@ -140,22 +153,25 @@ def rigid_terms(q: Tensor, qd: Tensor, scale: Tensor, M: Tensor, bias: Tensor, r
     lib.kernel(*(t.data_ptr() for t in args))
 
 
-@rigid_terms.register_fake
-def _(q, qd, scale, M, bias, robot) -> None:
-    return None
+handwritten.define(OP, "(Tensor q, Tensor qd, Tensor scale, Tensor(a!) M, Tensor(b!) bias, str robot) -> ()",
+                   rigid_terms)
 
 
 class HandWritten(RobotModel):
-    """The robot as the replay's iteration computes it: while traced, its ``loop_terms`` are
-    the rigid-body kernel's (``terms``, a RigidBodyModel only) and its ``solve`` the Cholesky
-    kernel's (``solve``, rnnctl.sim.solve); eagerly, and for everything else, the model's own.
-    Only the replay's iteration gets one (:func:`hand_written_loops`)."""
+    """The robot as the replay's iteration and the compiled scan compute it: while traced, its
+    ``loop_terms`` are the rigid-body kernel's (``terms``, a RigidBodyModel only) and its
+    ``solve`` the Cholesky kernel's (``solve``, rnnctl.sim.solve), called through the ops the
+    replay records (rnnctl::rigid_terms, ...) or, ``calls``, through their C++ "_call" ops
+    (rnnctl.sim.handwritten.CALL_OPS: inductor's C++ loop calls them); eagerly, and for
+    everything else, the model's own (:func:`hand_written_loops`)."""
 
-    def __init__(self, model: RobotModel, terms: bool = True, solve: bool = True):
+    def __init__(self, model: RobotModel, terms: bool = True, solve: bool = True, calls: bool = False):
         self.model = model
         self.n, self.joint_names, self.link_names, self.name = model.n, model.joint_names, model.link_names, model.name
         self.key = robot_key(model) if terms and isinstance(model, RigidBodyModel) else None
         self.hand_solve = bool(solve) and type(model).solve is RobotModel.solve  # (a model's own solve is its own)
+        self.calls = bool(calls)
+        self.libraries: dict[str, str] = {}  # with calls: "terms", "solve" -> the library the op loads (at_batch)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -166,7 +182,7 @@ class HandWritten(RobotModel):
         return self.model.device
 
     def to(self, dtype=None, device=None) -> "HandWritten":
-        return HandWritten(self.model.to(dtype, device), self.key is not None, self.hand_solve)
+        return HandWritten(self.model.to(dtype, device), self.key is not None, self.hand_solve, self.calls)
 
     def terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
         return self.model.terms(q, qd, link_scale)
@@ -184,45 +200,74 @@ class HandWritten(RobotModel):
             scale = link_scale.to(q.dtype).expand(B, self.n_links).contiguous()
         M = torch.empty((B, n, n), dtype=q.dtype, device=q.device)
         bias = torch.empty((B, n), dtype=q.dtype, device=q.device)
-        torch.ops.rnnctl.rigid_terms(q.contiguous(), qd.expand(B, n).contiguous(), scale, M, bias, self.key)
+        args = (q.contiguous(), qd.expand(B, n).contiguous(), scale, M, bias)
+        if self.calls:
+            torch.ops.rnnctl.rigid_terms_call(*args, self.libraries["terms"], handwritten.numels(*args))
+        else:
+            torch.ops.rnnctl.rigid_terms(*args, self.key)
         return M, (bias,)
 
     def solve(self, M: Tensor, rhs: Tensor) -> Tensor:
         if not (self.hand_solve and self._traced(rhs)):
             return self.model.solve(M, rhs)
-        return spd.solve(M, rhs)
+        return spd.solve(M, rhs, self.libraries.get("solve") if self.calls else None)
+
+    def at_batch(self, batch: int) -> None:
+        """Name the libraries of this batch for the _call ops (their paths: computed here, not
+        while traced), without building them (:meth:`build`)."""
+        if self.key is not None:
+            self.libraries["terms"] = library_path(self.key, self.dtype, batch)
+        if self.hand_solve:
+            self.libraries["solve"] = spd.library_path(self.dtype, batch, self.n)
+
+    def build(self, batch: int) -> None:
+        """Build (or wait for) the libraries this robot's traced terms and solve call for a
+        batch: before the first call of a program that calls them through the _call ops,
+        which load a library, not build it."""
+        if self.key is not None:
+            library(self.key, self.dtype, batch)
+        if self.hand_solve:
+            spd.library(self.dtype, batch, self.n)
 
 
-def hand_written_loops(loops: list, terms: bool = True, solve: bool = True) -> list:
+def hand_written_loops(loops: list, terms: bool = True, solve: bool = True, nest: bool = False,
+                       calls: bool = False) -> list:
     """Shallow copies of the ClosedLoops (a batch's chunks: rnnctl.sim.scan) whose robots (the
     true one, the controller's nominal one) are :class:`HandWritten` (``terms``: a rigid-body
     model's M and bias; ``solve``: the plant's solve), one wrapper for each model the loops
     share, their libraries building on a background thread (for the first loop's batch: a
-    batch's chunks are of one size); the loops themselves where neither applies (no CPU float
-    dtype, or both off)."""
-    if not loops or not (terms or solve) or not supported(loops[0].model.dtype, loops[0].model.device):
+    batch's chunks are of one size), and whose ``hand_nest`` says whether the scan's body
+    computes the network's sensitivity by rnnctl.sim.nest (``nest``); ``calls``: through the
+    kernels' C++ "_call" ops (``hand_calls``: the compiled scan's), not the ops the replay
+    records. The loops themselves where none applies (no CPU float dtype, or all off)."""
+    if not loops or not (terms or solve or nest) or not supported(loops[0].model.dtype, loops[0].model.device):
         return list(loops)
     made: dict[int, HandWritten] = {}
 
     def hand(model):
         if id(model) not in made:
-            made[id(model)] = HandWritten(model, terms, solve)
+            made[id(model)] = HandWritten(model, terms, solve, calls)
         return made[id(model)]
 
     out = []
     for loop in loops:
         copied = copy.copy(loop)
-        copied.base = hand(loop.base)
-        copied.controller = copy.copy(loop.controller)
-        copied.controller.model = hand(loop.controller.model)
+        copied.hand_nest, copied.hand_calls = bool(nest), bool(calls)
+        if terms or solve:
+            copied.base = hand(loop.base)
+            copied.controller = copy.copy(loop.controller)
+            copied.controller.model = hand(loop.controller.model)
         out.append(copied)
     first = loops[0]
+    if calls:
+        for m in made.values():
+            m.at_batch(first.batch)
     prefetch([m.key for m in made.values() if m.key is not None], first.model.dtype, first.batch)
     if solve:
         spd.prefetch(first.model.dtype, first.batch, first.n)
     return out
 
 
-def hand_written_loop(loop, terms: bool = True, solve: bool = True):
+def hand_written_loop(loop, terms: bool = True, solve: bool = True, nest: bool = False):
     """:func:`hand_written_loops` of one loop."""
-    return hand_written_loops([loop], terms, solve)[0]
+    return hand_written_loops([loop], terms, solve, nest)[0]

@@ -70,7 +70,7 @@ from torch import Tensor
 
 from .. import ops
 from ..control.compensator import RNNCompensator
-from . import nest, rigid, strides
+from . import handwritten, nest, rigid, strides
 from .compiled import (_UNSENSED_ALIASES, BUILD_OPTIONS, _fresh_function, _traceable, first_line, inductor_options,
                        pack_state, parallel_cpp_build, prefetch_vec_isa, unpack_state)
 from .kept import HeldPrograms
@@ -184,19 +184,25 @@ _CompensatorView._hidden_input = _hidden_input
 # The replay's iteration computes the sensitivity recursion's costliest nests (the recurrent
 # columns A, Q, P(k), S and the rate's terms; Eq. 20) by rnnctl's hand-written kernel
 # (rnnctl.sim.nest), not inductor's loops (the A/B pairs: docs/speed.md, tenth session). The
-# compiled scan, the packages and the eager loop keep inductor's form. A switch for A/B
-# measurements (the replay's kept tapes are keyed by it, as by every plain module value:
-# rnnctl.sim.package.module_values).
+# packages and the eager loop keep inductor's form; the compiled scan takes the kernels where
+# HAND_SCAN says so. A switch for A/B measurements (the replay's kept tapes and the kept
+# programs are keyed by it, as by every plain module value: rnnctl.sim.package.module_values).
 HAND_NEST = True
 # And the rigid-body model's M and bias (the Panda's, any MJCF robot's: RigidBodyModel) by
 # rnnctl.sim.rigid's kernel, not its broadcasts and sums, which were half of the Panda's step's
-# graph and so of its cold compile (docs/speed.md, eleventh session). The replay's iteration
-# alone, as HAND_NEST; a switch for A/B measurements.
+# graph and so of its cold compile (docs/speed.md, eleventh session). As HAND_NEST; a switch
+# for A/B measurements.
 HAND_RIGID = True
 # And the plant's solve M^-1 rhs (Eq. 11; any robot) by rnnctl.sim.solve's kernel, not the
-# unrolled Cholesky factorization and solves (two fifths of the biped's traced step). The
-# replay's iteration alone, as HAND_NEST; a switch for A/B measurements.
+# unrolled Cholesky factorization and solves (two fifths of the biped's traced step). As
+# HAND_NEST; a switch for A/B measurements.
 HAND_SOLVE = True
+# The compiled scan (not replayed: sim.scan_replay=false, or a step with a library product)
+# takes the same kernels as the replay's iteration (each as its switch above says), called by
+# inductor's C++ loop through the dispatcher: inductor then compiles half the Panda's graph,
+# whose cold compile was over the 30 s target (docs/speed.md, fourteenth session). A switch
+# for A/B measurements.
+HAND_SCAN = True
 
 
 def _sensitivity_fused(self, h: Tensor) -> Tensor:
@@ -271,7 +277,7 @@ def _view(consts: _Constants, names: tuple[str, ...], tensors: tuple[Tensor, ...
     v._pending = False
     v.pending = torch.zeros((), dtype=torch.bool, device=tensors[0].device)
     v._P_spare = None  # the fused recursion (the traced one) does not use it
-    v.hand_nest = False
+    v.hand_nest, v.nest_library = False, None
     return v
 
 
@@ -540,8 +546,9 @@ class ScanBlock:
                 s = unpack(state_t)
                 sums = state_t[n_loop:]  # the metrics' (with metrics)
                 view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
-                if view is not None:
-                    view.hand_nest = passthrough and HAND_NEST  # (the replay's iteration)
+                if view is not None:  # (the replay's iteration's and the compiled scan's: rigid.hand_written_loops)
+                    view.hand_nest = getattr(loop, "hand_nest", False)
+                    view.nest_library = getattr(loop, "nest_library", None)
                 outs = []
                 for j in range(U):
                     s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
@@ -580,6 +587,7 @@ class ScanBlock:
         self._run_iteration = stepped(True)
         self._run = _fresh_function(run)  # (the package exports it as it is)
         self._compiled = None  # torch.compile's program of run (made or shared at its first use: _fn)
+        self._kernels_built = False  # (_kernels_ready)
         # (the batch, its chunks, the robot and the dtype only sort out what dynamo's guards would refuse)
         # (with _options, made at first use: inductor_options imports inductor, which a replay
         # from a kept tape does without)
@@ -636,7 +644,8 @@ class ScanBlock:
         """What a program this block's configuration compiled is shared by (SHARED_PROGRAMS)."""
         loop = self.loop
         return (*self._share_parts, repr(sorted(self._options.items())), str(loop.model.device),
-                str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk, len(self._parts))
+                str(loop.model.dtype), type(loop.model).__name__, loop.n, loop.batch, self.chunk, len(self._parts),
+                HAND_SCAN, HAND_NEST, HAND_RIGID, HAND_SOLVE)
 
     def _settings(self) -> list[str]:
         """The block's own settings, as a stored program's key holds them (rnnctl.sim.package)."""
@@ -739,16 +748,9 @@ class ScanBlock:
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
         try:
-            # The chunks' loops as the iteration traces them, their robots computed by
-            # rnnctl.sim.rigid's and .solve's kernels. Those kernels' libraries and the nest's
-            # start building here on other threads, as the replay's loop library does: their
-            # compilers run while dynamo traces.
-            loops = rigid.hand_written_loops([p[1] for p in self._parts], HAND_RIGID, HAND_SOLVE)
+            loops = self._hand_written_loops()  # (the kernels' libraries building meanwhile)
             robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
             one = (loops[0],) + one[1:]
-            comp = self.loop.compensator
-            if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
-                nest.prefetch(comp.V.dtype, loops[0].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam)
             key = ("replay", HAND_NEST, HAND_RIGID, HAND_SOLVE, robots) + self._share_key + (torch.get_num_threads(),)
             program, self.shared = _shared_program(key, lambda: torch.compile(
                 _fresh_function(self._run_iteration), fullgraph=True, dynamic=False,
@@ -788,6 +790,62 @@ class ScanBlock:
                 warn(f"sim.scan_replay: the tape is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
         return want
 
+    def _hand_written_loops(self, calls: bool = False) -> list:
+        """The chunks' loops as the replay's iteration and the compiled scan trace them: their
+        robots computed by rnnctl.sim.rigid's and .solve's kernels and the network's
+        sensitivity by .nest's (HAND_RIGID, HAND_SOLVE, HAND_NEST; rigid.hand_written_loops;
+        ``calls``: through the kernels' C++ ops, the compiled scan's). The kernels' libraries
+        start building here on other threads, as the replay's loop library does: their
+        compilers run while dynamo traces."""
+        loops = rigid.hand_written_loops([p[1] for p in self._parts], HAND_RIGID, HAND_SOLVE, HAND_NEST, calls)
+        sizes = self._nest_sizes()
+        if sizes is not None:
+            nest.prefetch(*sizes)
+        if calls:
+            handwritten.in_background("rnnctl-calls-build", handwritten.calls_library)
+            library = nest.library_path(*sizes) if sizes is not None else None
+            for loop in loops:  # (the library the nest's op loads: named here, not while traced; on the copies)
+                if getattr(loop, "hand_nest", False):
+                    loop.nest_library = library
+        return loops
+
+    def _nest_sizes(self) -> tuple | None:
+        """nest.library's arguments for this block's network (None: no hand-written nest)."""
+        comp = self.loop.compensator
+        if HAND_NEST and comp is not None and not comp.truncate and nest.supported(comp.V.dtype, comp.V.device):
+            return comp.V.dtype, self._parts[0][1].batch, comp.n_y, comp.n_hidden, comp.n_u, comp.lam
+        return None
+
+    @functools.cached_property
+    def _scan_loops(self) -> list:
+        """The chunks' loops as the compiled scan traces them (HAND_SCAN: the hand-written
+        kernels', called through their C++ ops, :meth:`_hand_written_loops`; else the chunks'
+        own)."""
+        if HAND_SCAN and self.loop.model.device.type == "cpu" and handwritten.calls_supported():
+            return self._hand_written_loops(calls=True)
+        return [p[1] for p in self._parts]
+
+    def _kernels_ready(self) -> None:
+        """Build (or wait for) what the compiled scan's C++ ops load (calls.cpp's library and
+        each kernel's, rnnctl.sim.handwritten) before the program's first call; after its
+        compile where the two are apart (the kept program's), so that the builds overlap the
+        trace."""
+        loop = self._scan_loops[0]
+        if self._kernels_built or not getattr(loop, "hand_calls", False):
+            return
+        try:
+            handwritten.calls_library()
+            for model in {id(m): m for m in (loop.base, loop.controller.model)}.values():
+                if isinstance(model, rigid.HandWritten):
+                    model.build(loop.batch)
+            if loop.hand_nest and self._nest_sizes() is not None:
+                nest.library(*self._nest_sizes())
+        except Exception as exc:
+            raise RuntimeError(f"the compiled scan's hand-written kernels cannot be built ({type(exc).__name__}: "
+                               f"{first_line(exc)}); rnnctl.sim.scan.HAND_SCAN = False compiles the scan without "
+                               f"them") from exc
+        self._kernels_built = True
+
     def _open_kept(self, block_args: tuple):
         """Load the compiled scan kept on disk for this configuration (rnnctl.sim.kept), check
         chunk 0's first steps against the eager body's (rnnctl.sim.package.check_excess), or
@@ -816,7 +874,8 @@ class ScanBlock:
         if conf.key is None:
             return None
         self._before_compiling()  # (loading may build inductor's C++ where its cache lacks it)
-        _, sub, _, consts = self._parts[0]
+        _, plain_sub, _, consts = self._parts[0]
+        sub = self._scan_loops[0]
         args = self._chunk_args(0, block_args)
         program, path = kept.PROGRAMS.take(conf.key), kept.path_of(conf.key)
         how = "held" if program is not None else None
@@ -826,12 +885,13 @@ class ScanBlock:
         if program is None and path.exists():
             try:
                 loaded = kept.load(path, self._options)
+                self._kernels_ready()
                 out = loaded(sub, consts, *args)  # (its guards refusing this first block: a failed file)
                 # the eager body over the steps the check compares, not the block (the Panda's
                 # eager step costs milliseconds)
                 n = -(-CHECK_STEPS // self.unroll)
                 with torch.no_grad(), ops.traced_forms():
-                    want = self._run_eager(sub, consts, *args[:3], args[3][:n].clone(), args[4][:n].clone())
+                    want = self._run_eager(plain_sub, consts, *args[:3], args[3][:n].clone(), args[4][:n].clone())
                 excess = check_excess(out, want)
                 if excess is not None:
                     raise RuntimeError(f"missed the eager scan by {excess:.3g} past its tolerance")
@@ -854,6 +914,7 @@ class ScanBlock:
                      f"compiling it with torch.compile")
                 return None
             program = kept.Guarded(compiled_ahead, plain)
+            self._kernels_ready()
             try:
                 kept.store(compiled_ahead, path, conf.lines)
                 how = "stored"
@@ -862,6 +923,7 @@ class ScanBlock:
                 how = "compiled"
             kept.PROGRAMS.keep(conf.key, program)
         self._compiled, self.kept = program, how
+        self._kernels_ready()  # (a held program: built in this process already)
         return program(sub, consts, *args)
 
     def _before_compiling(self) -> None:
@@ -1002,13 +1064,13 @@ class ScanBlock:
         comp_t = block_args[1]
 
         def part(i: int):
-            _, sub, _, consts = self._parts[i]
+            consts = self._parts[i][3]
             args = self._chunk_args(i, block_args)
             if self._replays:
                 return self._replays[i](args)
             if self._program is not None:
                 return self._program(*args, self.package.current(i))
-            return self._fn(sub, consts, *args)
+            return self._fn(self._scan_loops[i], consts, *args)
 
         t0 = time.perf_counter()
         with warnings.catch_warnings(), pooled_buffers(SCAN_POOL and loop.model.device.type == "cpu"):
@@ -1027,6 +1089,7 @@ class ScanBlock:
                 from torch._dynamo.utils import counters
 
                 graphs = counters["stats"]["unique_graphs"]
+                self._kernels_ready()  # (torch.compile's first call compiles and runs: before it)
                 with parallel_cpp_build():
                     first = [part(0)]
                 if self.shared and counters["stats"]["unique_graphs"] != graphs:

@@ -1,5 +1,6 @@
 """The plant's solve x = M^-1 rhs (Eq. 11) written by hand, for the replay's compiled iteration
-(rnnctl.sim.scan.HAND_SOLVE, on by default; issue 18, docs/speed.md).
+and the compiled scan (rnnctl.sim.scan.HAND_SOLVE, HAND_SCAN, on by default; issue 18,
+docs/speed.md).
 
 What: rnnctl.ops.solve_spd's traced form (the Cholesky factorization and the two triangular
 solves, unrolled), computed by ``solve.cpp`` in the same order of operations, a vector's lanes
@@ -9,12 +10,14 @@ Why: unrolled, the solves were about two fifths of the biped's traced step (212 
 the Panda's 302 of 1,050), and so of its cold compile, and inductor ran them one rollout at a
 time.
 
-How: as rnnctl.sim.nest, a custom op, ``rnnctl::spd_solve``, that writes x into a buffer the
-traced step allocates; its CPU implementation calls ``kernel`` of a library built per dtype,
-batch and size (:func:`library`, :func:`prefetch`), noted while a tape records
-(rnnctl.sim.handwritten). The plant reaches it through ``RobotModel.solve`` of the replay's
-robot (rnnctl.sim.rigid.HandWritten); eagerly, and in every other compiled path, the solve is
-rnnctl.ops.solve_spd. tests/test_solve.py checks the kernel against LAPACK.
+How: as rnnctl.sim.nest, an op, ``rnnctl::spd_solve``, that writes x into a buffer the traced
+step allocates; its CPU implementation calls ``kernel`` of a library built per dtype, batch
+and size (:func:`library`, :func:`prefetch`), noted while a tape records
+(rnnctl.sim.handwritten); the compiled scan calls the same kernel through its C++ op
+``rnnctl::spd_solve_call`` (:func:`solve`'s ``library``). The plant reaches them through
+``RobotModel.solve`` of the replay's and the compiled scan's robot
+(rnnctl.sim.rigid.HandWritten); eagerly, and in the packages and the compiled step, the solve
+is rnnctl.ops.solve_spd. tests/test_solve.py checks the kernel against LAPACK.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from torch import Tensor
 
 from . import handwritten
 from .handwritten import DTYPES
+from .pool import cache_dir
 
 SOURCE = Path(__file__).with_name("solve.cpp")
 OP = "rnnctl::spd_solve"  # (rnnctl.sim.replay.HAND_WRITTEN_OPS names it as the graph does)
@@ -41,12 +45,20 @@ _libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
 def library(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ctypes.CDLL]:
     """(path, library) of solve.cpp built for the dtype, the batch and the size n (under a
     second of the C++ compiler; kept in rnnctl's cache)."""
-    key = (dtype, batch, n)
+    key = (dtype, batch, n, cache_dir())  # (a library of another cache is not where library_path names)
     with _build_lock:
         if key not in _libs:
-            defines = (f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_N={n}")
-            _libs[key] = handwritten.build("solve", SOURCE.read_bytes(), defines, len(ARG_TYPES))
+            _libs[key] = handwritten.build("solve", SOURCE.read_bytes(), _defines(dtype, batch, n), len(ARG_TYPES))
         return _libs[key]
+
+
+def library_path(dtype: torch.dtype, batch: int, n: int) -> str:
+    """Where :func:`library` puts (or has put) that library, without building it."""
+    return str(handwritten.target("solve", SOURCE.read_bytes(), _defines(dtype, batch, n)))
+
+
+def _defines(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ...]:
+    return f"RNNCTL_T={DTYPES[dtype]}", f"RNNCTL_B={batch}", f"RNNCTL_N={n}"
 
 
 def prefetch(dtype: torch.dtype, batch: int, n: int) -> None:
@@ -54,7 +66,6 @@ def prefetch(dtype: torch.dtype, batch: int, n: int) -> None:
     handwritten.in_background("rnnctl-solve-build", library, dtype, batch, n)
 
 
-@torch.library.custom_op(OP, mutates_args=("x",))
 def spd_solve(M: Tensor, rhs: Tensor, x: Tensor) -> None:
     """Writes x (B, n) = M^-1 rhs for M (B, n, n) (its lower triangle) and rhs (B, n):
     solve.cpp's kernel (NaN or inf in a rollout's row where its M is not positive definite)."""
@@ -66,13 +77,17 @@ def spd_solve(M: Tensor, rhs: Tensor, x: Tensor) -> None:
     lib.kernel(*(t.data_ptr() for t in args))
 
 
-@spd_solve.register_fake
-def _(M, rhs, x) -> None:
-    return None
+handwritten.define(OP, "(Tensor M, Tensor rhs, Tensor(a!) x) -> ()", spd_solve)
 
 
-def solve(M: Tensor, rhs: Tensor) -> Tensor:
-    """x = M^-1 rhs through the op (traced: a buffer of the step, written by the kernel)."""
+def solve(M: Tensor, rhs: Tensor, library: str | None = None) -> Tensor:
+    """x = M^-1 rhs through the op (traced: a buffer of the step, written by the kernel), or
+    through its C++ op rnnctl::spd_solve_call (rnnctl.sim.handwritten.CALL_OPS) loading
+    ``library`` (:func:`library_path` of the arguments' configuration)."""
     x = torch.empty(rhs.shape, dtype=rhs.dtype, device=rhs.device)
-    torch.ops.rnnctl.spd_solve(M.contiguous(), rhs.contiguous(), x)
+    args = (M.contiguous(), rhs.contiguous(), x)
+    if library is not None:
+        torch.ops.rnnctl.spd_solve_call(*args, library, handwritten.numels(*args))
+    else:
+        torch.ops.rnnctl.spd_solve(*args)
     return x
