@@ -105,15 +105,14 @@ def _writes_only(*args, **kwargs) -> None:
 
 
 # The ops through which the compiled scan calls the kernels (rnnctl.sim.scan.HAND_SCAN): each
-# kernel's tensors, the path of its library and the element count of each tensor, implemented
-# in C++ (calls.cpp, :func:`calls_library`) because inductor's C++ loop calls them every step.
-# Their schemas are defined here, so that dynamo traces them before calls.cpp is built.
+# kernel's tensors and the kernel's id (:func:`register_kernel`), implemented in C++ (calls.cpp,
+# :func:`calls_library`) because inductor's C++ loop calls them every step. Their schemas are
+# defined here, so that dynamo traces them before calls.cpp is built.
 CALL_OPS = {  # (in calls.cpp's order of its counts: rnnctl_calls_count)
-    "rnnctl::rigid_terms_call": "(Tensor q, Tensor qd, Tensor scale, Tensor(a!) M, Tensor(b!) bias, str library, "
-                                "int[] numels) -> ()",
-    "rnnctl::spd_solve_call": "(Tensor M, Tensor rhs, Tensor(a!) x, str library, int[] numels) -> ()",
+    "rnnctl::rigid_terms_call": "(Tensor q, Tensor qd, Tensor scale, Tensor(a!) M, Tensor(b!) bias, int kernel) -> ()",
+    "rnnctl::spd_solve_call": "(Tensor M, Tensor rhs, Tensor(a!) x, int kernel) -> ()",
     "rnnctl::sensitivity_nest_call": "(Tensor V, Tensor W, Tensor h, Tensor P1, Tensor P2, Tensor(a!) P, "
-                                     "Tensor(b!) terms, Tensor(c!) S, str library, int[] numels) -> ()",
+                                     "Tensor(b!) terms, Tensor(c!) S, int kernel) -> ()",
 }
 CALLS_SOURCE = Path(__file__).with_name("calls.cpp")
 for _op, _schema in CALL_OPS.items():
@@ -157,9 +156,29 @@ def call_counts() -> dict[str, int]:
     return {op: int(lib.rnnctl_calls_count(i)) for i, op in enumerate(CALL_OPS)}
 
 
-def numels(*tensors) -> list[int]:
-    """The element counts a _call op checks its tensors against."""
-    return [t.numel() for t in tensors]
+def kernel_id(name: str, source: bytes, defines: tuple[str, ...] = ()) -> int:
+    """The id by which a _call op names the kernel of ``source`` and ``defines`` (:func:`build`'s
+    arguments): a digest of them and torch's version, the same in every process, so that a
+    program kept on disk names the same kernel; not of :func:`flags`, which ask inductor to
+    probe the machine's ISA (seconds, in a cold cache) and the trace must not wait for."""
+    digest = hashlib.sha256(name.encode() + b"\0" + source + torch.__version__.encode() + " ".join(defines).encode())
+    return int(digest.hexdigest()[:15], 16)
+
+
+def register_kernel(path: str, kernel: int, numels) -> None:
+    """Load the library at ``path`` (built: :func:`build`'s) into calls.cpp's table as ``kernel``
+    (:func:`kernel_id` of its configuration), its tensors of ``numels`` elements each (what a
+    call's tensors are checked against). Raises where it cannot be loaded, or where ``kernel``
+    was registered with other counts."""
+    lib = ctypes.CDLL(calls_library())
+    counts = list(numels)
+    err = ctypes.create_string_buffer(512)
+    done = lib.rnnctl_calls_register(ctypes.c_longlong(kernel), path.encode(), (ctypes.c_longlong * len(counts))(*counts),
+                                     len(counts), err, len(err))
+    if done == -2:
+        raise RuntimeError(f"rnnctl: kernel {kernel} was registered with other sizes than {counts} ({path})")
+    if done != 0:
+        raise RuntimeError(f"rnnctl: cannot load the kernel library {path}: {err.value.decode(errors='replace')}")
 
 
 def check_buffers(op: str, want: dict, like: str, about: str = "") -> None:

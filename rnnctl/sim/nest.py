@@ -20,7 +20,7 @@ under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an
 each call is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel``
 from its loop, exactly as it calls inductor's kernels. The compiled scan calls the same kernel
 through its C++ op ``rnnctl::sensitivity_nest_call`` (rnnctl.sim.handwritten.CALL_OPS), given
-the library's path (:func:`library_path`); the packages and the eager loop trace inductor's
+the kernel's id (:func:`kernel_id`); the packages and the eager loop trace inductor's
 form. So the replay still equals its own compiled iteration bit for bit, and both equal the
 eager loop to the tests' tolerances (the sums are taken in another order: ulps).
 """
@@ -58,9 +58,15 @@ def library(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, l
         return _libs[key]
 
 
-def library_path(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> str:
-    """Where :func:`library` puts (or has put) that library, without building it."""
-    return str(handwritten.target("nest", SOURCE.read_bytes(), _defines(dtype, batch, n_y, n_hidden, n_u, lam)))
+def kernel_id(dtype: torch.dtype, batch: int, n_y: int, n_hidden: int, n_u: int, lam: float) -> int:
+    """The id of :func:`library`'s kernel for the _call op (rnnctl.sim.handwritten.kernel_id)."""
+    return handwritten.kernel_id("nest", SOURCE.read_bytes(), _defines(dtype, batch, n_y, n_hidden, n_u, lam))
+
+
+def numels(batch: int, n_y: int, n_hidden: int, n_u: int) -> tuple[int, ...]:
+    """The element counts of the kernel's tensors (V, W, h, P1, P2, P, terms, S)."""
+    B, Y, H, U = batch, n_y, n_hidden, n_u
+    return B * Y * H, B * H * (2 * U + 2 * Y), B * H, B * Y * Y * H, B * Y * Y * H, B * Y * Y * H, B * 3, B * Y * H
 
 
 def _defines(dtype, batch, n_y, n_hidden, n_u, lam) -> tuple[str, ...]:
@@ -114,8 +120,8 @@ def sensitivity(view, h: Tensor) -> Tensor:
     S = torch.empty((B, Y, H), dtype=h.dtype, device=h.device)
     args = (view.V.contiguous(), view.W.contiguous(), h.contiguous(), view.dy_dV.reshape(B, Y, Y * H).contiguous(),
             view.dy_dV_prev.reshape(B, Y, Y * H).contiguous(), P, terms, S)
-    if getattr(view, "nest_library", None) is not None:  # (the compiled scan: rnnctl.sim.handwritten.CALL_OPS)
-        torch.ops.rnnctl.sensitivity_nest_call(*args, view.nest_library, handwritten.numels(*args))
+    if getattr(view, "nest_kernel", None) is not None:  # (the compiled scan: rnnctl.sim.handwritten.CALL_OPS)
+        torch.ops.rnnctl.sensitivity_nest_call(*args, view.nest_kernel)
     else:
         torch.ops.rnnctl.sensitivity_nest(*args, view.lam)
     view.q_terms = terms

@@ -14,7 +14,7 @@ buffers the traced step allocates, and whose CPU implementation calls ``kernel``
 built for the robot, dtype and batch (:func:`library`; on a background thread while the step
 is traced, :func:`prefetch`), noted while a tape records (rnnctl.sim.handwritten). The compiled
 scan calls the same kernel through ``rnnctl::rigid_terms_call`` (C++, calls.cpp: inductor's C++
-loop calls it every step), given the library's path (:func:`library_path`). The loop reaches
+loop calls it every step), given the kernel's id (:func:`kernel_id`). The loop reaches
 them through :class:`HandWritten`, which :func:`hand_written_loops` puts in place of a loop's
 robots for the replay's iteration and the compiled scan (rnnctl.sim.scan; it also gives the
 plant rnnctl.sim.solve's solve); eagerly, and in the packages and the compiled step, the model
@@ -104,16 +104,16 @@ def robot_key(model: RigidBodyModel) -> str:
 def library(key: str, dtype: torch.dtype, batch: int) -> tuple[str, ctypes.CDLL]:
     """(path, library) of rigid.cpp built for the robot ``key`` (:func:`robot_key`), the dtype
     and the batch (a second or two of the C++ compiler; kept in rnnctl's cache)."""
-    lib_key = (key, dtype, batch, cache_dir())  # (a library of another cache is not where library_path names)
+    lib_key = (key, dtype, batch, cache_dir())  # (a library in another cache may be gone: tests' caches)
     with _build_lock:
         if lib_key not in _libs:
             _libs[lib_key] = handwritten.build("rigid", _source(key, dtype, batch), n_args=len(ARG_TYPES))
         return _libs[lib_key]
 
 
-def library_path(key: str, dtype: torch.dtype, batch: int) -> str:
-    """Where :func:`library` puts (or has put) that library, without building it."""
-    return str(handwritten.target("rigid", _source(key, dtype, batch)))
+def kernel_id(key: str, dtype: torch.dtype, batch: int) -> int:
+    """The id of :func:`library`'s kernel for the _call op (rnnctl.sim.handwritten.kernel_id)."""
+    return handwritten.kernel_id("rigid", _source(key, dtype, batch))
 
 
 def _source(key: str, dtype: torch.dtype, batch: int) -> bytes:
@@ -171,7 +171,9 @@ class HandWritten(RobotModel):
         self.key = robot_key(model) if terms and isinstance(model, RigidBodyModel) else None
         self.hand_solve = bool(solve) and type(model).solve is RobotModel.solve  # (a model's own solve is its own)
         self.calls = bool(calls)
-        self.libraries: dict[str, str] = {}  # with calls: "terms", "solve" -> the library the op loads (at_batch)
+        # with calls: "terms", "solve" -> (kernel id, element counts) of the _call ops (at_batch)
+        self.kernels: dict[str, tuple[int, tuple[int, ...]]] = {}
+        self.batch: int | None = None  # (at_batch's)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -202,7 +204,7 @@ class HandWritten(RobotModel):
         bias = torch.empty((B, n), dtype=q.dtype, device=q.device)
         args = (q.contiguous(), qd.expand(B, n).contiguous(), scale, M, bias)
         if self.calls:
-            torch.ops.rnnctl.rigid_terms_call(*args, self.libraries["terms"], handwritten.numels(*args))
+            torch.ops.rnnctl.rigid_terms_call(*args, self.kernels["terms"][0])
         else:
             torch.ops.rnnctl.rigid_terms(*args, self.key)
         return M, (bias,)
@@ -210,24 +212,26 @@ class HandWritten(RobotModel):
     def solve(self, M: Tensor, rhs: Tensor) -> Tensor:
         if not (self.hand_solve and self._traced(rhs)):
             return self.model.solve(M, rhs)
-        return spd.solve(M, rhs, self.libraries.get("solve") if self.calls else None)
+        return spd.solve(M, rhs, self.kernels["solve"][0] if self.calls else None)
 
     def at_batch(self, batch: int) -> None:
-        """Name the libraries of this batch for the _call ops (their paths: computed here, not
-        while traced), without building them (:meth:`build`)."""
+        """Name the kernels of this batch for the _call ops (their ids: computed here, not while
+        traced), without building them (:meth:`build`)."""
+        B, n, L = batch, self.n, self.n_links
+        self.batch, self.kernels = B, {}
         if self.key is not None:
-            self.libraries["terms"] = library_path(self.key, self.dtype, batch)
+            self.kernels["terms"] = (kernel_id(self.key, self.dtype, B), (B * n, B * n, B * L, B * n * n, B * n))
         if self.hand_solve:
-            self.libraries["solve"] = spd.library_path(self.dtype, batch, self.n)
+            self.kernels["solve"] = (spd.kernel_id(self.dtype, B, n), (B * n * n, B * n, B * n))
 
-    def build(self, batch: int) -> None:
-        """Build (or wait for) the libraries this robot's traced terms and solve call for a
-        batch: before the first call of a program that calls them through the _call ops,
-        which load a library, not build it."""
-        if self.key is not None:
-            library(self.key, self.dtype, batch)
-        if self.hand_solve:
-            spd.library(self.dtype, batch, self.n)
+    def build(self) -> None:
+        """Build (or wait for) the libraries of :meth:`at_batch`'s kernels and register them for
+        the _call ops, which find a kernel by its id: before the first call of a program that
+        calls them."""
+        if "terms" in self.kernels:
+            handwritten.register_kernel(library(self.key, self.dtype, self.batch)[0], *self.kernels["terms"])
+        if "solve" in self.kernels:
+            handwritten.register_kernel(spd.library(self.dtype, self.batch, self.n)[0], *self.kernels["solve"])
 
 
 def hand_written_loops(loops: list, terms: bool = True, solve: bool = True, nest: bool = False,

@@ -277,7 +277,7 @@ def _view(consts: _Constants, names: tuple[str, ...], tensors: tuple[Tensor, ...
     v._pending = False
     v.pending = torch.zeros((), dtype=torch.bool, device=tensors[0].device)
     v._P_spare = None  # the fused recursion (the traced one) does not use it
-    v.hand_nest, v.nest_library = False, None
+    v.hand_nest, v.nest_kernel = False, None
     return v
 
 
@@ -548,7 +548,7 @@ class ScanBlock:
                 view = _view(consts, carried + fixed, comp_t + fixed_t) if consts is not None else None
                 if view is not None:  # (the replay's iteration's and the compiled scan's: rigid.hand_written_loops)
                     view.hand_nest = getattr(loop, "hand_nest", False)
-                    view.nest_library = getattr(loop, "nest_library", None)
+                    view.nest_kernel = getattr(loop, "nest_kernel", None)
                 outs = []
                 for j in range(U):
                     s, out = loop.advance(s, k_t[j], loop.phase_at(loop.time_of(k_t[j])), rows[j], comp=view)
@@ -803,10 +803,10 @@ class ScanBlock:
             nest.prefetch(*sizes)
         if calls:
             handwritten.in_background("rnnctl-calls-build", handwritten.calls_library)
-            library = nest.library_path(*sizes) if sizes is not None else None
-            for loop in loops:  # (the library the nest's op loads: named here, not while traced; on the copies)
+            kernel = nest.kernel_id(*sizes) if sizes is not None else None
+            for loop in loops:  # (the nest's kernel id: named here, not while traced; on the copies)
                 if getattr(loop, "hand_nest", False):
-                    loop.nest_library = library
+                    loop.nest_kernel = kernel
         return loops
 
     def _nest_sizes(self) -> tuple | None:
@@ -837,9 +837,10 @@ class ScanBlock:
             handwritten.calls_library()
             for model in {id(m): m for m in (loop.base, loop.controller.model)}.values():
                 if isinstance(model, rigid.HandWritten):
-                    model.build(loop.batch)
-            if loop.hand_nest and self._nest_sizes() is not None:
-                nest.library(*self._nest_sizes())
+                    model.build()
+            sizes = self._nest_sizes()
+            if getattr(loop, "nest_kernel", None) is not None and sizes is not None:
+                handwritten.register_kernel(nest.library(*sizes)[0], loop.nest_kernel, nest.numels(*sizes[1:5]))
         except Exception as exc:
             raise RuntimeError(f"the compiled scan's hand-written kernels cannot be built ({type(exc).__name__}: "
                                f"{first_line(exc)}); rnnctl.sim.scan.HAND_SCAN = False compiles the scan without "

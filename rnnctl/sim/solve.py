@@ -45,16 +45,16 @@ _libs: dict[tuple, tuple[str, ctypes.CDLL]] = {}
 def library(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ctypes.CDLL]:
     """(path, library) of solve.cpp built for the dtype, the batch and the size n (under a
     second of the C++ compiler; kept in rnnctl's cache)."""
-    key = (dtype, batch, n, cache_dir())  # (a library of another cache is not where library_path names)
+    key = (dtype, batch, n, cache_dir())  # (as rnnctl.sim.rigid.library)
     with _build_lock:
         if key not in _libs:
             _libs[key] = handwritten.build("solve", SOURCE.read_bytes(), _defines(dtype, batch, n), len(ARG_TYPES))
         return _libs[key]
 
 
-def library_path(dtype: torch.dtype, batch: int, n: int) -> str:
-    """Where :func:`library` puts (or has put) that library, without building it."""
-    return str(handwritten.target("solve", SOURCE.read_bytes(), _defines(dtype, batch, n)))
+def kernel_id(dtype: torch.dtype, batch: int, n: int) -> int:
+    """The id of :func:`library`'s kernel for the _call op (rnnctl.sim.handwritten.kernel_id)."""
+    return handwritten.kernel_id("solve", SOURCE.read_bytes(), _defines(dtype, batch, n))
 
 
 def _defines(dtype: torch.dtype, batch: int, n: int) -> tuple[str, ...]:
@@ -80,14 +80,14 @@ def spd_solve(M: Tensor, rhs: Tensor, x: Tensor) -> None:
 handwritten.define(OP, "(Tensor M, Tensor rhs, Tensor(a!) x) -> ()", spd_solve)
 
 
-def solve(M: Tensor, rhs: Tensor, library: str | None = None) -> Tensor:
+def solve(M: Tensor, rhs: Tensor, kernel: int | None = None) -> Tensor:
     """x = M^-1 rhs through the op (traced: a buffer of the step, written by the kernel), or
-    through its C++ op rnnctl::spd_solve_call (rnnctl.sim.handwritten.CALL_OPS) loading
-    ``library`` (:func:`library_path` of the arguments' configuration)."""
+    through its C++ op rnnctl::spd_solve_call (rnnctl.sim.handwritten.CALL_OPS) calling
+    ``kernel`` (:func:`kernel_id`, registered: rnnctl.sim.handwritten.register_kernel)."""
     x = torch.empty(rhs.shape, dtype=rhs.dtype, device=rhs.device)
     args = (M.contiguous(), rhs.contiguous(), x)
-    if library is not None:
-        torch.ops.rnnctl.spd_solve_call(*args, library, handwritten.numels(*args))
+    if kernel is not None:
+        torch.ops.rnnctl.spd_solve_call(*args, kernel)
     else:
         torch.ops.rnnctl.spd_solve(*args)
     return x
