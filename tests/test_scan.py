@@ -55,7 +55,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     chunks, the chunks run by the pool's threads."""
     from torch._dynamo.utils import counters
 
-    from rnnctl.sim import pool
+    from rnnctl.sim import handwritten, pool
     from rnnctl.sim import scan as scan_module
 
     monkeypatch.setattr(scan_module, "ThreadPoolExecutor", _RecordingPool)
@@ -79,8 +79,15 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     graphs = counters["stats"]["unique_graphs"]
     traces = dynamo_traces()
     pooled = pool.stats()["hits"]
+    calls = handwritten.call_counts()
     scanned = run("scan", checkpoint_every=100, on_checkpoint=lambda k, st: saved.setdefault(k, st), scan_chunk=3,
                   threads=2, scan_unroll=2)
+    calls = {op.split("::")[1]: n - calls[op] for op, n in handwritten.call_counts().items()}
+    # its solve and sensitivity nest by the hand-written kernels through their C++ ops
+    # (scan.HAND_SCAN), once a step in each chunk over the two blocks; the biped's closed form
+    # keeps its own M and bias
+    per_op = 2 * 2 * SCAN_BLOCK  # (two chunks, two blocks)
+    assert calls == {"rigid_terms_call": 0, "spd_solve_call": per_op, "sensitivity_nest_call": per_op}
     assert unrolls == [2]
     assert pool.stats()["hits"] > pooled + 1000  # its buffers came from rnnctl.sim.pool (50-odd a step)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
@@ -442,7 +449,8 @@ def panda_runs(path: str) -> None:
 def test_the_panda_scans_as_it_steps_eagerly(background_result):
     eager, scanned = background_result["False"], background_result["scan"]
     assert scanned["compiled"] and not eager["compiled"]
-    assert not any(eager["calls"].values()) and not any(scanned["calls"].values())  # (the replay calls the kernels itself)
+    # (neither eagerly nor replayed are the C++ ops called: the replay calls the kernels itself)
+    assert not any(eager["calls"].values()) and not any(scanned["calls"].values())
     # sim.scan_replay=auto (the default): the rigid-body model's traced step has no library
     # products (rnnctl.ops), so its scan is replayed. (Its traced rigid-body terms made one
     # kernel of 475 arguments, more than the replay's own table holds; with them written by

@@ -6,12 +6,14 @@ calls it between its own kernels with buffers of the step; its CPU implementatio
 and while rnnctl.sim.replay.Tape records an iteration each call is noted (:class:`recording`,
 :func:`noted`), so that the replay calls the same ``kernel`` from its loop, as it calls
 inductor's kernels. The compiled scan (rnnctl.sim.scan.HAND_SCAN) calls each kernel through a
-twin op implemented in C++ (:data:`CALL_OPS`, calls.cpp), given the library's path
-(:func:`target`): inductor's C++ loop calls it every step, without Python.
+twin op implemented in C++ (:data:`CALL_OPS`, calls.cpp), given the kernel's id
+(:func:`kernel_id`, :func:`register_kernel`): inductor's C++ loop calls it every step, without
+Python.
 """
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import threading
 from pathlib import Path
@@ -149,11 +151,20 @@ def calls_library() -> str:
         return _calls_loaded
 
 
-def call_counts() -> dict[str, int]:
-    """How many times each of :data:`CALL_OPS` ran in this process (calls.cpp counts them)."""
+@functools.cache
+def _calls() -> ctypes.CDLL:
+    """calls.cpp's library (:func:`calls_library`) for its C functions, declared."""
     lib = ctypes.CDLL(calls_library())
     lib.rnnctl_calls_count.restype = ctypes.c_longlong
-    return {op: int(lib.rnnctl_calls_count(i)) for i, op in enumerate(CALL_OPS)}
+    lib.rnnctl_calls_register.restype = ctypes.c_int
+    lib.rnnctl_calls_register.argtypes = [ctypes.c_longlong, ctypes.c_char_p, ctypes.POINTER(ctypes.c_longlong),
+                                          ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
+    return lib
+
+
+def call_counts() -> dict[str, int]:
+    """How many times each of :data:`CALL_OPS` ran in this process (calls.cpp counts them)."""
+    return {op: int(_calls().rnnctl_calls_count(i)) for i, op in enumerate(CALL_OPS)}
 
 
 def kernel_id(name: str, source: bytes, defines: tuple[str, ...] = ()) -> int:
@@ -170,11 +181,10 @@ def register_kernel(path: str, kernel: int, numels) -> None:
     (:func:`kernel_id` of its configuration), its tensors of ``numels`` elements each (what a
     call's tensors are checked against). Raises where it cannot be loaded, or where ``kernel``
     was registered with other counts."""
-    lib = ctypes.CDLL(calls_library())
     counts = list(numels)
     err = ctypes.create_string_buffer(512)
-    done = lib.rnnctl_calls_register(ctypes.c_longlong(kernel), path.encode(), (ctypes.c_longlong * len(counts))(*counts),
-                                     len(counts), err, len(err))
+    done = _calls().rnnctl_calls_register(kernel, path.encode(), (ctypes.c_longlong * len(counts))(*counts),
+                                          len(counts), err, len(err))
     if done == -2:
         raise RuntimeError(f"rnnctl: kernel {kernel} was registered with other sizes than {counts} ({path})")
     if done != 0:

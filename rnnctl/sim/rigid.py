@@ -184,7 +184,10 @@ class HandWritten(RobotModel):
         return self.model.device
 
     def to(self, dtype=None, device=None) -> "HandWritten":
-        return HandWritten(self.model.to(dtype, device), self.key is not None, self.hand_solve, self.calls)
+        out = HandWritten(self.model.to(dtype, device), self.key is not None, self.hand_solve, self.calls)
+        if self.batch is not None:
+            out.at_batch(self.batch)
+        return out
 
     def terms(self, q: Tensor, qd: Tensor, link_scale: Tensor | None = None) -> tuple[Tensor, Tensor]:
         return self.model.terms(q, qd, link_scale)
