@@ -137,17 +137,13 @@ def calls_library() -> str:
     global _calls_loaded
     with _calls_lock:
         if _calls_loaded is None:
-            from .pool import build_library, cache_dir
+            from .pool import torch_library
 
-            source = CALLS_SOURCE.read_bytes()
-            digest = hashlib.sha256(source + torch.__version__.encode()).hexdigest()[:16]
-            path = cache_dir() / f"rnnctl_calls_{digest}.so"
-            if not path.exists():
-                if not calls_supported():
-                    raise RuntimeError(f"calls.cpp needs torch 2.10 or later (its stable ABI), not {torch.__version__}")
-                build_library(CALLS_SOURCE, path, libraries=("torch_cpu", "c10"))
-            torch.ops.load_library(str(path))
-            _calls_loaded = str(path)
+            if not calls_supported():
+                raise RuntimeError(f"calls.cpp needs torch 2.10 or later (its stable ABI), not {torch.__version__}")
+            path = str(torch_library("calls", CALLS_SOURCE, libraries=("torch_cpu", "c10")))
+            torch.ops.load_library(path)
+            _calls_loaded = path
         return _calls_loaded
 
 

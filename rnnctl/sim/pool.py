@@ -100,6 +100,17 @@ def build_library(source: Path, target: Path, with_torch: bool = True, defines: 
         os.replace(out, target)
 
 
+def torch_library(name: str, source: Path, libraries: tuple[str, ...] = ("c10",)) -> Path:
+    """``rnnctl_<name>_<digest>.so`` in rnnctl's cache: ``source`` built against torch's headers
+    and ``libraries`` (:func:`build_library`) once per source and torch version (the digest of
+    both); its path."""
+    key = hashlib.sha256(source.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+    target = cache_dir() / f"rnnctl_{name}_{key}.so"
+    if not target.exists():
+        build_library(source, target, libraries=libraries)
+    return target
+
+
 def library() -> ctypes.CDLL | None:
     """The pool's library (built the first time), or None after one line on stderr saying why."""
     global _lib, _problem
@@ -107,11 +118,7 @@ def library() -> ctypes.CDLL | None:
         if _lib is not None or _problem is not None:
             return _lib
         try:
-            key = hashlib.sha256(SOURCE.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
-            target = cache_dir() / f"rnnctl_pool_{key}.so"
-            if not target.exists():
-                build_library(SOURCE, target)
-            lib = ctypes.CDLL(str(target))
+            lib = ctypes.CDLL(str(torch_library("pool", SOURCE)))
             lib.rnnctl_pool_install.restype = ctypes.c_int
             lib.rnnctl_pool_uninstall.restype = ctypes.c_int
             lib.rnnctl_pool_stats.argtypes = [ctypes.POINTER(ctypes.c_ulonglong)]

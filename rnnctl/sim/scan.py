@@ -915,7 +915,6 @@ class ScanBlock:
                      f"compiling it with torch.compile")
                 return None
             program = kept.Guarded(compiled_ahead, plain)
-            self._kernels_ready()
             try:
                 kept.store(compiled_ahead, path, conf.lines)
                 how = "stored"
@@ -924,7 +923,7 @@ class ScanBlock:
                 how = "compiled"
             kept.PROGRAMS.keep(conf.key, program)
         self._compiled, self.kept = program, how
-        self._kernels_ready()  # (a held program: built in this process already)
+        self._kernels_ready()  # (after the ahead-of-time compile, which the builds overlapped)
         return program(sub, consts, *args)
 
     def _before_compiling(self) -> None:
