@@ -92,3 +92,47 @@ def test_a_call_op_refuses_what_its_kernel_was_not_built_for():
         handwritten.register_kernel("/nowhere/rnnctl_solve.so", 54321, (1, 1, 1))
     with pytest.raises(RuntimeError, match="was registered with other sizes"):
         handwritten.register_kernel(path, kernel, (1, 1, 1))
+
+
+@needs_compiler
+def test_the_c_shims_a_package_calls_run_the_kernel_and_refuse_as_the_ops():
+    """The ops' C shim forms (calls.cpp's aoti_torch_cpu_<op>, declared to inductor by
+    handwritten.AOTI_SHIMS, as an AOTInductor package calls them: borrowed tensor handles, the
+    kernel id, a nullptr for a result): named as inductor names a custom op's shim, found by the
+    dynamic linker once calls_global has run, writing what the dispatcher's op writes bit for
+    bit, counted as its calls; a mismatch returns an error code and leaves its words for
+    last_call_error (the buffer untouched), and the next good call clears them."""
+    import ctypes
+
+    from torch._inductor.codegen.cpp_wrapper_cpu import CppWrapperCpu
+
+    for op, decl in handwritten.AOTI_SHIMS.items():
+        name = CppWrapperCpu.get_c_shim_func_name(op, "cpu")
+        assert decl.startswith(f"AOTITorchError {name}(") and decl.endswith(", AtenTensorHandle* unused)"), decl
+    handwritten.calls_global()
+    fn = ctypes.CDLL(None).aoti_torch_cpu_spd_solve_call  # (the process's global symbols: as a package's .so)
+    fn.restype, fn.argtypes = ctypes.c_int32, [ctypes.c_void_p] * 3 + [ctypes.c_int64, ctypes.c_void_p]
+    B, n = 4, 6
+    M, rhs = _spd(B, n, torch.float64)
+    kernel = solve.kernel_id(torch.float64, B, n)
+    handwritten.register_kernel(solve.library(torch.float64, B, n)[0], kernel, (B * n * n, B * n, B * n))
+
+    def shim(*tensors) -> int:
+        capsules = torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(list(tensors))
+        from rnnctl.sim.package import _capsule_pointer, _new_capsule
+
+        handles = [_capsule_pointer(c, None) for c in capsules]
+        try:
+            return fn(*handles, kernel, None)
+        finally:  # (the handles freed: taken back as tensors)
+            torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs([_new_capsule(h, None, None) for h in handles])
+
+    x = torch.full((B, n), 7.0, dtype=torch.float64)
+    assert shim(M, rhs, x[:3].contiguous()) != 0
+    assert "argument 2 must be a contiguous CPU tensor of 24 elements of float64, not 18" in handwritten.last_call_error()
+    assert bool((x == 7.0).all())
+    assert shim(M, rhs.float(), x) != 0 and "argument 1 must be" in handwritten.last_call_error()
+    before = _counted("rnnctl::spd_solve_call")
+    assert shim(M, rhs, x) == 0 and handwritten.last_call_error() == ""
+    assert _counted("rnnctl::spd_solve_call") == before + 1
+    assert torch.equal(x, solve.solve(M, rhs, kernel)) and torch.equal(x, solve.solve(M, rhs))

@@ -293,11 +293,17 @@ def package_runs(path: str) -> None:
         return {"signals": r.signals, "metrics": r.metrics, "diverged_step": r.diverged_step, "compiled": r.compiled,
                 "scan_chunk": r.scan_chunk, "threads": r.threads}
 
+    from rnnctl.sim import handwritten
+
+    calls = scan_module.HAND_SCAN and handwritten.calls_supported()
+    counted = handwritten.call_counts if calls else dict
     out["eager"] = plain(run(False))
-    pooled = pool.stats()["hits"]
+    pooled, before = pool.stats()["hits"], counted()
     kw = dict(scan_package=True, scan_chunk=3, threads=2, checkpoint_every=100)
     out["built"] = plain(run("scan", on_checkpoint=lambda k, st: saved.setdefault(k, st), **kw))
     out["pool_hits"] = pool.stats()["hits"] - pooled
+    out["calls_built"] = {k: v - before[k] for k, v in counted().items()}  # (the hand-written kernels' C shims)
+    out["calls_supported"] = calls
     out["loaded"] = plain(run("scan", **kw))
     out["resumed"] = plain(run("scan", start_state=saved[100], **kw))
     out["how"] = [(b.package is not None and b.package.built, b.package is not None and b.package.loaded,
@@ -322,7 +328,7 @@ def package_runs(path: str) -> None:
         other = blk.make_package(state, 0)
         shutil.copy(built.path, other.path)
         other._build = no_build
-        _, sub, _, consts = blk._parts[0]
+        sub, consts = blk._scan_loops[0], blk._parts[0][3]  # (the loop the package traces)
         args = blk._block_args(state, 0)
         try:
             with contextlib.redirect_stderr(said):
@@ -352,6 +358,10 @@ def test_a_package_runs_as_eager_and_a_second_run_loads_it(background_result):
         assert torch.equal(v, r["resumed"].signals[name]), name
     assert r["built"].metrics == r["loaded"].metrics == r["resumed"].metrics
     assert r["pool_hits"] > 1000 or not r["scan_pool"]  # its buffers came from rnnctl.sim.pool
+    if r["calls_supported"]:  # the package called the hand-written kernels through their C shims:
+        # two chunks through two blocks of 100 steps, and the check's eager first block of chunk 0
+        assert r["calls_built"] == {"rnnctl::rigid_terms_call": 0, "rnnctl::spd_solve_call": 500,
+                                    "rnnctl::sensitivity_nest_call": 500}
     assert len([f for f in r["files"] if f.endswith(".so")]) == 1 and any(f.endswith(".txt") for f in r["files"])
     for name in ("slope", "law", "signals"):  # a stale package is refused, removed, and built again (here: not)
         assert r[name + "_key_differs"] and r[name] == "not built in this test" and r[name + "_removed"], name

@@ -8,7 +8,8 @@ and while rnnctl.sim.replay.Tape records an iteration each call is noted (:class
 inductor's kernels. The compiled scan (rnnctl.sim.scan.HAND_SCAN) calls each kernel through a
 twin op implemented in C++ (:data:`CALL_OPS`, calls.cpp), given the kernel's id
 (:func:`kernel_id`, :func:`register_kernel`): inductor's C++ loop calls it every step, without
-Python.
+Python; the scan's AOTInductor packages call the same ops' C shim forms (:data:`AOTI_SHIMS`,
+:func:`calls_global`), as rnnctl's package loader has no proxy executor for custom ops.
 """
 from __future__ import annotations
 
@@ -116,6 +117,15 @@ CALL_OPS = {  # (in calls.cpp's order of its counts: rnnctl_calls_count)
     "rnnctl::sensitivity_nest_call": "(Tensor V, Tensor W, Tensor h, Tensor P1, Tensor P2, Tensor(a!) P, "
                                      "Tensor(b!) terms, Tensor(c!) S, int kernel) -> ()",
 }
+# The ops' C shim forms in calls.cpp, as an AOTInductor package calls them without the
+# dispatcher (inductor's aot_inductor.custom_ops_to_c_shims, :func:`aoti_shims`): inductor names
+# an op's shim aoti_torch_cpu_<op> and passes the op's arguments and a nullptr for a result.
+AOTI_SHIMS = {
+    op: f"AOTITorchError aoti_torch_cpu_{op.split('::', 1)[1]}("
+        + ", ".join(("AtenTensorHandle " if isinstance(a.type, torch.TensorType) else "int64_t ") + a.name
+                    for a in torch._C.parse_schema(op + schema).arguments)
+        + ", AtenTensorHandle* unused)"
+    for op, schema in CALL_OPS.items()}
 CALLS_SOURCE = Path(__file__).with_name("calls.cpp")
 for _op, _schema in CALL_OPS.items():
     _LIBRARY.define(_op.split("::", 1)[1] + _schema)
@@ -147,11 +157,39 @@ def calls_library() -> str:
         return _calls_loaded
 
 
+def aoti_shims() -> dict:
+    """:data:`AOTI_SHIMS` by op overload: inductor's aot_inductor.custom_ops_to_c_shims, under
+    which a package's C++ calls the ops' C shims (loaded by :func:`calls_global`)."""
+    return {getattr(torch.ops.rnnctl, op.split("::", 1)[1]).default: [decl] for op, decl in AOTI_SHIMS.items()}
+
+
+_global_lock = threading.Lock()
+_global: ctypes.CDLL | None = None
+
+
+def calls_global() -> None:
+    """Load calls.cpp's library (:func:`calls_library`) with RTLD_GLOBAL, so that a package's
+    shared library, which leaves the ops' C shims (:data:`AOTI_SHIMS`) to the dynamic linker,
+    finds them when it is opened. Raises where the library cannot be built or loaded."""
+    global _global
+    with _global_lock:
+        if _global is None:
+            _global = ctypes.CDLL(calls_library(), mode=ctypes.RTLD_GLOBAL)  # (the loaded one, made global)
+
+
+def last_call_error() -> str:
+    """The words of the last failed C shim call on this thread (calls.cpp; "" where none)."""
+    if _calls_loaded is None:
+        return ""
+    return _calls().rnnctl_calls_last_error().decode(errors="replace")
+
+
 @functools.cache
 def _calls() -> ctypes.CDLL:
     """calls.cpp's library (:func:`calls_library`) for its C functions, declared."""
     lib = ctypes.CDLL(calls_library())
     lib.rnnctl_calls_count.restype = ctypes.c_longlong
+    lib.rnnctl_calls_last_error.restype = ctypes.c_char_p
     lib.rnnctl_calls_register.restype = ctypes.c_int
     lib.rnnctl_calls_register.argtypes = [ctypes.c_longlong, ctypes.c_char_p, ctypes.POINTER(ctypes.c_longlong),
                                           ctypes.c_int, ctypes.c_char_p, ctypes.c_int]

@@ -20,8 +20,8 @@ under a second, kept in rnnctl's cache); while rnnctl.sim.replay.Tape records an
 each call is noted (rnnctl.sim.handwritten.recording), and the replay calls the same ``kernel``
 from its loop, exactly as it calls inductor's kernels. The compiled scan calls the same kernel
 through its C++ op ``rnnctl::sensitivity_nest_call`` (rnnctl.sim.handwritten.CALL_OPS), given
-the kernel's id (:func:`kernel_id`); the packages and the eager loop trace inductor's
-form. So the replay still equals its own compiled iteration bit for bit, and both equal the
+the kernel's id (:func:`kernel_id`), and its AOTInductor packages through that op's C shim
+(rnnctl.sim.handwritten.AOTI_SHIMS); the eager loop traces inductor's form. So the replay still equals its own compiled iteration bit for bit, and both equal the
 eager loop to the tests' tolerances (the sums are taken in another order: ulps).
 """
 from __future__ import annotations

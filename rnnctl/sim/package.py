@@ -9,6 +9,14 @@ once by ``torch._inductor.aoti_compile_and_package`` is loaded without dynamo's 
 strict), packaged, and its shared library stored there (``scan-<key>.so``, with
 ``scan-<key>.txt``, the description it was keyed by). :class:`Program` calls it.
 
+The package traces the loops the compiled scan traces (rnnctl.sim.scan.HAND_SCAN: the robot's
+terms, the solve and the network's sensitivity nest by rnnctl's hand-written kernels), and its
+C++ calls those kernels' ops through their C shims in calls.cpp
+(rnnctl.sim.handwritten.AOTI_SHIMS, inductor's aot_inductor.custom_ops_to_c_shims), which
+calls.cpp's library, loaded with RTLD_GLOBAL before a package is opened, supplies: AOTInductor
+would otherwise call a custom op through torch's proxy executor, which :class:`Program`, not
+being torch's loader, does not make.
+
 What a program must be keyed by is everything its trace baked in except the tensors' values:
 the loop's tensors are inputs of the program, not constants (one input per distinct tensor,
 none that is already an argument of the block), so one program serves any values of a
@@ -75,7 +83,8 @@ _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.stride
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
 _STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS", "rnnctl.sim.nest._libs",
                    "rnnctl.sim.handwritten._hook", "rnnctl.sim.rigid._libs", "rnnctl.sim.rigid._sources",
-                   "rnnctl.sim.solve._libs", "rnnctl.sim.handwritten._calls_loaded")
+                   "rnnctl.sim.solve._libs", "rnnctl.sim.handwritten._calls_loaded",
+                   "rnnctl.sim.handwritten._global")
 # rnnctl's layers above the loop, which no step reads (the app, its reports): whether a process
 # has imported them must not change a key (a script's run finds the app's package or tape)
 _ABOVE_THE_LOOP = ("rnnctl.experiments", "rnnctl.report")
@@ -418,8 +427,13 @@ class ScanPackage:
     """
 
     def __init__(self, run, run_eager, parts: list, settings: list[str], outputs: tuple[int, int, int],
-                 workers: int = 1):
+                 workers: int = 1, kernels=None):
         self.run, self.run_eager, self.workers = run, run_eager, workers
+        # kernels: where the loops call rnnctl's hand-written kernels (rnnctl.sim.handwritten.CALL_OPS),
+        # what readies them before the package is opened; the build then has inductor call their
+        # C shims (aot_inductor.custom_ops_to_c_shims), not torch's proxy executor, which the
+        # ctypes loader (Program) does not make
+        self.kernels = kernels
         self.outputs = outputs
         self.loaded = self.built = False
         conf = configuration(parts, settings)
@@ -431,6 +445,7 @@ class ScanPackage:
         """(program, first chunk's outputs): the package, loaded or built, and checked on chunk
         0's first block (``args``) against the eager body; raises RuntimeError where it fails."""
         if self.path.exists():
+            self._kernels_ready()  # (raises where they cannot be built: the stored package is not to blame)
             try:
                 prog = self._load()
                 out, excess = self._check(prog, sub, consts, args)
@@ -446,6 +461,7 @@ class ScanPackage:
                  f"cover?); removing it and building it again")
             self.path.unlink(missing_ok=True)
         self._build(sub, consts, args)
+        self._kernels_ready()  # (after the build, which their libraries' builds overlap)
         prog = self._load()
         out, excess = self._check(prog, sub, consts, args)
         if excess is not None:
@@ -457,6 +473,11 @@ class ScanPackage:
     def current(self, i: int) -> tuple[Tensor, ...]:
         """Chunk i's loop tensors as its objects hold them now (read where the walk found each)."""
         return tuple(getattr(o, k) if attr else o[k] for _, ((o, k, attr), *_) in self.places[i])
+
+    def _kernels_ready(self) -> None:
+        """The hand-written kernels readied (``kernels``), where the loops call them."""
+        if self.kernels is not None:
+            self.kernels()
 
     def _load(self) -> "Program":
         return Program(self.path, self.outputs, max(1, self.workers))
@@ -482,9 +503,13 @@ class ScanPackage:
         with tempfile.TemporaryDirectory(dir=self.path.parent) as tmp:  # built aside, then moved: no half files
             pt2, so, about = Path(tmp) / "scan.pt2", Path(tmp) / self.path.name, Path(tmp) / "about.txt"
             # (a copy: torch 2.13 writes its own options into the dict it is given, and the key holds them)
+            configs = dict(AOTI_OPTIONS)
+            if self.kernels is not None:
+                from .handwritten import aoti_shims
+
+                configs["aot_inductor.custom_ops_to_c_shims"] = aoti_shims()
             with parallel_object_builds():
-                torch._inductor.aoti_compile_and_package(exported, package_path=str(pt2),
-                                                         inductor_configs=dict(AOTI_OPTIONS))
+                torch._inductor.aoti_compile_and_package(exported, package_path=str(pt2), inductor_configs=configs)
             with zipfile.ZipFile(pt2) as z:  # the program is the package's one shared library
                 libs = [n for n in z.namelist() if n.endswith(".so")]
                 if len(libs) != 1:
@@ -560,7 +585,10 @@ class Program:
                                                torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(flat)))
         outs = (ctypes.c_void_p * self.n_out)()
         if self._run(self._handle, ins, ctypes.c_size_t(len(flat)), outs, ctypes.c_size_t(self.n_out), None, None):
-            raise RuntimeError("AOTInductor's AOTInductorModelContainerRun failed")
+            from .handwritten import last_call_error
+
+            why = last_call_error()  # (a hand-written kernel's check, where one failed on this thread)
+            raise RuntimeError("AOTInductor's AOTInductorModelContainerRun failed" + (f": {why}" if why else ""))
         got = torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs([_new_capsule(p, None, None) for p in outs])
         a, b, _ = self.outputs
         return (tuple(got[:a]), tuple(got[a:a + b])), tuple(got[a + b:])

@@ -184,7 +184,7 @@ _CompensatorView._hidden_input = _hidden_input
 # The replay's iteration computes the sensitivity recursion's costliest nests (the recurrent
 # columns A, Q, P(k), S and the rate's terms; Eq. 20) by rnnctl's hand-written kernel
 # (rnnctl.sim.nest), not inductor's loops (the A/B pairs: docs/speed.md, tenth session). The
-# packages and the eager loop keep inductor's form; the compiled scan takes the kernels where
+# eager loop keeps inductor's form; the compiled scan and its packages take the kernels where
 # HAND_SCAN says so. A switch for A/B measurements (the replay's kept tapes and the kept
 # programs are keyed by it, as by every plain module value: rnnctl.sim.package.module_values).
 HAND_NEST = True
@@ -631,8 +631,19 @@ class ScanBlock:
         from .package import ScanPackage
 
         outputs = (len(self._names) + self._n_sums, len(self._carried), len(self._sig))
-        return ScanPackage(self._run, self._run_eager, self._configured_parts(block_args), self._settings(), outputs,
-                           self.workers)
+        # the package traces the compiled scan's loops (the hand-written kernels through their C
+        # shims: rnnctl.sim.handwritten.AOTI_SHIMS), keyed and fed from those loops' objects
+        parts = [(self._scan_loops[i], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)]
+        calls = getattr(self._scan_loops[0], "hand_calls", False)
+        return ScanPackage(self._run, self._run_eager, parts, self._settings(), outputs, self.workers,
+                           kernels=self._package_kernels if calls else None)
+
+    def _package_kernels(self) -> None:
+        """What a package calling the hand-written kernels needs before it is opened: the kernels
+        registered (:meth:`_kernels_ready`) and calls.cpp's library global, whose C shims the
+        package's shared library links to when opened (rnnctl.sim.handwritten.calls_global)."""
+        self._kernels_ready()
+        handwritten.calls_global()
 
     @functools.cached_property
     def _options(self) -> dict:
@@ -689,8 +700,7 @@ class ScanBlock:
                 warn(f"sim.scan_package: no package ({FAILED_BUILDS[pkg.key]}; its build failed earlier in this "
                      f"process); compiling with torch.compile instead")
                 return None
-            _, sub, _, consts = self._parts[0]
-            program, out = pkg.program(sub, consts, self._chunk_args(0, block_args))
+            program, out = pkg.program(self._scan_loops[0], self._parts[0][3], self._chunk_args(0, block_args))
         except Exception as exc:  # export's and AOTInductor's failures are many
             msg = first_line(exc)
             if pkg is not None and pkg.key is not None:

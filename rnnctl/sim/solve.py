@@ -14,10 +14,10 @@ How: as rnnctl.sim.nest, an op, ``rnnctl::spd_solve``, that writes x into a buff
 step allocates; its CPU implementation calls ``kernel`` of a library built per dtype, batch
 and size (:func:`library`, :func:`prefetch`), noted while a tape records
 (rnnctl.sim.handwritten); the compiled scan calls the same kernel through its C++ op
-``rnnctl::spd_solve_call`` (:func:`solve`'s ``library``). The plant reaches them through
-``RobotModel.solve`` of the replay's and the compiled scan's robot
-(rnnctl.sim.rigid.HandWritten); eagerly, and in the packages and the compiled step, the solve
-is rnnctl.ops.solve_spd. tests/test_solve.py checks the kernel against LAPACK.
+``rnnctl::spd_solve_call`` (:func:`solve`'s ``library``; its packages, through that op's C
+shim). The plant reaches them through ``RobotModel.solve`` of the replay's and the compiled
+scan's robot (rnnctl.sim.rigid.HandWritten); eagerly, and in the compiled step, the solve is
+rnnctl.ops.solve_spd. tests/test_solve.py checks the kernel against LAPACK.
 """
 from __future__ import annotations
 
