@@ -64,8 +64,8 @@ def _program(r: dict) -> str:
     """Which compiled program a run had: torch.compile's scan (kept on disk, rnnctl.sim.kept, or
     traced in every process), an AOTInductor package's, or the replayed iteration's
     (torch.compile of one iteration, rnnctl.sim.replay)."""
-    if r.get("scan_package"):
-        return "package"
+    if r.get("scan_package"):  # (its hand-written kernels through their C shims: since 2026-12-25)
+        return "package, hand-written kernels" if r.get("hand_scan") else "package"
     if r.get("scan_replay"):
         return "replay"
     name = "torch.compile, kept" if r.get("scan_kept") in ("stored", "loaded") else "torch.compile"
