@@ -84,7 +84,8 @@ def markdown(records: list[dict]) -> str:
             "traced again by each process; hand-written kernels: the robot's terms, the solve and the network's "
             "sensitivity by rnnctl's kernels through their C++ ops, rnnctl.sim.scan.HAND_SCAN, the default since "
             "2026-12-25, `--no-hand-scan` without), or taken from an AOTInductor package (`--scan-package`, "
-            "rnnctl.sim.package: cold, built and stored; warm, loaded), or one iteration compiled by torch.compile and "
+            "rnnctl.sim.package: cold, built and stored; warm, loaded; with the hand-written kernels through their "
+            "C shims since 2026-12-25, the fifteenth session), or one iteration compiled by torch.compile and "
             "replayed (`--scan-replay`, rnnctl.sim.replay: its first block includes the recording and the check). "
             "Median [min, max] over the repeats.\n\n")
     lines = ["| robot | B | dtype | program | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|---|"]
