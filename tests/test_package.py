@@ -264,8 +264,9 @@ def test_scan_package_must_be_a_bool():
 def package_runs(path: str) -> None:
     """Eagerly, then through a package built in an empty cache (chunks of 3 on two threads: one
     package, both chunks), then again (loaded), then resumed from the checkpoint at 100 (loaded);
-    then a package of another configuration put under this one's key. torch.saves what the test
-    below checks."""
+    then a package of another configuration put under this one's key. Counts the hand-written
+    kernels' calls of the build's run (the package calls their C shims). torch.saves what the
+    test below checks."""
     import os
     import tempfile
 
