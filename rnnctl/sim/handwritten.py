@@ -163,18 +163,12 @@ def aoti_shims() -> dict:
     return {getattr(torch.ops.rnnctl, op.split("::", 1)[1]).default: [decl] for op, decl in AOTI_SHIMS.items()}
 
 
-_global_lock = threading.Lock()
-_global: ctypes.CDLL | None = None
-
-
 def calls_global() -> None:
-    """Load calls.cpp's library (:func:`calls_library`) with RTLD_GLOBAL, so that a package's
-    shared library, which leaves the ops' C shims (:data:`AOTI_SHIMS`) to the dynamic linker,
-    finds them when it is opened. Raises where the library cannot be built or loaded."""
-    global _global
-    with _global_lock:
-        if _global is None:
-            _global = ctypes.CDLL(calls_library(), mode=ctypes.RTLD_GLOBAL)  # (the loaded one, made global)
+    """Load calls.cpp's library (:func:`calls_library`) with RTLD_GLOBAL (as :func:`_calls`
+    does), so that a package's shared library, which leaves the ops' C shims
+    (:data:`AOTI_SHIMS`) to the dynamic linker, finds them when it is opened. Raises where the
+    library cannot be built or loaded."""
+    _calls()
 
 
 def last_call_error() -> str:
@@ -186,8 +180,9 @@ def last_call_error() -> str:
 
 @functools.cache
 def _calls() -> ctypes.CDLL:
-    """calls.cpp's library (:func:`calls_library`) for its C functions, declared."""
-    lib = ctypes.CDLL(calls_library())
+    """calls.cpp's library (:func:`calls_library`) for its C functions, declared; opened with
+    RTLD_GLOBAL (the loaded library, made global), for the packages' C shims (:func:`calls_global`)."""
+    lib = ctypes.CDLL(calls_library(), mode=ctypes.RTLD_GLOBAL)
     lib.rnnctl_calls_count.restype = ctypes.c_longlong
     lib.rnnctl_calls_last_error.restype = ctypes.c_char_p
     lib.rnnctl_calls_register.restype = ctypes.c_int

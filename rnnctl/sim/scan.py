@@ -633,17 +633,9 @@ class ScanBlock:
         outputs = (len(self._names) + self._n_sums, len(self._carried), len(self._sig))
         # the package traces the compiled scan's loops (the hand-written kernels through their C
         # shims: rnnctl.sim.handwritten.AOTI_SHIMS), keyed and fed from those loops' objects
-        parts = [(self._scan_loops[i], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)]
         calls = getattr(self._scan_loops[0], "hand_calls", False)
-        return ScanPackage(self._run, self._run_eager, parts, self._settings(), outputs, self.workers,
-                           kernels=self._package_kernels if calls else None)
-
-    def _package_kernels(self) -> None:
-        """What a package calling the hand-written kernels needs before it is opened: the kernels
-        registered (:meth:`_kernels_ready`) and calls.cpp's library global, whose C shims the
-        package's shared library links to when opened (rnnctl.sim.handwritten.calls_global)."""
-        self._kernels_ready()
-        handwritten.calls_global()
+        return ScanPackage(self._run, self._run_eager, self._configured_parts(block_args, self._scan_loops),
+                           self._settings(), outputs, self.workers, kernels=self._kernels_ready if calls else None)
 
     @functools.cached_property
     def _options(self) -> dict:
@@ -664,9 +656,11 @@ class ScanBlock:
                 f"carried={self._carried}", f"fixed={self._fixed}", f"state={self._names}",
                 f"metrics={self._metrics.first_n if self._metrics is not None else None}"]
 
-    def _configured_parts(self, block_args: tuple) -> list:
-        """(loop, constants, block arguments) per chunk: what rnnctl.sim.package keys."""
-        return [(p[1], p[3], self._chunk_args(i, block_args)) for i, p in enumerate(self._parts)]
+    def _configured_parts(self, block_args: tuple, loops: list | None = None) -> list:
+        """(loop, constants, block arguments) per chunk: what rnnctl.sim.package keys; loops: the
+        chunks' loops to take (default: their own)."""
+        return [(p[1] if loops is None else loops[i], p[3], self._chunk_args(i, block_args))
+                for i, p in enumerate(self._parts)]
 
     @property
     def _fn(self):
@@ -836,15 +830,15 @@ class ScanBlock:
         return [p[1] for p in self._parts]
 
     def _kernels_ready(self) -> None:
-        """Build (or wait for) what the compiled scan's C++ ops load (calls.cpp's library and
-        each kernel's, rnnctl.sim.handwritten) before the program's first call; after its
-        compile where the two are apart (the kept program's), so that the builds overlap the
-        trace."""
+        """Build (or wait for) what the compiled scan's C++ ops load (calls.cpp's library, made
+        global for a package's C shims, and each kernel's, rnnctl.sim.handwritten) before the
+        program's first call; after its compile or build where the two are apart (the kept
+        program's, a package's), so that the builds overlap the trace."""
         loop = self._scan_loops[0]
         if self._kernels_built or not getattr(loop, "hand_calls", False):
             return
         try:
-            handwritten.calls_library()
+            handwritten.calls_global()  # (built and loaded; global, for a package's C shims)
             for model in {id(m): m for m in (loop.base, loop.controller.model)}.values():
                 if isinstance(model, rigid.HandWritten):
                     model.build()
