@@ -134,8 +134,8 @@ def bench_closed_loop_scan(B, steps, dtype_name, threads):
     return res.wall_time - res.compile_s, B * (steps - SCAN_BLOCK), {
         "diverged": int(res.diverged.sum()), "compile_s": res.compile_s, "threads": res.threads,
         "scan_chunk": res.scan_chunk, "scan_unroll": scan.check_unroll(SCAN_UNROLL), "scan_pool": SCAN_POOL,
-        "scan_package": SCAN_PACKAGE, "scan_replay": SCAN_REPLAY, "scan_kept": res.scan_kept,
-        "hand_scan": HAND_SCAN and not res.scan_replayed}  # (the packages' too, since 2026-12-25)
+        "scan_package": SCAN_PACKAGE, "scan_replay": SCAN_REPLAY, "scan_replayed": res.scan_replayed,
+        "scan_kept": res.scan_kept, "hand_scan": HAND_SCAN and not res.scan_replayed}  # (the packages' too, since 2026-12-25)
 
 
 

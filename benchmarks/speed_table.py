@@ -6,9 +6,11 @@
     python benchmarks/speed_table.py --mujoco   # the MuJoCo plant's table (the Panda; about 5 minutes)
 
 Measures, each in its own process (bench_rollout's workers): the closed loop eager with 1 and
-2 intra-op threads, the compiled step with 1 thread, and the compiled scan (sim.compile=scan)
-with 1 thread and, where the batch makes two chunks or more, 2 threads taking the chunks,
-float64 and float32, B = 1..4096 x 1000 steps; the compiled step's compile time with an empty
+2 intra-op threads, the compiled step with 1 thread, and the scan (sim.compile=scan) both
+compiled (sim.scan_replay=false: the path of a robot model with a matrix product in its step)
+and replayed (the default, sim.scan_replay=auto, for the biped) with 1 thread and, where the
+batch makes two chunks or more, 2 threads taking the chunks, float64 and float32, B =
+1..4096 x 1000 steps; the compiled step's compile time with an empty
 inductor cache (a first run) and with the cache that run left (a second run; the scan's are
 benchmarks/compile_times.py's); and the same loop while two other processes keep both cores
 busy. Keep the machine otherwise idle while it runs.
@@ -42,12 +44,23 @@ BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
 MJ_BEGIN, MJ_END = "<!-- mujoco-speed:begin -->", "<!-- mujoco-speed:end -->"
 
 
-def measure(what, B, steps, dtype, threads, cold=False, cache_dir=None):
-    r = _run_isolated(what, B, steps, dtype, threads, 1800, cold, cache_dir)
+def measure(what, B, steps, dtype, threads, cold=False, cache_dir=None, replay=False):
+    """One bench_rollout measurement in its own process; replay: the scan row replayed
+    (bench_rollout's --scan-replay), which must then have run replayed."""
+    import bench_rollout
+
+    bench_rollout.SCAN_REPLAY = replay
+    try:
+        r = _run_isolated(what, B, steps, dtype, threads, 1800, cold, cache_dir)
+    finally:
+        bench_rollout.SCAN_REPLAY = False
     if "error" in r:
         raise SystemExit(f"{what} B={B} {dtype} {threads} thread(s) failed: {r['error']}")
-    print(f"  {what:<20} {dtype} B={B:<5} threads={r['threads']} {r['rollout_steps_per_s']:>10,.0f}/s"
-          + (f" compile {r['compile_s']:.1f} s" if "compile_s" in r else ""), file=sys.stderr, flush=True)
+    if replay and not r.get("scan_replayed"):
+        raise SystemExit(f"{what} B={B} {dtype} {threads} thread(s) did not replay (its worker's warning says why)")
+    print(f"  {what:<20}{' (replayed)' if replay else ''} {dtype} B={B:<5} threads={r['threads']} "
+          f"{r['rollout_steps_per_s']:>10,.0f}/s" + (f" compile {r['compile_s']:.1f} s" if "compile_s" in r else ""),
+          file=sys.stderr, flush=True)
     return r
 
 
@@ -92,9 +105,10 @@ def main(argv=None) -> int:
             for threads in (1, 2):
                 res[dtype, B, "eager", threads] = measure("closed_loop", B, STEPS, dtype, threads)
             res[dtype, B, "compiled", 1] = measure("closed_loop_compiled", B, STEPS, dtype, 1)
-            res[dtype, B, "scan", 1] = measure("closed_loop_scan", B, STEPS, dtype, 1)
-            if scan_chunks(B, default_chunk(getattr(torch, dtype)), 2) >= 2:
-                res[dtype, B, "scan", 2] = measure("closed_loop_scan", B, STEPS, dtype, 2)
+            for kind, replay in (("scan", False), ("replay", True)):
+                res[dtype, B, kind, 1] = measure("closed_loop_scan", B, STEPS, dtype, 1, replay=replay)
+                if scan_chunks(B, default_chunk(getattr(torch, dtype)), 2) >= 2:
+                    res[dtype, B, kind, 2] = measure("closed_loop_scan", B, STEPS, dtype, 2, replay=replay)
     # --- a busy machine: two other processes spinning on the two cores
     busy: dict = {}
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
@@ -104,6 +118,7 @@ def main(argv=None) -> int:
             busy[B, "eager", 2] = measure("closed_loop", B, 100, "float64", 2)
             busy[B, "compiled", 1] = measure("closed_loop_compiled", B, 300, "float64", 1)
             busy[B, "scan", 1] = measure("closed_loop_scan", B, 300, "float64", 1)
+            busy[B, "replay", 1] = measure("closed_loop_scan", B, 300, "float64", 1, replay=True)
     finally:
         for p in spinners:
             p.kill()
@@ -117,23 +132,27 @@ def main(argv=None) -> int:
                  f"{STEPS} steps (the compiled step: over the steps after the first; the scan: after its first "
                  "block of 100, which compiles), each in its own process; the scan's 2 threads take its chunks of "
                  f"at most {default_chunk(torch.float64)} rollouts in float64 and {default_chunk(torch.float32)} in "
-                 "float32 (-: one chunk). The XLA anchor's rates are in the side-by-side "
-                 "table below.")
+                 "float32 (-: one chunk). The compiled scan is sim.scan_replay=false (a robot model with a matrix "
+                 "product in its step runs it); the replayed scan is the default for the biped and any MJCF robot "
+                 "(sim.scan_replay=auto). The XLA anchor's rates are in the side-by-side table below.")
     lines.append("")
     for dtype in ("float64", "float32"):
         lines.append(f"**{dtype}**")
         lines.append("")
         lines.append("| B | eager, 1 thread | eager, 2 threads | compiled step, 1 thread (compile s) | "
-                     "scan, 1 thread (compile s) | scan, 2 threads | best | s per 1000 steps (best) | peak MB (best) |")
-        lines.append("|---|---|---|---|---|---|---|---|---|")
+                     "compiled scan, 1 thread (compile s) | compiled scan, 2 threads | replayed scan, 1 thread "
+                     "(compile s) | replayed scan, 2 threads | best | s per 1000 steps (best) | peak MB (best) |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
         for B in a.batch:
             e1, e2, c1 = res[dtype, B, "eager", 1], res[dtype, B, "eager", 2], res[dtype, B, "compiled", 1]
             s1, s2 = res[dtype, B, "scan", 1], res.get((dtype, B, "scan", 2))
-            rows = [("eager 1", e1), ("eager 2", e2), ("compiled", c1), ("scan 1", s1)] + \
-                ([("scan 2", s2)] if s2 else [])
+            r1, r2 = res[dtype, B, "replay", 1], res.get((dtype, B, "replay", 2))
+            rows = [("eager 1", e1), ("eager 2", e2), ("compiled", c1), ("scan 1", s1), ("replay 1", r1)] + \
+                ([("scan 2", s2)] if s2 else []) + ([("replay 2", r2)] if r2 else [])
             best_name, best = max(rows, key=lambda t: rate(t[1]))
             lines.append(f"| {B} | {fmt(rate(e1))} | {fmt(rate(e2))} | {fmt(rate(c1))} ({c1['compile_s']:.1f}) | "
                          f"{fmt(rate(s1))} ({s1['compile_s']:.1f}) | {fmt(rate(s2)) if s2 else '-'} | "
+                         f"{fmt(rate(r1))} ({r1['compile_s']:.1f}) | {fmt(rate(r2)) if r2 else '-'} | "
                          f"{fmt(rate(best))} ({best_name}) | {B * 1000 / rate(best):.3g} | {best['peak_rss_mb']:.0f} |")
         lines.append("")
     lines.append("The compiled step's compile time (float64, 1 thread, `compile_s`: importing inductor, finding "
@@ -147,11 +166,13 @@ def main(argv=None) -> int:
     lines.append("While two other processes keep both cores busy (float64; eager 2 threads over 100 steps, the "
                  "others over 300):")
     lines.append("")
-    lines.append("| B | eager, 1 thread | eager, 2 threads | compiled step, 1 thread | scan, 1 thread |")
-    lines.append("|---|---|---|---|---|")
+    lines.append("| B | eager, 1 thread | eager, 2 threads | compiled step, 1 thread | compiled scan, 1 thread | "
+                 "replayed scan, 1 thread |")
+    lines.append("|---|---|---|---|---|---|")
     for B in (1, 16, 256, 1024):
         lines.append(f"| {B} | {fmt(rate(busy[B, 'eager', 1]))} | {fmt(rate(busy[B, 'eager', 2]))} | "
-                     f"{fmt(rate(busy[B, 'compiled', 1]))} | {fmt(rate(busy[B, 'scan', 1]))} |")
+                     f"{fmt(rate(busy[B, 'compiled', 1]))} | {fmt(rate(busy[B, 'scan', 1]))} | "
+                     f"{fmt(rate(busy[B, 'replay', 1]))} |")
     text = "\n".join(lines) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
