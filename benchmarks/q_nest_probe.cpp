@@ -14,8 +14,9 @@
 //   3  batch-minor, the anchor's layout: the batch cut into chunks of C rollouts, each chunk's
 //      arrays (element, C) with the rollouts as the contiguous last axis, 4 rollouts a vector.
 //      A differs by rollout, so its 72 coefficients are vectors loaded (not scalars broadcast):
-//      for each 2 columns of P, the 12 vectors of P and the 72 of A loaded for 6 x 2
-//      accumulators, with fused multiply-adds.
+//      for each 2 columns of P, the 12 x 2 vectors of P and the 72 of A loaded for 6 x 2
+//      accumulators, with fused multiply-adds. Run with B = C for the scan's order (one chunk
+//      through all steps, its buffers in L2).
 //
 //   g++ -O3 -march=native -o /tmp/q_nest_probe benchmarks/q_nest_probe.cpp
 //   /tmp/q_nest_probe [B=16] [steps=4000] [rounds=3] [C=16]   (B a multiple of C, C of 4, C <= 256)
@@ -24,7 +25,7 @@
 // adds fused as rnnctl's replay now builds them (rnnctl.sim.scan.FUSED_MULTIPLY_ADDS); add
 // -ffp-contract=off for inductor's own default.
 //
-// Prints microseconds per rollout-step for each form, in turns, after checking that the three
+// Prints microseconds per rollout-step for each form, in turns, after checking that the four
 // give the same P and ||Q||^2 to 1e-12 (relative). Shapes (forms 0 and 2; form 1 as above, form
 // 3 each chunk's A (72, C), P (1800, C), h (50, C)): A (B, 6, 12) (A1 | A2), P (B, 6, 300)
 // (row n, then i * 50 + j), h (B, 50); one thread.

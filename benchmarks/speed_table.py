@@ -1,6 +1,6 @@
 """The README's speed tables, measured by bench_rollout.py and pasted between its markers.
 
-    python benchmarks/speed_table.py            # measure (about 25 minutes on 2 cores) and paste
+    python benchmarks/speed_table.py            # measure (about 35 minutes on 2 cores) and paste
     python benchmarks/speed_table.py --print    # measure and print, README untouched
     python benchmarks/speed_table.py --paste    # paste the last measurement (outputs/reference/speed.md)
     python benchmarks/speed_table.py --mujoco   # the MuJoCo plant's table (the Panda; about 5 minutes)
