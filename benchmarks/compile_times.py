@@ -2,6 +2,7 @@
 
     python benchmarks/compile_times.py                       # measure (about 15 minutes on 2 cores)
     python benchmarks/compile_times.py --json > t.jsonl      # the measurements, one JSON object per line
+    python benchmarks/compile_times.py --busy 1              # while another process spins (a busy machine)
     python benchmarks/compile_times.py --from-json t.jsonl --write   # outputs/reference/compile_times.md
 
 For each configuration (robot, B, dtype) and each repeat: a first run of closed_loop_scan
@@ -9,7 +10,9 @@ For each configuration (robot, B, dtype) and each repeat: a first run of closed_
 run of another length (300 steps against 200) on the cache the first left, each in a fresh
 process. ``compile_s`` is the first block of each run: importing inductor, tracing the scan,
 compiling it (or, warm, loading it from the cache), and its 100 steps. Keep the machine
-otherwise idle.
+otherwise idle (``--busy N`` keeps N processes of its own spinning meanwhile, as on a shared
+machine: a compile's two C++ files and the kernels' libraries, built at once on two cores, then
+share them with the spinners).
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -34,6 +38,16 @@ CONFIGS = (("biped", 1, "float64"), ("biped", 16, "float64"), ("biped", 1024, "f
 
 
 def measure(a) -> list[dict]:
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
+    try:
+        return _measure(a)
+    finally:
+        for p in spinners:
+            p.kill()
+            p.wait()
+
+
+def _measure(a) -> list[dict]:
     records = []
     for repeat in range(a.repeat):
         for robot, B, dtype in CONFIGS:
@@ -47,7 +61,7 @@ def measure(a) -> list[dict]:
                 for cache_state, steps in (("cold", 200), ("warm", 300)):
                     r = bench_rollout._run_isolated("closed_loop_scan", B, steps, dtype, 1, a.timeout,
                                                     cache_dir=cache)
-                    r.update(cache=cache_state, repeat=repeat)
+                    r.update(cache=cache_state, repeat=repeat, busy=a.busy)
                     print(json.dumps(r) if a.json else _line(r), flush=True)
                     records.append(r)
     return records
@@ -63,7 +77,12 @@ def _line(r: dict) -> str:
 def _program(r: dict) -> str:
     """Which compiled program a run had: torch.compile's scan (kept on disk, rnnctl.sim.kept, or
     traced in every process), an AOTInductor package's, or the replayed iteration's
-    (torch.compile of one iteration, rnnctl.sim.replay)."""
+    (torch.compile of one iteration, rnnctl.sim.replay); and ", N busy" where N processes spun."""
+    busy = f", {r['busy']} busy" if r.get("busy") else ""
+    return _program_only(r) + busy
+
+
+def _program_only(r: dict) -> str:
     if r.get("scan_package"):  # (its hand-written kernels through their C shims: since 2026-12-25)
         return "package, hand-written kernels" if r.get("hand_scan") else "package"
     if r.get("scan_replay"):
@@ -87,7 +106,7 @@ def markdown(records: list[dict]) -> str:
             "rnnctl.sim.package: cold, built and stored; warm, loaded; with the hand-written kernels through their "
             "C shims since 2026-12-25, the fifteenth session), or one iteration compiled by torch.compile and "
             "replayed (`--scan-replay`, rnnctl.sim.replay: its first block includes the recording and the check). "
-            "Median [min, max] over the repeats.\n\n")
+            "N busy: while N other processes spun (`--busy N`). Median [min, max] over the repeats.\n\n")
     lines = ["| robot | B | dtype | program | cold compile s | warm compile s | runs |", "|---|---|---|---|---|---|---|"]
     for robot, B, dtype, prog in dict.fromkeys((r["robot"], r["batch"], r["dtype"], _program(r)) for r in ok):
         times = {cache_state: [r["compile_s"] for r in ok if (r["robot"], r["batch"], r["dtype"], _program(r),
@@ -121,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-hand-scan", action="store_true",
                     help="the compiled scan traces the robot's terms, the solve and the nest (rnnctl.sim.scan.HAND_SCAN "
                          "off; before 2026-12-25, every torch.compile row)")
+    ap.add_argument("--busy", type=int, default=0,
+                    help="keep this many other processes spinning during the measurements (a busy machine)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run, one per line")
     ap.add_argument("--from-json", type=Path, help="tabulate these measurements instead of measuring")
     ap.add_argument("--write", action="store_true",
@@ -128,6 +149,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.repeat < 1:
         raise SystemExit(f"--repeat must be at least 1, got {a.repeat}")
+    if a.busy < 0:
+        raise SystemExit(f"--busy must be at least 0, got {a.busy}")
     if a.from_json:
         records = read_measurements(a.from_json)
     else:
