@@ -19,7 +19,8 @@
 //      through all steps, its buffers in L2).
 //
 //   g++ -O3 -march=native -o /tmp/q_nest_probe benchmarks/q_nest_probe.cpp
-//   /tmp/q_nest_probe [B=16] [steps=4000] [rounds=3] [C=16]   (B a multiple of C, C of 4, C <= 256)
+//   /tmp/q_nest_probe [B=16] [steps=4000] [rounds=3] [C]   (C: a multiple of 4 up to 256 dividing B;
+//   default the largest of 16, 8, 4 dividing B, and form 3 left out where none does)
 //
 // So built (GCC's GNU dialect contracts by default), forms 0 and 1 have their multiplies and
 // adds fused as rnnctl's replay now builds them (rnnctl.sim.scan.FUSED_MULTIPLY_ADDS); add
@@ -265,8 +266,9 @@ double value(const Run& r, Layout l, int steps, int b, int k) {  // P(steps - 1)
 int main(int argc, char** argv) {
   int B = argc > 1 ? std::atoi(argv[1]) : 16, steps = argc > 2 ? std::atoi(argv[2]) : 4000;
   int rounds = argc > 3 ? std::atoi(argv[3]) : 3;
-  C = argc > 4 ? std::atoi(argv[4]) : 16;
-  if (B < 1 || steps < 1 || rounds < 1 || C < 4 || C > 256 || C % 4 != 0 || B % C != 0) {
+  // C: given, or the largest of 16, 8, 4 that divides B (none: form 3 is left out, as for B = 1)
+  C = argc > 4 ? std::atoi(argv[4]) : B % 16 == 0 ? 16 : B % 8 == 0 ? 8 : B % 4 == 0 ? 4 : 0;
+  if (B < 1 || steps < 1 || rounds < 1 || (argc > 4 && (C < 4 || C > 256 || C % 4 != 0 || B % C != 0))) {
     std::fprintf(stderr, "usage: q_nest_probe [B >= 1] [steps >= 1] [rounds >= 1] [C: a multiple of 4 up to 256 that divides B]\n");
     return 2;
   }
@@ -278,13 +280,14 @@ int main(int argc, char** argv) {
   for (auto& x : A) x = 0.07 * u(g);
   for (auto& x : h) x = 0.5 + 0.5 * u(g);
   for (auto& x : p0) x = 0.1 * u(g);
-  constexpr int NF = 4;
-  const Form forms[NF] = {inductor_form, inductor_form_blocked, register_blocked, batch_minor};
-  const Layout layout[NF] = {ROWS, BLOCKED, ROWS, MINOR};
+  const int NF = C ? 4 : 3;  // (form 3 needs whole chunks)
+  if (!C) std::printf("B = %d is not a multiple of 4: the batch-minor form is left out\n", B);
+  const Form forms[4] = {inductor_form, inductor_form_blocked, register_blocked, batch_minor};
+  const Layout layout[4] = {ROWS, BLOCKED, ROWS, MINOR};
   char minor[64];
   std::snprintf(minor, sizeof minor, "batch-minor, chunks of %d, FMA", C);
-  const char* names[NF] = {"inductor's form", "inductor's form, blocked layout", "register-blocked, FMA", minor};
-  Run r[NF];
+  const char* names[4] = {"inductor's form", "inductor's form, blocked layout", "register-blocked, FMA", minor};
+  Run r[4];
   for (int f = 0; f < NF; ++f) run(forms[f], layout[f], B, 50, A, h, p0, r[f]);
   double worst = 0;
   for (int f = 1; f < NF; ++f) {
