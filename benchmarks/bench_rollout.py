@@ -36,6 +36,7 @@ rollout-steps per second like the rest.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -392,13 +393,21 @@ def main(argv=None):
               f"{'cold' if a.cold else 'warm'} inductor cache; rollout-steps/s (higher is better)")
         print(f"{'what':<20} {'dtype':<8} {'batch':>6} {'steps':>6} {'threads':>7} {'seconds':>9} {'steps/s':>12} "
               f"{'peak MB':>9} {'compile s':>9}")
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
-    try:
+    with busy(a.busy):
         _measure_all(a)
+    return 0
+
+
+@contextlib.contextmanager
+def busy(n: int):
+    """n other processes spinning while the block runs (a busy machine, as users' are)."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
     finally:
         for p in spinners:
             p.kill()
-    return 0
+            p.wait()
 
 
 def _measure_all(a):

@@ -22,7 +22,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -38,13 +37,8 @@ CONFIGS = (("biped", 1, "float64"), ("biped", 16, "float64"), ("biped", 1024, "f
 
 
 def measure(a) -> list[dict]:
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
-    try:
+    with bench_rollout.busy(a.busy):
         return _measure(a)
-    finally:
-        for p in spinners:
-            p.kill()
-            p.wait()
 
 
 def _measure(a) -> list[dict]:

@@ -25,13 +25,12 @@ import argparse
 import datetime
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_rollout import _run_isolated  # noqa: E402
+from bench_rollout import _run_isolated, busy as spinning  # noqa: E402
 
 import torch  # noqa: E402
 
@@ -111,17 +110,13 @@ def main(argv=None) -> int:
                     res[dtype, B, kind, 2] = measure("closed_loop_scan", B, STEPS, dtype, 2, replay=replay)
     # --- a busy machine: two other processes spinning on the two cores
     busy: dict = {}
-    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
-    try:
+    with spinning(2):
         for B in (1, 16, 256, 1024):
             busy[B, "eager", 1] = measure("closed_loop", B, 300, "float64", 1)
             busy[B, "eager", 2] = measure("closed_loop", B, 100, "float64", 2)
             busy[B, "compiled", 1] = measure("closed_loop_compiled", B, 300, "float64", 1)
             busy[B, "scan", 1] = measure("closed_loop_scan", B, 300, "float64", 1)
             busy[B, "replay", 1] = measure("closed_loop_scan", B, 300, "float64", 1, replay=True)
-    finally:
-        for p in spinners:
-            p.kill()
 
     def rate(r):
         return r["rollout_steps_per_s"]
