@@ -1,10 +1,15 @@
 """The intra-op thread policy of sim.threads=auto (the measurements are in rnnctl/sim/threads.py)."""
 import json
+import os
+import subprocess
+import sys
+import time
 
 import pytest
 from omegaconf import OmegaConf
 
-from rnnctl.sim.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of
+from rnnctl.sim import threads
+from rnnctl.sim.threads import MIN_BATCH_FOR_THREADS, choose_threads, concurrent_jobs_of, cpu_ticks, other_load
 from tests.common import biped_and_pd
 
 
@@ -28,6 +33,77 @@ def test_the_scans_threads_take_chunks_from_two_chunks_on():
     assert choose_threads("auto", 1024, cores=2, load=1.7, chunks=32) == 1  # busy: the free cores, as before
     assert choose_threads("auto", 1024, cores=8, load=0.0, chunks=32, concurrent_jobs=4) == 2
     assert choose_threads("3", 64, cores=2, chunks=2) == 3  # as asked (ScanBlock caps it at the chunks)
+
+
+def test_cpu_ticks_sums_only_the_cpus_asked_for(tmp_path):
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  30 0 30 300 0 0 0 0 0 0\n"  # (the machine's sum: never read)
+                    "cpu0 10 1 2 100 3 1 1 2 0 0\n"
+                    "cpu1 20 0 5 200 0 0 0 0 0 0\n"
+                    "cpu12 7 0 0 50 0 0 0 0 0 0\n"
+                    "intr 12345 0 0\n")
+    assert cpu_ticks(frozenset({0}), str(stat)) == (10 + 1 + 2 + 1 + 1 + 2, 17 + 100 + 3)
+    assert cpu_ticks(frozenset({1, 12}), str(stat)) == (25 + 7, 225 + 57)
+    assert cpu_ticks(frozenset({3}), str(stat)) is None  # none of them listed
+    assert cpu_ticks(frozenset({0}), str(tmp_path / "missing")) is None
+
+
+def test_other_load_takes_out_this_process_and_reuses_a_fresh_sample(monkeypatch):
+    """The busy share of the usable CPUs over the sample, less this process's own CPU time (its
+    threads are not "other"), served again for LOAD_REUSE_S; the load average where /proc/stat
+    cannot be read."""
+    hz = os.sysconf("SC_CLK_TCK")
+    samples = iter([(1000, 4000), (1000 + 3 * hz // 10, 4000 + 4 * hz // 10)])  # 0.4 CPU-s, 0.3 busy
+    clock = iter([5.0, 5.0 + 0.1])  # this process's CPU s: 0.1 of the busy 0.3 were its own
+    calls = []
+
+    def ticks(cpus):
+        calls.append(cpus)
+        return next(samples)
+
+    monkeypatch.setattr(threads, "_last_load", None)
+    monkeypatch.setattr(threads, "usable_cpus", lambda: frozenset({0, 1}))
+    monkeypatch.setattr(threads, "cpu_ticks", ticks)
+    fake_time = type("FakeTime", (), {"monotonic": staticmethod(time.monotonic), "sleep": staticmethod(lambda s: None),
+                                      "process_time": staticmethod(lambda: next(clock))})
+    monkeypatch.setattr(threads, "time", fake_time)  # (threads' own name only: not the time module)
+    assert other_load() == pytest.approx(2 * (0.3 - 0.1) / 0.4)  # 1.0: one of the two CPUs
+    assert other_load() == pytest.approx(1.0) and len(calls) == 2  # reused: no second sample
+    assert choose_threads("auto", 1024, cores=2) == 1
+    monkeypatch.setattr(threads, "_last_load", None)
+    monkeypatch.setattr(threads, "cpu_ticks", lambda cpus: None)
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (3.5, 2.0, 1.0))
+    assert other_load() == 3.5
+
+
+def test_the_load_is_looked_at_only_where_a_second_thread_could_run(monkeypatch):
+    from rnnctl.sim.compiled import plan_run
+
+    looked = []
+    monkeypatch.setattr(threads, "usable_cores", lambda: 2)
+    monkeypatch.setattr(threads, "other_load", lambda: looked.append(1) or 0.0)
+    assert plan_run("false", "auto", 64, 1000).threads == 1 and not looked  # eager below 256: one thread
+    assert plan_run("true", "auto", 64, 1000).threads == 1 and not looked
+    assert choose_threads("auto", 1024, concurrent_jobs=2) == 1 and not looked  # one core a job
+    plan_run("scan", "auto", 64, 1000)  # four chunks of 16: two threads if both cores are free
+    assert looked
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat") or not hasattr(os, "sched_setaffinity"),
+                    reason="reads Linux's /proc/stat")
+def test_other_load_sees_a_process_that_has_just_started_spinning(monkeypatch):
+    """A competitor of a second ago is seen at once (the 1-minute load average shows a fraction
+    of it), on a CPU this process may use."""
+    monkeypatch.setattr(threads, "_last_load", None)
+    cpu = min(threads.usable_cpus())
+    spin = subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}}); "
+                             "print('on', flush=True)\nwhile True: pass"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert spin.stdout.readline().strip() == "on"
+        assert other_load() >= 0.7  # (CPU `cpu` busy whoever else runs there; 10 ticks +- 1 of 0.1 s)
+    finally:
+        spin.kill()
+        spin.wait()
 
 
 def test_explicit_settings_are_kept():

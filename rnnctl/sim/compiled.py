@@ -421,7 +421,10 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
         eager_threads = cores = torch.get_num_threads()
     else:
         eager_threads = choose_threads(threads, batch, concurrent_jobs)
-        cores = choose_threads(threads, batch, concurrent_jobs, chunks=batch)  # the scan's, at most one a rollout
+        # the scan's, at most one a rollout (not asked where no scan can run: under auto that
+        # may look at the machine's load, rnnctl.sim.threads.other_load)
+        cores = eager_threads if normalize_setting(compile) in ("false", "true") else \
+            choose_threads(threads, batch, concurrent_jobs, chunks=batch)
     scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
     mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
                             robot=robot, chunk=chunk, unroll=unroll, replay=replay_expected(replay, robot))
