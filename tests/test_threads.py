@@ -85,8 +85,27 @@ def test_the_load_is_looked_at_only_where_a_second_thread_could_run(monkeypatch)
     assert plan_run("false", "auto", 64, 1000).threads == 1 and not looked  # eager below 256: one thread
     assert plan_run("true", "auto", 64, 1000).threads == 1 and not looked
     assert choose_threads("auto", 1024, concurrent_jobs=2) == 1 and not looked  # one core a job
+    assert plan_run("auto", "auto", 33, 1000).mode == "eager" and not looked  # the default run: no scan even on free cores
     plan_run("scan", "auto", 64, 1000)  # four chunks of 16: two threads if both cores are free
-    assert looked
+    assert len(looked) == 1
+    assert plan_run("auto", "auto", 64, 10**6).mode == "scan" and len(looked) == 2  # the scan pays: how many cores?
+
+
+def test_a_scan_that_does_not_pay_on_free_cores_pays_on_none():
+    """plan_run under auto first plans as if every core were free, and looks at the load only
+    where that plan takes the scan: sound where fewer free cores never make the scan pay."""
+    from rnnctl.sim.compiled import choose_mode
+
+    for batch in (1, 2, 8, 16, 17, 33, 64, 65, 100, 255, 256, 1000, 1024, 4096):
+        for steps in (10, 100, 1000, 3000, 10**4, 3 * 10**4, 10**5, 10**6):
+            for cores, eager in ((2, 1), (2, 2), (4, 1), (16, 1), (16, 8)):
+                modes = [choose_mode("auto", batch, steps, threads=eager, scan_threads=n, replay=replay)[0]
+                         for n in range(1, cores + 1) for replay in (True, False)]
+                # once the scan is taken with n threads, it is taken with any more
+                for r in (0, 1):
+                    per_n = modes[r::2]
+                    first = per_n.index("scan") if "scan" in per_n else cores
+                    assert all(m == "scan" for m in per_n[first:]), (batch, steps, cores, eager, per_n)
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/stat") or not hasattr(os, "sched_setaffinity"),

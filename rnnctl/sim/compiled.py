@@ -417,18 +417,29 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
     if chunk is None:
         chunk = default_chunk(robot.dtype if robot is not None else torch.float64)
     unroll = check_unroll(unroll)
-    if threads is None:
-        eager_threads = cores = torch.get_num_threads()
-    else:
-        eager_threads = choose_threads(threads, batch, concurrent_jobs)
-        # the scan's, at most one a rollout (not asked where no scan can run: under auto that
-        # may look at the machine's load, rnnctl.sim.threads.other_load)
-        cores = eager_threads if normalize_setting(compile) in ("false", "true") else \
-            choose_threads(threads, batch, concurrent_jobs, chunks=batch)
-    scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
-    mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
-                            robot=robot, chunk=chunk, unroll=unroll, replay=replay_expected(replay, robot))
-    return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
+    setting = normalize_setting(compile)
+
+    def plan(load: float | None) -> RunPlan:
+        """The plan with the scan's threads under ``load`` (None: the machine's, as choose_threads reads it)."""
+        if threads is None:
+            cores = torch.get_num_threads()
+        elif setting in ("false", "true"):  # (no scan to run: its threads are not asked for)
+            cores = eager_threads
+        else:  # the scan's, at most one a rollout
+            cores = choose_threads(threads, batch, concurrent_jobs, chunks=batch, load=load)
+        scan_threads = min(cores, scan_chunks(batch, chunk, cores))  # no more threads than chunks
+        mode, why = choose_mode(compile, batch, steps, device, threads=eager_threads, scan_threads=scan_threads,
+                                robot=robot, chunk=chunk, unroll=unroll, replay=replay_expected(replay, robot))
+        return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
+
+    eager_threads = torch.get_num_threads() if threads is None else choose_threads(threads, batch, concurrent_jobs)
+    if setting != "auto" or threads is None:
+        return plan(None)
+    # auto: first as if every core were free (a look at the load costs rnnctl.sim.threads.
+    # LOAD_SAMPLE_S); a scan that does not pay on free cores pays on none, and only a plan that
+    # takes the scan needs the cores really free
+    best_case = plan(0.0)
+    return best_case if best_case.mode != "scan" else plan(None)
 
 
 def choose_compile(setting: str | bool, batch: int, steps: int, device: str = "cpu") -> tuple[bool, str]:
