@@ -134,8 +134,11 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     model, ctl = biped_and_pd()
     kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)  # (test_scan's: its program)
     eager = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
+    capsys.readouterr()
+    notice = "rnnctl: compiling the closed-loop scan (sim.compile=scan; about 20 s with a cold inductor cache"
     replayed = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
-                        scan_replay=True, **kw)
+                        scan_replay=True, progress=True, **kw)
+    assert capsys.readouterr().err.count(notice) == 1  # (a bar that stands still says why, once)
     assert replays_run["steps"] == 1 + SCAN_BLOCK + 220  # one chunk: its first step, its first block, the rest
     # theta(k) and e(k) are carried on unchanged as theta(k-1), e(k-1): read where they were
     # written, from rings of three copies, not copied (Replay.source); a buffer within one
@@ -155,7 +158,9 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     from torch._dynamo.utils import counters
 
     graphs, steps = counters["stats"]["unique_graphs"], replays_run["steps"]
-    loaded = again()
+    loaded = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
+                      scan_replay=True, progress=True, **kw)
+    assert notice not in capsys.readouterr().err  # (loaded: nothing compiles)
     assert loaded.scan_replay_loaded and loaded.scan_replayed and counters["stats"]["unique_graphs"] == graphs
     # the check's first iteration, the first block, the rest
     assert replays_run["steps"] - steps == 1 + SCAN_BLOCK + 220
@@ -215,9 +220,10 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     capsys.readouterr()
     before = replays_run["calls"]
     fallback = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
-                        scan_replay=True, **kw)
-    assert "sim.scan_replay: no replay (ReplayError: a stand-in refusal); running the compiled scan instead" in \
-        capsys.readouterr().err
+                        scan_replay=True, progress=True, **kw)
+    err = capsys.readouterr().err
+    assert "sim.scan_replay: no replay (ReplayError: a stand-in refusal); running the compiled scan instead" in err
+    assert err.count(notice) == 1  # (the replay's compile, then the compiled scan's: one word)
     assert replays_run["calls"] == before and fallback.compiled
     assert replayed.scan_replayed and not fallback.scan_replayed
     assert fallback.scan_replay_refused == "ReplayError: a stand-in refusal"

@@ -347,6 +347,10 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                          metrics=metrics)  # (the metrics' sums in the scan's carry)
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
+        elif not bar.disable:  # (a terminal: the bar would stand still through the compile without a word)
+            scan.on_compile = lambda: print(
+                f"rnnctl: compiling the closed-loop scan ({why}; about 20 s with a cold inductor cache, a few s "
+                "with a warm one; a later run of this configuration loads it from disk)", file=sys.stderr, flush=True)
     k = k0
     while k < steps:
         # A block of the scan where one fits before the next checkpoint (so that a resumed run

@@ -62,6 +62,7 @@ import copy
 import functools
 import time
 import warnings
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
@@ -494,6 +495,9 @@ class ScanBlock:
         self.replay_loaded = self.replay_stored = False
         # the compiled scan kept on disk (rnnctl.sim.kept; _open_kept): how it came, or None
         self.kept: str | None = None
+        # called once, as the first compile of this block starts (not where a kept tape or
+        # program spares it): simulate's word to a terminal that the first block takes a while
+        self.on_compile: Callable[[], None] | None = None
         # bytes of the signals one step stacks, the whole batch's (steps_from; known after a call)
         self.step_bytes: int | None = None
         comp = loop.compensator
@@ -751,6 +755,7 @@ class ScanBlock:
                      f"removing it and compiling the iteration again")
                 remove(conf.key)
         self._before_compiling()  # (NoCompiler goes to simulate, which runs eagerly)
+        self._compiling()
         try:
             loops = self._hand_written_loops()  # (the kernels' libraries building meanwhile)
             robots = tuple(getattr(m, "key", None) for m in (loops[0].base, loops[0].controller.model))
@@ -911,6 +916,7 @@ class ScanBlock:
                 self._compiled, self.kept = program, "loaded"
                 return out
         if program is None:
+            self._compiling()
             try:
                 with parallel_cpp_build():
                     compiled_ahead = kept.compile(self._run, self._options, (sub, consts, *args))
@@ -929,6 +935,12 @@ class ScanBlock:
         self._compiled, self.kept = program, how
         self._kernels_ready()  # (after the ahead-of-time compile, which the builds overlapped)
         return program(sub, consts, *args)
+
+    def _compiling(self) -> None:
+        """Say once (``on_compile``) that a compile starts."""
+        tell, self.on_compile = self.on_compile, None
+        if tell is not None:
+            tell()
 
     def _before_compiling(self) -> None:
         """What a compile needs, where a kept tape might have spared it (``_lazy``): a C++
@@ -1090,6 +1102,7 @@ class ScanBlock:
                 first = [out0]
             else:  # alone: the first call compiles, which must not race
                 self._before_compiling()
+                self._compiling()
                 from torch._dynamo.utils import counters
 
                 graphs = counters["stats"]["unique_graphs"]
