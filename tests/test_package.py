@@ -301,11 +301,19 @@ def package_runs(path: str) -> None:
     out["eager"] = plain(run(False))
     pooled, before = pool.stats()["hits"], counted()
     kw = dict(scan_package=True, scan_chunk=3, threads=2, checkpoint_every=100)
-    out["built"] = plain(run("scan", on_checkpoint=lambda k, st: saved.setdefault(k, st), **kw))
-    out["pool_hits"] = pool.stats()["hits"] - pooled
-    out["calls_built"] = {k: v - before[k] for k, v in counted().items()}  # (the hand-written kernels' C shims)
+    import contextlib
+    import io
+
+    told = {}
+    for name, extra in (("built", dict(on_checkpoint=lambda k, st: saved.setdefault(k, st))), ("loaded", {})):
+        with contextlib.redirect_stderr(io.StringIO()) as err:  # (a progress bar: the word that a build starts)
+            out[name] = plain(run("scan", progress=True, **extra, **kw))
+        told[name] = [line for line in err.getvalue().splitlines() if line.startswith("rnnctl: ")]
+        if name == "built":
+            out["pool_hits"] = pool.stats()["hits"] - pooled
+            out["calls_built"] = {k: v - before[k] for k, v in counted().items()}  # (the hand-written kernels' C shims)
     out["calls_supported"] = calls
-    out["loaded"] = plain(run("scan", **kw))
+    out["told"] = told
     out["resumed"] = plain(run("scan", start_state=saved[100], **kw))
     out["how"] = [(b.package is not None and b.package.built, b.package is not None and b.package.loaded,
                    b._compiled is None) for b in blocks]
@@ -317,9 +325,6 @@ def package_runs(path: str) -> None:
 
     def no_build(*a, **k):
         raise RuntimeError("not built in this test")
-
-    import contextlib
-    import io
 
     said = io.StringIO()
     same = dict(signals=DEFAULT_RECORD, use_rnn=use, need_d=True, metrics=True)  # as simulate's scan above
@@ -351,6 +356,9 @@ def test_a_package_runs_as_eager_and_a_second_run_loads_it(background_result):
     r = {k: SimpleNamespace(**v) if k in ("eager", "built", "loaded", "resumed") else v
          for k, v in background_result.items()}
     assert r["how"][:3] == [(True, False, True), (False, True, True), (False, True, True)]  # never torch.compile
+    assert r["told"] == {"built": ["rnnctl: building the closed-loop scan's AOTInductor package (sim.compile=scan; "
+                                   "about 40 s with a cold inductor cache, less with a warm one; a later run of this "
+                                   "configuration loads it from disk)"], "loaded": []}
     for name in ("built", "loaded", "resumed"):
         assert r[name].compiled and r[name].scan_chunk == 3 and r[name].threads == 2
     assert_scan_matches_eager(r["eager"], r["built"])

@@ -135,10 +135,11 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
     kw = dict(record=("theta", "alpha", "guard_count", "d"), record_dtype=torch.float64)  # (test_scan's: its program)
     eager = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
     capsys.readouterr()
-    notice = "rnnctl: compiling the closed-loop scan (sim.compile=scan; about 20 s with a cold inductor cache"
+    notice = "rnnctl: compiling the closed-loop scan (sim.compile=scan; about 20 s with a cold inductor cache, less"
     replayed = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
                         scan_replay=True, progress=True, **kw)
-    assert capsys.readouterr().err.count(notice) == 1  # (a bar that stands still says why, once)
+    # (a bar that stands still says why, once, on a line of its own: not run into the bar)
+    assert [line.startswith(notice) for line in capsys.readouterr().err.splitlines() if notice in line] == [True]
     assert replays_run["steps"] == 1 + SCAN_BLOCK + 220  # one chunk: its first step, its first block, the rest
     # theta(k) and e(k) are carried on unchanged as theta(k-1), e(k-1): read where they were
     # written, from rings of three copies, not copied (Replay.source); a buffer within one
@@ -223,7 +224,7 @@ def test_a_pd_only_replay_and_a_refused_one_run_as_eager(monkeypatch, capsys, re
                         scan_replay=True, progress=True, **kw)
     err = capsys.readouterr().err
     assert "sim.scan_replay: no replay (ReplayError: a stand-in refusal); running the compiled scan instead" in err
-    assert err.count(notice) == 1  # (the replay's compile, then the compiled scan's: one word)
+    assert [line.startswith(notice) for line in err.splitlines() if notice in line] == [True]  # (two compiles, one word)
     assert replays_run["calls"] == before and fallback.compiled
     assert replayed.scan_replayed and not fallback.scan_replayed
     assert fallback.scan_replay_refused == "ReplayError: a stand-in refusal"

@@ -603,9 +603,11 @@ class Stepper:
             if loop.plant is None or normalize_setting(setting) == "true":
                 warn(f"sim.compile: {problem}; running eagerly")
             return
-        if verbose:
-            print(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 20 s with a cold "
-                  "inductor cache, a few s with a warm one)", file=sys.stderr, flush=True)
+        if verbose:  # (tqdm's write: a progress bar on stderr is cleared for the line, not run into)
+            from tqdm.auto import tqdm
+
+            tqdm.write(f"rnnctl: compiling the closed-loop step with torch.compile ({why}; about 20 s with a cold "
+                       "inductor cache, a few s with a warm one)", file=sys.stderr)
         self._setup_s = time.perf_counter() - t0  # (CompiledStep counts its own setup in its compile_s)
         self._compiled = CompiledStep(loop)
 

@@ -348,9 +348,13 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
         if scan is None:  # eager after all (make_scan said why)
             torch.set_num_threads(eager_threads)
         elif not bar.disable:  # (a terminal: the bar would stand still through the compile without a word)
-            scan.on_compile = lambda: print(
-                f"rnnctl: compiling the closed-loop scan ({why}; about 20 s with a cold inductor cache, a few s "
-                "with a warm one; a later run of this configuration loads it from disk)", file=sys.stderr, flush=True)
+            def notice(package: bool) -> None:
+                what, cold = ("building the closed-loop scan's AOTInductor package", 40) if package else \
+                    ("compiling the closed-loop scan", 20)
+                bar.write(f"rnnctl: {what} ({why}; about {cold} s with a cold inductor cache, less with a warm one; a "
+                          "later run of this configuration loads it from disk)", file=sys.stderr)  # (the bar cleared first)
+
+            scan.on_compile = notice
     k = k0
     while k < steps:
         # A block of the scan where one fits before the next checkpoint (so that a resumed run

@@ -495,9 +495,10 @@ class ScanBlock:
         self.replay_loaded = self.replay_stored = False
         # the compiled scan kept on disk (rnnctl.sim.kept; _open_kept): how it came, or None
         self.kept: str | None = None
-        # called once, as the first compile of this block starts (not where a kept tape or
-        # program spares it): simulate's word to a terminal that the first block takes a while
-        self.on_compile: Callable[[], None] | None = None
+        # called once, as the first compile of this block starts (not where a kept tape, program
+        # or package spares it), with whether it builds a package: simulate's word to a terminal
+        # that the first block takes a while
+        self.on_compile: Callable[[bool], None] | None = None
         # bytes of the signals one step stacks, the whole batch's (steps_from; known after a call)
         self.step_bytes: int | None = None
         comp = loop.compensator
@@ -698,6 +699,8 @@ class ScanBlock:
                 warn(f"sim.scan_package: no package ({FAILED_BUILDS[pkg.key]}; its build failed earlier in this "
                      f"process); compiling with torch.compile instead")
                 return None
+            if not pkg.path.exists():
+                self._compiling(package=True)
             program, out = pkg.program(self._scan_loops[0], self._parts[0][3], self._chunk_args(0, block_args))
         except Exception as exc:  # export's and AOTInductor's failures are many
             msg = first_line(exc)
@@ -936,11 +939,11 @@ class ScanBlock:
         self._kernels_ready()  # (after the ahead-of-time compile, which the builds overlapped)
         return program(sub, consts, *args)
 
-    def _compiling(self) -> None:
-        """Say once (``on_compile``) that a compile starts."""
+    def _compiling(self, package: bool = False) -> None:
+        """Say once (``on_compile``) that a compile starts (``package``: a package's build)."""
         tell, self.on_compile = self.on_compile, None
         if tell is not None:
-            tell()
+            tell(package)
 
     def _before_compiling(self) -> None:
         """What a compile needs, where a kept tape might have spared it (``_lazy``): a C++
