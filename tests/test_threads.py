@@ -85,7 +85,7 @@ def test_the_load_is_looked_at_only_where_a_second_thread_could_run(monkeypatch)
     assert plan_run("false", "auto", 64, 1000).threads == 1 and not looked  # eager below 256: one thread
     assert plan_run("true", "auto", 64, 1000).threads == 1 and not looked
     assert choose_threads("auto", 1024, concurrent_jobs=2) == 1 and not looked  # one core a job
-    assert plan_run("auto", "auto", 33, 1000).mode == "eager" and not looked  # the default run: no scan even on free cores
+    assert plan_run("auto", "auto", 33, 1000).mode == "eager" and not looked  # the default run: no scan on free cores
     plan_run("scan", "auto", 64, 1000)  # four chunks of 16: two threads if both cores are free
     assert len(looked) == 1
     assert plan_run("auto", "auto", 64, 10**6).mode == "scan" and len(looked) == 2  # the scan pays: how many cores?

@@ -352,7 +352,7 @@ def _drive(loop: ClosedLoop, steps: int, theta0, record, record_every, recovery_
                 what, cold = ("building the closed-loop scan's AOTInductor package", 40) if package else \
                     ("compiling the closed-loop scan", 20)
                 bar.write(f"rnnctl: {what} ({why}; about {cold} s with a cold inductor cache, less with a warm one; a "
-                          "later run of this configuration loads it from disk)", file=sys.stderr)  # (the bar cleared first)
+                          "later run of this configuration loads it from disk)", file=sys.stderr)  # (bar cleared first)
 
             scan.on_compile = notice
     k = k0
