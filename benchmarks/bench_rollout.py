@@ -15,7 +15,8 @@ peak resident memory. What is measured:
 * closed_loop_compiled: the same with compile=True (rnnctl/sim/compiled.py). ``compile_s`` is the
   first step's time (tracing and compiling); the rate is over the other steps. ``--cold``
   gives each measurement an empty inductor cache (what a first run on a machine pays);
-  otherwise the user's cache serves what an earlier run compiled.
+  otherwise the user's cache serves what an earlier run compiled, and the step's program kept
+  on disk by an earlier run (rnnctl.sim.kept) is loaded untraced (``--no-keep-programs``: not).
 * plant: Eq. 11 alone (rnnctl.control.plant.plant_step), zero torque.
 * closed_loop_scan: the same with compile="scan", one compiled scan per block of 100 steps
   (rnnctl.sim.scan, experimental); ``compile_s`` is the first block (compile + its 100 steps),
@@ -63,7 +64,7 @@ SCAN_UNROLL = None  # set by --scan-unroll (the scan's steps per iteration; None
 SCAN_POOL = True  # --no-scan-pool: the scan's buffers from torch's allocator, not rnnctl.sim.pool's
 SCAN_PACKAGE = False  # --scan-package: the scan's program from an AOTInductor package (rnnctl.sim.package)
 SCAN_REPLAY = False  # --scan-replay: the scan's blocks replayed from fixed buffers (rnnctl.sim.replay)
-KEEP_PROGRAMS = True  # --no-keep-programs: the compiled scan traced in every process, not kept (rnnctl.sim.kept)
+KEEP_PROGRAMS = True  # --no-keep-programs: the compiled scan and step traced in every process, not kept (rnnctl.sim.kept)
 HAND_SCAN = True  # --no-hand-scan: the compiled scan traces the robot's terms, the solve and the nest (scan.HAND_SCAN)
 
 
@@ -105,7 +106,9 @@ def bench_closed_loop(B, steps, dtype_name, threads):
 def bench_closed_loop_compiled(B, steps, dtype_name, threads):
     torch, model, ctl, faults, comp, traj = _setup(B, dtype_name, threads)
     from rnnctl import simulate
+    from rnnctl.sim import compiled
 
+    compiled.KEEP_STEPS = KEEP_PROGRAMS
     res = simulate(model, ctl, traj, steps, B, faults, comp, record=(), compile=True, threads=threads)
     if not res.compiled:
         raise RuntimeError("the compiled loop fell back to eager (see the warning above)")
@@ -356,8 +359,9 @@ def main(argv=None):
                     help="closed_loop_scan: its blocks as the recorded kernels of one compiled iteration, replayed "
                          "from a C++ loop with fixed buffers (rnnctl.sim.replay)")
     ap.add_argument("--no-keep-programs", action="store_true",
-                    help="closed_loop_scan: its compiled program not kept on disk, so that each process traces it "
-                         "again (rnnctl.sim.kept; the replay's and the package's own files are kept either way)")
+                    help="closed_loop_scan and closed_loop_compiled: their compiled programs not kept on disk, so "
+                         "that each process traces them again (rnnctl.sim.kept; the replay's and the package's own "
+                         "files are kept either way)")
     ap.add_argument("--no-hand-scan", action="store_true",
                     help="closed_loop_scan, not replayed: the robot's terms, the solve and the sensitivity nest "
                          "traced and compiled by inductor, not rnnctl's hand-written kernels (rnnctl.sim.scan.HAND_SCAN)")

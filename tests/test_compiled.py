@@ -40,12 +40,14 @@ def case2_early(B):
 
 @pytest.mark.slow
 @needs_compiler
-def test_compiled_equals_eager_case2():
+def test_compiled_equals_eager_case2(monkeypatch):
     """float64 theta of the compiled loop equals the eager loop's to 1e-12 rad over 200 steps
     with friction, the mass fault and F all acting (onsets per rollout), PD-only rollouts
-    sharing the batch."""
+    sharing the batch. (torch.compile's program, traced here: not one kept on disk, which the
+    test below loads.)"""
     from torch._dynamo.utils import counters
 
+    monkeypatch.setattr(compiled, "KEEP_STEPS", False)
     B = 4
     use = torch.tensor([True, True, True, False])
     eager, comp_e = run(B, case2_early(B), False, use_rnn=use)
@@ -501,6 +503,69 @@ def test_compiled_float32_follows_the_eager_loop_across_the_mass_onset():
                           comp, record=("theta",), compile=c)
     assert out[True].compiled
     assert (out[False].signals["theta"] - out[True].signals["theta"]).abs().max() <= 1e-5
+
+
+@pytest.mark.slow
+@needs_compiler
+def test_the_compiled_step_kept_on_disk_is_loaded_untraced_and_equals_eager(monkeypatch, tmp_path, capsys):
+    """The first CompiledStep of a configuration keeps its program on disk (rnnctl.sim.kept);
+    a later process's loads it without a dynamo trace, checks its first step against the eager
+    step, and runs the same bits; in the same process it is held. A broken file, or one whose
+    first step misses eager, is said in one line, removed and compiled and kept again."""
+    from torch._dynamo.utils import counters
+
+    from rnnctl import ClosedLoop, CompiledStep
+    from rnnctl.sim import kept, package
+
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
+    model, ctl = biped_and_pd()
+    B, steps = 2, 80
+
+    def loop():
+        comp = RNNCompensator(6, 6, 50, batch=B, beta=0.5, generator=[torch.Generator().manual_seed(s) for s in range(B)])
+        faults = [Friction(), MassFault(onset=torch.tensor([0.1, 0.15])), NonlinearFault(onset=torch.tensor([0.2, 0.3]))]
+        return ClosedLoop(model, ctl, GaitTrajectory().table(steps, DT), B, FaultSet(faults, B), comp)
+
+    def thetas(step=None):
+        lp = loop()
+        s, out = lp.init_state(), []
+        step = CompiledStep(lp) if step is None else step
+        for k in range(steps):
+            s, _ = step(s, k) if step != "eager" else lp.step(s, k)
+            out.append(s.theta)
+        return torch.stack(out), step
+
+    def fresh_process():  # (what a new process holds: no program yet)
+        monkeypatch.setattr(kept, "PROGRAMS", kept.HeldPrograms(8))
+
+    eager, _ = thetas("eager")
+    fresh_process()
+    stored, first = thetas()
+    assert first.kept == "stored" and len(list((tmp_path / "scan-programs").glob("*.bin"))) == 1
+    assert (stored - eager).abs().max() <= 1e-12 and not torch.equal(stored, eager)  # (compiled: fused sums)
+    fresh_process()
+    graphs = counters["stats"]["unique_graphs"]
+    loaded, second = thetas()
+    assert second.kept == "loaded" and counters["stats"]["unique_graphs"] == graphs  # no trace
+    assert torch.equal(loaded, stored)
+    held, third = thetas()
+    assert third.kept == "held" and torch.equal(held, stored)
+    (path,) = (tmp_path / "scan-programs").glob("*.bin")
+    capsys.readouterr()
+    path.write_bytes(b"not a program")
+    fresh_process()
+    again, fourth = thetas()
+    said = capsys.readouterr().err
+    assert f"sim.compile: the kept step {path.name} failed" in said and "removing it and compiling the step again" in said
+    assert fourth.kept == "stored" and path.stat().st_size > 100 and torch.equal(again, stored)
+    fresh_process()
+    monkeypatch.setattr(package, "agree", lambda got, want: 0.5)  # (as a program of a configuration the key missed)
+    missed, fifth = thetas()
+    assert "its first step missed the eager step's by 0.5 past the tolerance" in capsys.readouterr().err
+    assert fifth.kept == "stored" and torch.equal(missed, stored)
+    monkeypatch.setattr(compiled, "KEEP_STEPS", False)
+    plain, sixth = thetas()
+    assert sixth.kept == "compiled" and (plain - eager).abs().max() <= 1e-12
 
 
 def test_compiled_step_refuses_a_foreign_state_before_compiling():

@@ -18,8 +18,10 @@ which a chaotic setting (beta = 0.8, c = 2) amplifies like any other rounding.
 What it costs and gains, measured on this project's 2-core VM (``benchmarks/speed_table.py``,
 ``benchmarks/auto_costs.py``, ``benchmarks/compile_times.py``; the README's speed section and
 outputs/reference/ have the numbers): a compile takes tens of seconds with an empty inductor
-cache and about 5 s once the cache holds it (the graph does not depend on the run's length, so
-any later run of the same batch size and configuration hits it). The compiled step removes the
+cache and a few seconds once the cache holds it (the graph does not depend on the run's length,
+so any later run of the same batch size and configuration hits it). The compiled program is kept
+on disk as well (rnnctl.sim.kept, :data:`KEEP_STEPS`), so that a later process of the same
+configuration loads it without dynamo's trace, which is most of a warm compile. The compiled step removes the
 eager step's per-operation cost but is called once per step; the scan (rnnctl.sim.scan) also
 removes most of that per-call cost, and compiles about as long. So ``sim.compile=auto``
 estimates each path's run time (:func:`estimate_step_s`, on the threads the run would get) and
@@ -47,6 +49,10 @@ from .loop import ClosedLoop, LoopState, StepSignals
 from .threads import choose_threads, usable_cores
 
 COMPILE_SETTINGS = ("auto", "true", "false", "scan")  # scan: rnnctl.sim.scan (experimental)
+# The compiled step's program kept on disk (rnnctl.sim.kept, as the compiled scan's): a later
+# process loads it without dynamo's trace. A switch for A/B measurements.
+KEEP_STEPS = True
+STEP_OPTIONS = {"cpp_wrapper": True}  # one C++ call per step instead of a Python wrapper around the kernels
 
 # What choose_mode estimates with: seconds per step of the biped's closed loop (paper case 2,
 # PD+RNN, float64), fitted by benchmarks/auto_costs.py to bench_rollout.py's rows and rounded
@@ -524,24 +530,100 @@ class CompiledStep:
         self._aliases = {} if loop.sensed else _UNSENSED_ALIASES
         self._names = [f.name for f in fields(LoopState) if f.name != "k" and f.name not in self._aliases]
 
-        sig_names = [f.name for f in fields(StepSignals)]
+        names, aliases = self._names, self._aliases
+        sig_names = self._sig_names = [f.name for f in fields(StepSignals)]
 
         # The reference rows come in as a (3, n) slice rather than gathered from the whole
         # table, so the graph does not depend on the run's length: inductor's on-disk cache
-        # then serves any later run of the same batch size and configuration.
-        traced = _traceable(loop)  # the same loop (the same compensator), its shared gains as rows
+        # then serves any later run of the same batch size and configuration. The loop comes
+        # in as an argument, read through it (a kept program, rnnctl.sim.kept, holds no object).
+        self._traced = _traceable(loop)  # the same loop (the same compensator), its shared gains as rows
 
-        def body(tensors, k_t, rows):
-            loop_ = traced
-            s = self._unpack(tensors)
+        def body(loop_, tensors, k_t, rows):
+            s = unpack_state(tensors, names, aliases)
             new, sig = loop_.advance(s, k_t, loop_.phase_at(loop_.time_of(k_t)), rows)
-            return tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in sig_names)
+            return tuple(getattr(new, n) for n in names), tuple(getattr(sig, n) for n in sig_names)
 
-        # cpp_wrapper: one C++ call per step instead of a Python wrapper around the kernels.
-        self._fn = torch.compile(_fresh_function(body), fullgraph=True, dynamic=False,
-                                 options={"cpp_wrapper": True})
+        self._body = body
+        self._fn = None  # torch.compile's program, or the kept one (made by the first call)
+        # how the program came: "loaded" (kept on disk), "held" (kept earlier in this process),
+        # "stored" (compiled and kept now), "compiled" (compiled, not kept), None (not yet)
+        self.kept: str | None = None
         self.warm, self._skip = False, True
         self._setup_s = time.perf_counter() - t_setup
+
+    def _torch_compiled(self):
+        """torch.compile's program of the step (as without a kept one)."""
+        return torch.compile(_fresh_function(self._body), fullgraph=True, dynamic=False, options=dict(STEP_OPTIONS))
+
+    def _open_kept(self, args: tuple):
+        """The step's program kept on disk for this configuration (rnnctl.sim.kept: its key,
+        rnnctl.sim.package.configuration, of the loop, the arguments' layouts and the
+        environment), checked on this first step against the eager step, each on a copy of the
+        loop; or compiled ahead of time now and kept there. None where there can be none (torch
+        before 2.10, not the CPU, an unkeyable loop, a loop that cannot be copied for the
+        check): torch.compile's program runs as before."""
+        from . import kept
+        from .package import agree, configuration
+
+        if self.loop.model.device.type != "cpu" or not kept.available():
+            return None
+        try:
+            conf = configuration([(self._traced, None, args)],
+                                 [f"kept_step={kept.KEPT_FORMAT}", f"options={sorted(STEP_OPTIONS.items())!r}",
+                                  f"state={self._names}", f"aliases={sorted(self._aliases.items())}",
+                                  f"signals={self._sig_names}"])
+        except Exception:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+            return None
+        if conf.key is None:
+            return None
+        program, path = kept.PROGRAMS.take(conf.key), kept.path_of(conf.key)
+        if program is not None:
+            self.kept = "held"
+            return program
+        if path.exists():
+            # the check's two copies of the loop and the step's arguments (a step changes its
+            # loop's network; nothing of the run's own may change before the check has passed)
+            try:
+                (a, a_args), (b, b_args) = (copy.deepcopy((self._traced, args)) for _ in range(2))
+            except Exception:  # (a loop of a user's own that cannot be copied: no check, not kept)
+                return None
+            try:
+                loaded = kept.load(path, STEP_OPTIONS)
+                got = loaded(a, *a_args)
+                state_t, k_t, rows = b_args
+                new, sig = b.advance(self._unpack(state_t), k_t, b.phase_at(b.time_of(k_t)), rows)
+                want = (tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in self._sig_names))
+                got, want = (torch.utils._pytree.tree_leaves(out) for out in (got, want))
+                if [g is None for g in got] != [w is None for w in want]:  # (signals a loop does not make)
+                    raise RuntimeError("its first step returned other signals than the eager step")
+                excess = agree([g for g in got if g is not None], [w for w in want if w is not None])
+                if excess is not None:
+                    raise RuntimeError(f"its first step missed the eager step's by {excess:.3g} past the tolerance")
+            except Exception as exc:  # another torch's file, a broken one, one of a configuration the key missed
+                warn(f"sim.compile: the kept step {path.name} failed ({type(exc).__name__}: {first_line(exc)}); "
+                     f"removing it and compiling the step again")
+                path.unlink(missing_ok=True)
+            else:
+                program = kept.Guarded(loaded, self._torch_compiled)
+                kept.PROGRAMS.keep(conf.key, program)
+                self.kept = "loaded"
+                return program
+        try:
+            ahead = kept.compile(_fresh_function(self._body), STEP_OPTIONS, (self._traced, *args))
+        except Exception as exc:  # (torch.compile below meets the same failure, and is handled there)
+            warn(f"sim.compile: the compiled step cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
+                 f"compiling it with torch.compile")
+            return None
+        program = kept.Guarded(ahead, self._torch_compiled)
+        try:
+            kept.store(ahead, path, conf.lines)
+            self.kept = "stored"
+        except Exception as exc:  # (the run goes on with the program; the next one compiles again)
+            warn(f"sim.compile: the compiled step is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
+            self.kept = "compiled"
+        kept.PROGRAMS.keep(conf.key, program)
+        return program
 
     def _unpack(self, tensors) -> LoopState:
         return unpack_state(tensors, self._names, self._aliases)
@@ -560,19 +642,22 @@ class CompiledStep:
             with warnings.catch_warnings():  # torch's own deprecation notices while compiling
                 warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
                 warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.")
-                out = self._fn(*args)
+                if self._fn is None:
+                    self._fn = (self._open_kept(args) if KEEP_STEPS else None) or self._torch_compiled()
+                    self.kept = self.kept or "compiled"  # (torch.compile's: not kept)
+                out = self._fn(self._traced, *args)
             self.compile_s, self.warm = self._setup_s + time.perf_counter() - t0, True
         elif self._skip:
             try:
                 with _skip_guards():
-                    out = self._fn(*args)
+                    out = self._fn(self._traced, *args)
             except RuntimeError as exc:  # a recompile was due after all: raised before running
                 if "skip_guard_eval_unsafe" not in str(exc):
                     raise
                 self._skip = False
-                out = self._fn(*args)
+                out = self._fn(self._traced, *args)
         else:
-            out = self._fn(*args)
+            out = self._fn(self._traced, *args)
         tensors, sig = out
         new = self._unpack(tensors)
         new.k = k + 1
