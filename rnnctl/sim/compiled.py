@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import sys
 import threading
 import time
@@ -507,6 +508,12 @@ def _traceable(loop: ClosedLoop) -> ClosedLoop:
     return out
 
 
+def _step_compiled(body):
+    """torch.compile's program of a CompiledStep's ``body`` (a function of the body alone, not of
+    the step: a program held for later steps, rnnctl.sim.kept.PROGRAMS, must not hold its loop)."""
+    return torch.compile(_fresh_function(body), fullgraph=True, dynamic=False, options=dict(STEP_OPTIONS))
+
+
 class CompiledStep:
     """``ClosedLoop.step`` compiled: ``state, sig = CompiledStep(loop)(state, k)``.
 
@@ -554,7 +561,7 @@ class CompiledStep:
 
     def _torch_compiled(self):
         """torch.compile's program of the step (as without a kept one)."""
-        return torch.compile(_fresh_function(self._body), fullgraph=True, dynamic=False, options=dict(STEP_OPTIONS))
+        return _step_compiled(self._body)
 
     def _open_kept(self, args: tuple):
         """The step's program kept on disk for this configuration (rnnctl.sim.kept: its key,
@@ -605,7 +612,7 @@ class CompiledStep:
                      f"removing it and compiling the step again")
                 path.unlink(missing_ok=True)
             else:
-                program = kept.Guarded(loaded, self._torch_compiled)
+                program = kept.Guarded(loaded, functools.partial(_step_compiled, self._body))
                 kept.PROGRAMS.keep(conf.key, program)
                 self.kept = "loaded"
                 return program
@@ -615,7 +622,7 @@ class CompiledStep:
             warn(f"sim.compile: the compiled step cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
                  f"compiling it with torch.compile")
             return None
-        program = kept.Guarded(ahead, self._torch_compiled)
+        program = kept.Guarded(ahead, functools.partial(_step_compiled, self._body))
         try:
             kept.store(ahead, path, conf.lines)
             self.kept = "stored"
