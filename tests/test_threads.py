@@ -108,6 +108,17 @@ def test_a_scan_that_does_not_pay_on_free_cores_pays_on_none():
                     assert all(m == "scan" for m in per_n[first:]), (batch, steps, cores, eager, per_n)
 
 
+def test_a_look_at_the_load_changes_no_programs_key(monkeypatch):
+    """The sample other_load keeps is run-time state: a kept tape's or program's key
+    (rnnctl.sim.package.environment) must be the same whether a process has looked or not."""
+    from rnnctl.sim import package
+
+    monkeypatch.setattr(threads, "_last_load", None)
+    before = package.environment()
+    monkeypatch.setattr(threads, "_last_load", (1.0, frozenset({0}), 0.5))
+    assert package.environment() == before
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/stat") or not hasattr(os, "sched_setaffinity"),
                     reason="reads Linux's /proc/stat")
 def test_other_load_sees_a_process_that_has_just_started_spinning(monkeypatch):

@@ -83,7 +83,8 @@ _STATEFUL_MODULES = ("rnnctl.sim.pool", "rnnctl.sim.package", "rnnctl.sim.stride
 # and module-level run-time state elsewhere (a library once loaded, the programs of this process)
 _STATEFUL_NAMES = ("rnnctl.sim.replay._lib", "rnnctl.sim.scan.SHARED_PROGRAMS", "rnnctl.sim.nest._libs",
                    "rnnctl.sim.handwritten._hook", "rnnctl.sim.rigid._libs", "rnnctl.sim.rigid._sources",
-                   "rnnctl.sim.solve._libs", "rnnctl.sim.handwritten._calls_loaded")
+                   "rnnctl.sim.solve._libs", "rnnctl.sim.handwritten._calls_loaded",
+                   "rnnctl.sim.threads._last_load")  # (the thread policy's last look at the load)
 # rnnctl's layers above the loop, which no step reads (the app, its reports): whether a process
 # has imported them must not change a key (a script's run finds the app's package or tape)
 _ABOVE_THE_LOOP = ("rnnctl.experiments", "rnnctl.report")
