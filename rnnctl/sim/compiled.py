@@ -595,8 +595,8 @@ class CompiledStep:
                 (a, a_args), (b, b_args) = (copy.deepcopy((self._traced, args)) for _ in range(2))
             except Exception:  # (a loop of a user's own that cannot be copied: no check, not kept)
                 return None
-            try:
-                loaded = kept.load(path, STEP_OPTIONS)
+
+            def first(loaded) -> None:
                 got = loaded(a, *a_args)
                 state_t, k_t, rows = b_args
                 new, sig = b.advance(self._unpack(state_t), k_t, b.phase_at(b.time_of(k_t)), rows)
@@ -607,28 +607,18 @@ class CompiledStep:
                 excess = agree([g for g in got if g is not None], [w for w in want if w is not None])
                 if excess is not None:
                     raise RuntimeError(f"its first step missed the eager step's by {excess:.3g} past the tolerance")
-            except Exception as exc:  # another torch's file, a broken one, one of a configuration the key missed
-                warn(f"sim.compile: the kept step {path.name} failed ({type(exc).__name__}: {first_line(exc)}); "
-                     f"removing it and compiling the step again")
-                path.unlink(missing_ok=True)
-            else:
-                program = kept.Guarded(loaded, functools.partial(_step_compiled, self._body))
+
+            got = kept.load_checked(path, STEP_OPTIONS, first, "sim.compile", "step", "compiling the step again")
+            if got is not None:
+                program = kept.Guarded(got[0], functools.partial(_step_compiled, self._body))
                 kept.PROGRAMS.keep(conf.key, program)
                 self.kept = "loaded"
                 return program
-        try:
-            ahead = kept.compile(_fresh_function(self._body), STEP_OPTIONS, (self._traced, *args))
-        except Exception as exc:  # (torch.compile below meets the same failure, and is handled there)
-            warn(f"sim.compile: the compiled step cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
-                 f"compiling it with torch.compile")
+        ahead, self.kept = kept.compile_and_store(_fresh_function(self._body), STEP_OPTIONS, (self._traced, *args),
+                                                  path, conf.lines, "sim.compile", "compiled step")
+        if ahead is None:
             return None
         program = kept.Guarded(ahead, functools.partial(_step_compiled, self._body))
-        try:
-            kept.store(ahead, path, conf.lines)
-            self.kept = "stored"
-        except Exception as exc:  # (the run goes on with the program; the next one compiles again)
-            warn(f"sim.compile: the compiled step is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
-            self.kept = "compiled"
         kept.PROGRAMS.keep(conf.key, program)
         return program
 

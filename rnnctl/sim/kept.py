@@ -128,6 +128,45 @@ def load(path: Path, options: dict):
         return torch.compiler.load_compiled_function(f)
 
 
+def load_checked(path: Path, options: dict, first, label: str, noun: str, redo: str):
+    """``(program, first(program))`` for the program kept at ``path`` (:func:`load`), where
+    ``first`` runs its first call and checks it (raising where it fails); None where loading or
+    that check fails (another torch's file, a broken one, one of a configuration the key
+    missed), after one line on stderr ("``label``: the kept ``noun`` ... failed (...); removing
+    it and ``redo``"), the file removed."""
+    from .compiled import first_line, warn
+
+    try:
+        program = load(path, options)
+        return program, first(program)
+    except Exception as exc:
+        warn(f"{label}: the kept {noun} {path.name} failed ({type(exc).__name__}: {first_line(exc)}); "
+             f"removing it and {redo}")
+        path.unlink(missing_ok=True)
+        return None
+
+
+def compile_and_store(fn, options: dict, args: tuple, path: Path, lines: list[str], label: str, what: str):
+    """``(program, how)``: ``fn`` compiled ahead of time (:func:`compile`) and kept at ``path``
+    (:func:`store`; how: "stored", or "compiled" where the file could not be written, after one
+    line on stderr); ``(None, None)`` where it cannot be compiled so, after one line on stderr
+    (torch.compile then meets the same failure, and its caller handles it)."""
+    from .compiled import first_line, warn
+
+    try:
+        program = compile(fn, options, args)
+    except Exception as exc:
+        warn(f"{label}: the {what} cannot be kept ({type(exc).__name__}: {first_line(exc)}); compiling it with "
+             f"torch.compile")
+        return None, None
+    try:
+        store(program, path, lines)
+        return program, "stored"
+    except Exception as exc:  # (the run goes on with the program; the next one compiles again)
+        warn(f"{label}: the {what} is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
+        return program, "compiled"
+
+
 class Guarded:
     """``Guarded(program, make)(*args)``: a kept ``program`` (:func:`compile`'s or :func:`load`'s)
     that, where a call's tensors fail the guards it kept (a layout it was not compiled for), runs

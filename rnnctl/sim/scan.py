@@ -896,10 +896,10 @@ class ScanBlock:
         # the block's function and options, not of the block: a held program must not hold it
         plain = functools.partial(_torch_compiled, self._run, self._options)
         if program is None and path.exists():
-            try:
-                loaded = kept.load(path, self._options)
+
+            def first(loaded):  # (its guards refusing this first block: a failed file)
                 self._kernels_ready()
-                out = loaded(sub, consts, *args)  # (its guards refusing this first block: a failed file)
+                out = loaded(sub, consts, *args)
                 # the eager body over the steps the check compares, not the block (the Panda's
                 # eager step costs milliseconds)
                 n = -(-CHECK_STEPS // self.unroll)
@@ -908,32 +908,22 @@ class ScanBlock:
                 excess = check_excess(out, want)
                 if excess is not None:
                     raise RuntimeError(f"missed the eager scan by {excess:.3g} past its tolerance")
-            except Exception as exc:  # another torch's file, a broken one, one of a configuration the key missed
-                warn(f"sim.scan: the kept program {path.name} failed ({type(exc).__name__}: {first_line(exc)}); "
-                     f"removing it and compiling the scan again")
-                path.unlink(missing_ok=True)
-                program = None
-            else:
-                program = kept.Guarded(loaded, plain)
+                return out
+
+            got = kept.load_checked(path, self._options, first, "sim.scan", "program", "compiling the scan again")
+            if got is not None:
+                program = kept.Guarded(got[0], plain)
                 kept.PROGRAMS.keep(conf.key, program)
                 self._compiled, self.kept = program, "loaded"
-                return out
+                return got[1]
         if program is None:
             self._compiling()
-            try:
-                with parallel_cpp_build():
-                    compiled_ahead = kept.compile(self._run, self._options, (sub, consts, *args))
-            except Exception as exc:  # (torch.compile below meets the same failure, and is handled there)
-                warn(f"sim.scan: the compiled scan cannot be kept ({type(exc).__name__}: {first_line(exc)}); "
-                     f"compiling it with torch.compile")
+            with parallel_cpp_build():
+                compiled_ahead, how = kept.compile_and_store(self._run, self._options, (sub, consts, *args), path,
+                                                             conf.lines, "sim.scan", "compiled scan")
+            if compiled_ahead is None:
                 return None
             program = kept.Guarded(compiled_ahead, plain)
-            try:
-                kept.store(compiled_ahead, path, conf.lines)
-                how = "stored"
-            except Exception as exc:  # (the run goes on with the program; the next one compiles again)
-                warn(f"sim.scan: the compiled scan is not kept on disk ({type(exc).__name__}: {first_line(exc)})")
-                how = "compiled"
             kept.PROGRAMS.keep(conf.key, program)
         self._compiled, self.kept = program, how
         self._kernels_ready()  # (after the ahead-of-time compile, which the builds overlapped)
