@@ -107,8 +107,9 @@ def main() -> None:
                     if a.json:
                         print(json.dumps(row), flush=True)
     if not a.json:
-        print(f"{os.cpu_count()} CPUs, {len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'} "
-              f"usable")
+        from rnnctl.sim.threads import usable_cores
+
+        print(f"{os.cpu_count()} CPUs, {usable_cores()} usable")
         table(rows, a.batch)
 
 

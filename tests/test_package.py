@@ -195,7 +195,7 @@ def test_a_package_that_failed_to_build_is_not_built_again_in_the_process(monkey
     same configuration in the process (a sweep, a benchmark's repeats) goes to torch.compile at once."""
     tries = []
 
-    def failing(self, *a):
+    def failing(self, *a, **k):
         tries.append(self.key)
         raise RuntimeError("CppCompileError: C++ compile error\nthe compiler's output")
 

@@ -425,6 +425,7 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
         chunk = default_chunk(robot.dtype if robot is not None else torch.float64)
     unroll = check_unroll(unroll)
     setting = normalize_setting(compile)
+    eager_threads = torch.get_num_threads() if threads is None else choose_threads(threads, batch, concurrent_jobs)
 
     def plan(load: float | None) -> RunPlan:
         """The plan with the scan's threads under ``load`` (None: the machine's, as choose_threads reads it)."""
@@ -439,7 +440,6 @@ def plan_run(compile: str | bool, threads: str | int | None, batch: int, steps: 
                                 robot=robot, chunk=chunk, unroll=unroll, replay=replay_expected(replay, robot))
         return RunPlan(mode, why, scan_threads if mode == "scan" else eager_threads, eager_threads)
 
-    eager_threads = torch.get_num_threads() if threads is None else choose_threads(threads, batch, concurrent_jobs)
     if setting != "auto" or threads is None:
         return plan(None)
     # auto: first as if every core were free (a look at the load costs rnnctl.sim.threads.

@@ -441,9 +441,10 @@ class ScanPackage:
         if self.key is not None:
             self.path = package_dir() / f"scan-{self.key}.so"
 
-    def program(self, sub, consts, args) -> tuple:
+    def program(self, sub, consts, args, on_build=None) -> tuple:
         """(program, first chunk's outputs): the package, loaded or built, and checked on chunk
-        0's first block (``args``) against the eager body; raises RuntimeError where it fails."""
+        0's first block (``args``) against the eager body; raises RuntimeError where it fails.
+        on_build: called as a build starts (none where the stored package is loaded)."""
         if self.path.exists():
             self._kernels_ready()  # (raises where they cannot be built: the stored package is not to blame)
             try:
@@ -460,6 +461,8 @@ class ScanPackage:
             warn(f"sim.scan_package: the stored package {self.path.name} {problem} (a configuration its key does not "
                  f"cover?); removing it and building it again")
             self.path.unlink(missing_ok=True)
+        if on_build is not None:
+            on_build()
         self._build(sub, consts, args)
         self._kernels_ready()  # (after the build, which their libraries' builds overlap)
         prog = self._load()

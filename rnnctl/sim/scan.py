@@ -699,9 +699,8 @@ class ScanBlock:
                 warn(f"sim.scan_package: no package ({FAILED_BUILDS[pkg.key]}; its build failed earlier in this "
                      f"process); compiling with torch.compile instead")
                 return None
-            if not pkg.path.exists():
-                self._compiling(package=True)
-            program, out = pkg.program(self._scan_loops[0], self._parts[0][3], self._chunk_args(0, block_args))
+            program, out = pkg.program(self._scan_loops[0], self._parts[0][3], self._chunk_args(0, block_args),
+                                       on_build=functools.partial(self._compiling, package=True))
         except Exception as exc:  # export's and AOTInductor's failures are many
             msg = first_line(exc)
             if pkg is not None and pkg.key is not None:
