@@ -121,6 +121,32 @@ def test_the_key_changes_with_rnnctls_module_values_torchs_settings_and_a_users_
     assert mine != lines and any("MyFriction" in x and "torque:" in x for x in mine)
 
 
+def test_rnnctls_source_keys_the_programs_less_the_layers_above_the_loop(tmp_path):
+    """A change to the app or its reports (rnnctl.experiments, rnnctl.report) keeps every kept
+    program's key; a change to the loop's source changes it; and a class of those layers that
+    did reach a loop is keyed by its code, as a user's own is."""
+    root = tmp_path / "rnnctl"
+    shutil.copytree(package.Path(package.__file__).resolve().parents[1], root,
+                    ignore=shutil.ignore_patterns("__pycache__", "data"))
+    base = package.digest_of_source(root)
+    assert base == package.source_digest()  # (the data files were never part of it)
+    for above in ("experiments/plots.py", "report.py"):
+        (root / above).write_text((root / above).read_text() + "\n# a change above the loop\n")
+        assert package.digest_of_source(root) == base, above
+    for under in ("sim/loop.py", "sim/nest.cpp", "control/compensator.py", "ops.py"):
+        text = (root / under).read_text()
+        (root / under).write_text(text + "\n// a change under the loop\n" if under.endswith(".cpp") else
+                                  text + "\n# a change under the loop\n")
+        changed = package.digest_of_source(root)
+        assert changed != base, under
+        base = changed
+    from rnnctl.experiments.batch import RolloutSpec  # (any class of the app's layer)
+
+    line = package._class_line(RolloutSpec)
+    assert line.startswith("rnnctl.experiments.batch.RolloutSpec{") and ":" in line
+    assert package._class_line(ClosedLoop) == "rnnctl.sim.loop.ClosedLoop"
+
+
 def test_the_key_is_the_same_for_a_compensator_made_later_in_the_process():
     """torch numbers the hook handles of every module by one counter for the whole process (the
     compensator registers one), so a second run's network in one process (a sweep, seeds in

@@ -24,8 +24,9 @@ configuration and every chunk of a batch. :func:`describe` walks the objects the
 reads (the loop, the compensator's constants) and writes down each Python value met (exactly:
 floats by repr), each tensor's shape, strides, dtype, device and which tensors share storage,
 each function's code, and the class of each object (with the code of its methods where the
-class is not rnnctl's or torch's); with them go the block's own arguments, the block length,
-unroll and signals, rnnctl's source and plain module-level values, torch's version, its
+class is not rnnctl's or torch's, or is one of rnnctl's layers above the loop); with them go the
+block's own arguments, the block length, unroll and signals, rnnctl's source under the loop
+(not the app's or its reports': :func:`digest_of_source`) and plain module-level values, torch's version, its
 default dtype, thread count and inductor options, the CPU's vector instruction set and the
 Python version. A class may name attributes a trace never reads (caches) in ``__untraced__``;
 they are passed over. An object it does not know how to describe (anything but Python values,
@@ -118,15 +119,21 @@ def _code_digest(code: types.CodeType) -> str:
     return h.hexdigest()[:16]
 
 
+def _covered(module: str) -> bool:
+    """Whether the source of ``module`` is in the key already (rnnctl's under the loop:
+    :func:`digest_of_source`; torch's by its version)."""
+    return module.split(".")[0] in ("rnnctl", "torch", "builtins") and not module.startswith(_ABOVE_THE_LOOP)
+
+
 def _class_line(cls: type) -> str:
-    """A class by name, and for a class from outside rnnctl and torch (a user's own robot or
-    compensator, whose source rnnctl's digest does not cover) by the code of its methods."""
+    """A class by name, and for a class whose source rnnctl's digest does not cover (a user's
+    own robot or compensator; one of rnnctl's layers above the loop) by the code of its methods."""
     name = f"{cls.__module__}.{cls.__qualname__}"
-    if cls.__module__.split(".")[0] in ("rnnctl", "torch", "builtins"):
+    if _covered(cls.__module__):
         return name
     parts = []
     for c in cls.__mro__:
-        if c.__module__.split(".")[0] in ("rnnctl", "torch", "builtins"):
+        if _covered(c.__module__):
             continue
         for k, v in sorted(vars(c).items()):
             f = getattr(v, "__func__", v)
@@ -248,16 +255,28 @@ def describe(roots: dict, args: tuple = ()) -> tuple[list[str], list[tuple[Tenso
 
 
 def source_digest() -> str:
-    """rnnctl's source (every .py and .cpp of the package, by relative path and content)."""
+    """rnnctl's source under the loop (:func:`digest_of_source` of the installed package)."""
     global _source_digest
     if _source_digest is None:
-        root = Path(__file__).resolve().parents[1]
-        h = hashlib.sha256()
-        for p in sorted(root.rglob("*")):
-            if p.suffix in (".py", ".cpp") and "__pycache__" not in p.parts:
-                h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
-        _source_digest = h.hexdigest()[:16]
+        _source_digest = digest_of_source(Path(__file__).resolve().parents[1])
     return _source_digest
+
+
+def digest_of_source(root: Path) -> str:
+    """The digest of every .py and .cpp under the package directory ``root`` (by relative path
+    and content), less the layers above the loop (_ABOVE_THE_LOOP: the app and its reports,
+    which no step reads; an object of theirs that a step does read, a function passed in, is
+    keyed by its code where it is described): a change to a plot keeps the kept programs."""
+    above = [Path(*m.split(".")[1:]) for m in _ABOVE_THE_LOOP]
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if p.suffix not in (".py", ".cpp") or "__pycache__" in p.parts:
+            continue
+        if any(rel.with_suffix("") == a or a in rel.parents for a in above):
+            continue
+        h.update(str(rel).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def module_values() -> list[str]:
