@@ -9,8 +9,10 @@ what the pool held. It changes where buffers live, not what is computed: a run w
 one without bit for bit (tests/test_scan.py).
 
 The library is built once per torch version and source (a few seconds; the compiler is the one
-inductor uses, which the scan needs anyway) into inductor's cache directory (:func:`cache_dir`). If it cannot be
-built or loaded, the scan runs with torch's own allocator after one line on stderr.
+inductor uses, which the scan needs anyway) into inductor's cache directory (:func:`cache_dir`),
+on a background thread while the scan's first block traces and compiles; that block does not
+wait for it (``pooled_buffers(wait=False)``), the later ones do. If it cannot be built or
+loaded, the scan runs with torch's own allocator after one line on stderr.
 """
 from __future__ import annotations
 
