@@ -406,3 +406,41 @@ def test_a_package_runs_as_eager_and_a_second_run_loads_it(background_result):
     # (its 21 tensors of state and the networks', 3 of the metrics' sums, 10 signals and emax;
     # the other block's 21 and 2 signals)
     assert "failed (the program returns 35 tensors, the block 23)" in said[2]
+
+
+def test_the_module_values_are_read_while_another_thread_imports():
+    """A ScanBlock's background builds (the pool's library, the replay's loop) import modules
+    while the main thread keys its configuration: package.module_values reads sys.modules and
+    the modules' dicts as copies, so the key is made (before, 'dictionary changed size during
+    iteration' left the replay's tape unkept: seen in tests/test_replay.py under CI)."""
+    import sys
+    import types
+
+    stop, errors = threading.Event(), []
+
+    def importer():  # modules coming and going, as imports add them
+        i = 0
+        while not stop.is_set():
+            name = f"rnnctl_test_dummy_{i % 50}"
+            sys.modules[name] = types.ModuleType(name)
+            sys.modules.pop(f"rnnctl_test_dummy_{(i + 25) % 50}", None)
+            i += 1
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # (the threads take turns as often as they can)
+    thread = threading.Thread(target=importer, daemon=True)
+    thread.start()
+    try:
+        want = package.module_values()
+        for _ in range(300):
+            try:
+                assert package.module_values() == want
+            except RuntimeError as exc:
+                errors.append(exc)
+    finally:
+        stop.set()
+        thread.join()
+        sys.setswitchinterval(interval)
+        for name in [m for m in sys.modules if m.startswith("rnnctl_test_dummy_")]:
+            del sys.modules[name]
+    assert not errors, errors[:1]

@@ -450,3 +450,28 @@ def test_a_kernel_wider_than_the_table_is_called_with_its_arguments_in_order(mon
         want = table[it].astype(np.int64) - int(table[it, 1])
         want[0] = outs[it][0]  # (argument 0 is the output's own address)
         assert np.array_equal(outs[it][1:], want[1:]), it
+
+
+@pytest.mark.slow  # compiles one iteration (the pd-only replay test's, from inductor's cache once it ran)
+@needs_compiler
+def test_a_configuration_that_fails_to_key_is_said_and_the_run_replays_unkept(monkeypatch, capsys, tmp_path):
+    """An unforeseen failure while keying the tape's configuration (a background build's import
+    once changed sys.modules under module_values: tests/test_package.py) is said in one line, and
+    the run replays as it would without a tape kept on disk."""
+    monkeypatch.setenv("RNNCTL_CACHE_DIR", str(tmp_path))
+
+    def fails(self, block_args):
+        raise RuntimeError("dictionary changed size during iteration")
+
+    monkeypatch.setattr(ScanBlock, "_replay_configuration", fails)
+    model, ctl = biped_and_pd()
+    kw = dict(record=("theta",), record_dtype=torch.float64)
+    eager = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile=False, **kw)
+    capsys.readouterr()
+    got = simulate(model, ctl, GaitTrajectory(), 320, 2, FaultSet.paper_case(2, 2), compile="scan",
+                   scan_replay=True, **kw)
+    said = [x for x in capsys.readouterr().err.splitlines() if "not kept on disk" in x]
+    assert said == ["rnnctl: warning: sim.scan_replay: the tape is not kept on disk (its configuration could not be "
+                    "keyed: RuntimeError: dictionary changed size during iteration)"]
+    assert got.scan_replayed and not got.scan_replay_loaded and not (tmp_path / "replay-tapes").exists()
+    assert (eager.signals["theta"] - got.signals["theta"]).abs().max() < 1e-12

@@ -580,7 +580,9 @@ class CompiledStep:
                                  [f"kept_step={kept.KEPT_FORMAT}", f"options={sorted(STEP_OPTIONS.items())!r}",
                                   f"state={self._names}", f"aliases={sorted(self._aliases.items())}",
                                   f"signals={self._sig_names}"])
-        except Exception:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+        except Exception as exc:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+            warn(f"sim.compile: the compiled step is not kept on disk (its configuration could not be keyed: "
+                 f"{type(exc).__name__}: {first_line(exc)})")
             return None
         if conf.key is None:
             return None

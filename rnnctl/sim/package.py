@@ -283,10 +283,14 @@ def module_values() -> list[str]:
     """rnnctl's plain module-level values as they are now (a test or a user may have changed
     one since import: SCAN_POOL, a constant a step reads, ...)."""
     out = []
-    for name in sorted(m for m in sys.modules if m == "rnnctl" or m.startswith("rnnctl.")):
-        if name in _STATEFUL_MODULES or sys.modules[name] is None or name.startswith(_ABOVE_THE_LOOP):
+    # copies taken at once (dict.copy holds the GIL): a background build thread (the pool's,
+    # the replay's loop) may import a module meanwhile, and a dict that changes size under an
+    # iteration raises, which would leave the configuration unkeyed and its tape unkept
+    modules = sys.modules.copy()
+    for name in sorted(m for m in modules if m == "rnnctl" or m.startswith("rnnctl.")):
+        if name in _STATEFUL_MODULES or modules[name] is None or name.startswith(_ABOVE_THE_LOOP):
             continue
-        for k, v in sorted(vars(sys.modules[name]).items()):
+        for k, v in sorted(vars(modules[name]).copy().items()):
             if k.startswith("__") or f"{name}.{k}" in _STATEFUL_NAMES:
                 continue
             if isinstance(v, _SIMPLE) or (isinstance(v, (tuple, frozenset)) and all(isinstance(x, _SIMPLE) for x in v)):

@@ -743,7 +743,9 @@ class ScanBlock:
         if REPLAY_TAPES:
             try:
                 conf = self._replay_configuration(block_args)
-            except Exception:  # (a loop describe did not foresee: no tape, as for an unkeyable one)
+            except Exception as exc:  # (a loop describe did not foresee: no tape, as for an unkeyable one)
+                warn(f"sim.scan_replay: the tape is not kept on disk (its configuration could not be keyed: "
+                     f"{type(exc).__name__}: {first_line(exc)})")
                 conf = None
         if conf is not None and conf.key is not None:
             try:
@@ -881,7 +883,9 @@ class ScanBlock:
             conf = configuration(self._configured_parts(block_args),
                                  [f"kept_scan={kept.KEPT_FORMAT}", f"options={sorted(self._options.items(), key=repr)!r}",
                                   *self._settings()])
-        except Exception:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+        except Exception as exc:  # (a loop describe did not foresee: not kept, as an unkeyable one)
+            warn(f"sim.scan: the compiled scan is not kept on disk (its configuration could not be keyed: "
+                 f"{type(exc).__name__}: {first_line(exc)})")
             return None
         if conf.key is None:
             return None
