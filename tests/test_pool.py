@@ -68,33 +68,3 @@ def test_a_pool_that_cannot_be_built_is_left_out_after_one_line(monkeypatch, tmp
     with pool.pooled_buffers():  # said once
         pass
     assert capsys.readouterr().err == "" and pool.stats()["installs"] == 0
-
-
-def test_a_context_that_does_not_wait_runs_unpooled_while_the_library_builds(monkeypatch):
-    """pooled_buffers(wait=False), as a ScanBlock's first block enters it: where the library is
-    not loaded yet, the context starts its build in the background (once) and runs with torch's
-    allocator at once; a waiting context then waits for that build and pools."""
-    path = pool.torch_library("pool", pool.SOURCE)  # (built already or now, before the fake below)
-    release, started, builds = threading.Event(), threading.Event(), []
-
-    def slow_build(name, source, libraries=("c10",)):
-        builds.append(threading.current_thread().name)
-        started.set()
-        assert release.wait(30)  # the build goes on until the test has looked
-        return path
-
-    pool.library()  # (a background build a ScanBlock may have started: done before the fake)
-    for name, value in (("_lib", None), ("_problem", None), ("_prefetched", False), ("torch_library", slow_build)):
-        monkeypatch.setattr(pool, name, value)
-    with pool.pooled_buffers(wait=False):
-        assert pool._lib is None  # not waited for
-        y = torch.ones(5, dtype=torch.float64) * 3
-    with pool.pooled_buffers(wait=False):  # a second look starts no second build
-        pass
-    assert started.wait(30) and pool._lib is None
-    assert builds == ["rnnctl-pool-build"] and torch.equal(y, torch.full((5,), 3.0, dtype=torch.float64))
-    release.set()
-    before = pool.stats()["installs"]  # (waits for the build)
-    with pool.pooled_buffers():
-        pass
-    assert pool._lib is not None and pool.stats()["installs"] == before + 1 and builds == ["rnnctl-pool-build"]

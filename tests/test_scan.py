@@ -74,13 +74,6 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
         raise AssertionError("the scan's blocks add the metrics' samples in their carry, not through update_block")
 
     monkeypatch.setattr(TrackingMetrics, "update_block", not_here)
-    waits = []  # whether each block's pool waits for its library: not the first (its build goes on beside)
-
-    def noting_pool(enabled=True, wait=True):
-        waits.append(wait)
-        return pool.pooled_buffers(enabled, wait)
-
-    monkeypatch.setattr(scan_module, "pooled_buffers", noting_pool)
     saved = {}
     eager = run(False)
     graphs = counters["stats"]["unique_graphs"]
@@ -95,7 +88,7 @@ def test_scan_equals_eager_and_a_resumed_scan_equals_the_uninterrupted_one(monke
     # keeps its own M and bias
     per_op = 2 * 2 * SCAN_BLOCK  # (two chunks, two blocks)
     assert calls == {"rigid_terms_call": 0, "spd_solve_call": per_op, "sensitivity_nest_call": per_op}
-    assert unrolls == [2] and waits == [False, True]
+    assert unrolls == [2]
     assert pool.stats()["hits"] > pooled + 1000  # its buffers came from rnnctl.sim.pool (50-odd a step)
     assert scanned.compiled and scanned.compile_s > 1.0  # it compiled (an eager path would take ms)
     assert (scanned.compile_steps, eager.compile_steps) == (SCAN_BLOCK, 0)  # the compiling call ran a block

@@ -9,10 +9,8 @@ what the pool held. It changes where buffers live, not what is computed: a run w
 one without bit for bit (tests/test_scan.py).
 
 The library is built once per torch version and source (a few seconds; the compiler is the one
-inductor uses, which the scan needs anyway) into inductor's cache directory (:func:`cache_dir`),
-on a background thread while the scan's first block traces and compiles; that block does not
-wait for it (``pooled_buffers(wait=False)``), the later ones do. If it cannot be built or
-loaded, the scan runs with torch's own allocator after one line on stderr.
+inductor uses, which the scan needs anyway) into inductor's cache directory (:func:`cache_dir`). If it cannot be
+built or loaded, the scan runs with torch's own allocator after one line on stderr.
 """
 from __future__ import annotations
 
@@ -34,7 +32,6 @@ _build_lock = threading.Lock()  # _lib, _problem
 _lib: ctypes.CDLL | None = None
 _problem: str | None = None
 _depth = 0  # nested pooled_buffers() contexts (the pool is installed while > 0)
-_prefetched = False  # a background build or load was started (prefetch: once)
 
 
 def cache_dir() -> Path:
@@ -114,14 +111,9 @@ def torch_library(name: str, source: Path, libraries: tuple[str, ...] = ("c10",)
     return target
 
 
-def library(wait: bool = True) -> ctypes.CDLL | None:
-    """The pool's library (built the first time), or None after one line on stderr saying why.
-    wait: False returns at once what is loaded already (None while it is not, without a word),
-    and starts building or loading it in the background where nothing has (:func:`prefetch`)."""
+def library() -> ctypes.CDLL | None:
+    """The pool's library (built the first time), or None after one line on stderr saying why."""
     global _lib, _problem
-    if not wait:
-        prefetch()
-        return _lib
     with _build_lock:
         if _lib is not None or _problem is not None:
             return _lib
@@ -140,15 +132,10 @@ def library(wait: bool = True) -> ctypes.CDLL | None:
 
 
 def prefetch() -> None:
-    """Build or load the library on a background thread, once a process (ScanBlock: while
-    dynamo traces, so that a machine's first compile does not wait for it); :func:`library`
-    waits for it."""
-    global _prefetched
-    with _lock:
-        if _prefetched or _lib is not None or _problem is not None:
-            return
-        _prefetched = True
-    threading.Thread(target=library, name="rnnctl-pool-build", daemon=True).start()
+    """Build or load the library on a background thread (ScanBlock: while dynamo traces, so
+    that a machine's first compile does not wait for it); :func:`library` waits for it."""
+    if _lib is None and _problem is None:
+        threading.Thread(target=library, name="rnnctl-pool-build", daemon=True).start()
 
 
 def stats() -> dict[str, int]:
@@ -162,14 +149,12 @@ def stats() -> dict[str, int]:
 
 
 @contextlib.contextmanager
-def pooled_buffers(enabled: bool = True, wait: bool = True):
+def pooled_buffers(enabled: bool = True):
     """Torch's CPU buffers of up to 1 MiB from the pool while the context lasts (process-wide:
     every thread's). Nested contexts share one installation. Does nothing where the library is
-    not there (``library`` said why) or ``enabled`` is false; with ``wait`` false, nor where it
-    is not loaded yet (:func:`library`: a machine's first compile, whose ScanBlock's first
-    block runs with torch's allocator rather than wait seconds for the pool's build)."""
+    not there (``library`` said why) or ``enabled`` is false."""
     global _depth
-    lib = library(wait) if enabled else None
+    lib = library() if enabled else None
     if lib is None:
         yield
         return

@@ -1085,9 +1085,7 @@ class ScanBlock:
             return self._fn(self._scan_loops[i], consts, *args)
 
         t0 = time.perf_counter()
-        # (the first block does not wait for the pool's library: its build, a few seconds on a
-        # machine's first compile, goes on beside the trace; the pool changes no result)
-        with warnings.catch_warnings(), pooled_buffers(SCAN_POOL and loop.model.device.type == "cpu", wait=self.warm):
+        with warnings.catch_warnings(), pooled_buffers(SCAN_POOL and loop.model.device.type == "cpu"):
             warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.")
             warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.")
             if self.warm:
