@@ -412,6 +412,20 @@ class Configuration(NamedTuple):
     places: list[list]
 
 
+def keyed(make, what: str) -> Configuration | None:
+    """``make()`` (a :func:`configuration`), or None after one line on stderr where it raises
+    for a reason describe did not foresee: ``what`` (the tape, the compiled scan, the compiled
+    step, as the caller names it) is then not kept on disk, as for an unkeyable loop."""
+    try:
+        return make()
+    except Exception as exc:
+        from .compiled import first_line, warn
+
+        warn(f"{what} is not kept on disk (its configuration could not be keyed: {type(exc).__name__}: "
+             f"{first_line(exc)})")
+        return None
+
+
 def configuration(parts: list, settings: list[str]) -> Configuration:
     """The key of a block's configuration, from ``(loop, consts, args)`` per chunk (args: the
     chunk's block arguments) and the block's own ``settings`` lines: describe's lines of every

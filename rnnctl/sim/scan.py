@@ -741,12 +741,9 @@ class ScanBlock:
             return None
         conf = None
         if REPLAY_TAPES:
-            try:
-                conf = self._replay_configuration(block_args)
-            except Exception as exc:  # (a loop describe did not foresee: no tape, as for an unkeyable one)
-                warn(f"sim.scan_replay: the tape is not kept on disk (its configuration could not be keyed: "
-                     f"{type(exc).__name__}: {first_line(exc)})")
-                conf = None
+            from .package import keyed
+
+            conf = keyed(lambda: self._replay_configuration(block_args), "sim.scan_replay: the tape")
         if conf is not None and conf.key is not None:
             try:
                 out = self._load_replay(conf, block_args)
@@ -871,23 +868,19 @@ class ScanBlock:
         "held" (compiled earlier in this process), "stored" (compiled and kept now) or "compiled"
         (compiled now, not kept: its file failed)."""
         from . import kept
-        from .compiled import warn
-        from .package import CHECK_STEPS, check_excess, configuration
+        from .package import CHECK_STEPS, check_excess, configuration, keyed
 
         if self.loop.model.device.type != "cpu" or not kept.available():
             return None
         with SHARED_PROGRAMS.lock:  # (a program of this process, dynamo's guards and all, serves the block untraced)
             if self._share_key + (torch.get_num_threads(),) in SHARED_PROGRAMS:
                 return None
-        try:
-            conf = configuration(self._configured_parts(block_args),
-                                 [f"kept_scan={kept.KEPT_FORMAT}", f"options={sorted(self._options.items(), key=repr)!r}",
-                                  *self._settings()])
-        except Exception as exc:  # (a loop describe did not foresee: not kept, as an unkeyable one)
-            warn(f"sim.scan: the compiled scan is not kept on disk (its configuration could not be keyed: "
-                 f"{type(exc).__name__}: {first_line(exc)})")
-            return None
-        if conf.key is None:
+        conf = keyed(lambda: configuration(
+            self._configured_parts(block_args),
+            [f"kept_scan={kept.KEPT_FORMAT}", f"options={sorted(self._options.items(), key=repr)!r}",
+             *self._settings()]),
+            "sim.scan: the compiled scan")
+        if conf is None or conf.key is None:
             return None
         self._before_compiling()  # (loading may build inductor's C++ where its cache lacks it)
         _, plain_sub, _, consts = self._parts[0]
