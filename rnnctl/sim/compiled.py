@@ -571,20 +571,16 @@ class CompiledStep:
         before 2.10, not the CPU, an unkeyable loop, a loop that cannot be copied for the
         check): torch.compile's program runs as before."""
         from . import kept
-        from .package import agree, configuration
+        from .package import agree, configuration, keyed
 
         if self.loop.model.device.type != "cpu" or not kept.available():
             return None
-        try:
-            conf = configuration([(self._traced, None, args)],
-                                 [f"kept_step={kept.KEPT_FORMAT}", f"options={sorted(STEP_OPTIONS.items())!r}",
-                                  f"state={self._names}", f"aliases={sorted(self._aliases.items())}",
-                                  f"signals={self._sig_names}"])
-        except Exception as exc:  # (a loop describe did not foresee: not kept, as an unkeyable one)
-            warn(f"sim.compile: the compiled step is not kept on disk (its configuration could not be keyed: "
-                 f"{type(exc).__name__}: {first_line(exc)})")
-            return None
-        if conf.key is None:
+        conf = keyed(lambda: configuration(
+            [(self._traced, None, args)],
+            [f"kept_step={kept.KEPT_FORMAT}", f"options={sorted(STEP_OPTIONS.items())!r}", f"state={self._names}",
+             f"aliases={sorted(self._aliases.items())}", f"signals={self._sig_names}"]),
+            "sim.compile: the compiled step")
+        if conf is None or conf.key is None:
             return None
         program, path = kept.PROGRAMS.take(conf.key), kept.path_of(conf.key)
         if program is not None:
@@ -599,10 +595,7 @@ class CompiledStep:
                 return None
 
             def first(loaded) -> None:
-                got = loaded(a, *a_args)
-                state_t, k_t, rows = b_args
-                new, sig = b.advance(self._unpack(state_t), k_t, b.phase_at(b.time_of(k_t)), rows)
-                want = (tuple(getattr(new, n) for n in self._names), tuple(getattr(sig, n) for n in self._sig_names))
+                got, want = loaded(a, *a_args), self._body(b, *b_args)  # (the body, run eagerly)
                 got, want = (torch.utils._pytree.tree_leaves(out) for out in (got, want))
                 if [g is None for g in got] != [w is None for w in want]:  # (signals a loop does not make)
                     raise RuntimeError("its first step returned other signals than the eager step")
